@@ -1,0 +1,1 @@
+"""The offboard companion application: config, CLI, control loop, safety, flight log."""

@@ -1,0 +1,1 @@
+"""The MAVLink wire: connections, typed decoding, command encoding, NED <-> NWU frames."""

@@ -1,0 +1,1 @@
+"""Obstacle tracks: Kalman filter, trajectory class selection and horizon prediction."""

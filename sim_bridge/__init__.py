@@ -1,0 +1,1 @@
+"""Built-in Crazyflie-like quadrotor simulator that speaks MAVLink like PX4."""
