@@ -1,0 +1,110 @@
+"""Yaw handling and thrust mapping between the planner and the autopilot.
+
+The planner works in a yaw-compensated world frame (NWU): its roll and pitch
+tilt the thrust axis about the world x and y axes. The vehicle flies at some
+heading psi, so the commanded tilt is re-expressed in the heading frame
+(exactly, through the thrust direction, not by a small-angle rotation), and
+the measured attitude is turned back into a world-frame tilt the same way.
+All angles here are in the planner's NWU convention (ZYX Euler, z up).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def thrust_direction_nwu(roll_rad: float, pitch_rad: float, yaw_rad: float = 0.0) -> np.ndarray:
+    """Unit thrust axis in NWU of R = Rz(yaw) Ry(pitch) Rx(roll) applied to e_z."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    d = np.array([cr * sp, -sr, cr * cp])
+    return np.array([cy * d[0] - sy * d[1], sy * d[0] + cy * d[1], d[2]])
+
+
+def tilt_from_direction(d_nwu: np.ndarray) -> tuple[float, float]:
+    """(roll, pitch) with Ry(pitch) Rx(roll) e_z = d (d need not be unit)."""
+    n = float(np.linalg.norm(d_nwu))
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"thrust direction must be a finite non-zero vector, got {d_nwu!r}")
+    x, y, z = (float(c) / n for c in d_nwu)
+    return -math.asin(max(-1.0, min(1.0, y))), math.atan2(x, z)
+
+
+def world_tilt_from_attitude(roll_rad: float, pitch_rad: float,
+                             yaw_rad: float) -> tuple[float, float]:
+    """World-frame (yaw-compensated) roll and pitch of a measured attitude."""
+    return tilt_from_direction(thrust_direction_nwu(roll_rad, pitch_rad, yaw_rad))
+
+
+def heading_tilt_from_world(phi_w_rad: float, theta_w_rad: float,
+                            yaw_rad: float) -> tuple[float, float]:
+    """Roll and pitch that, flown at heading yaw_rad, give the world-frame tilt."""
+    d = thrust_direction_nwu(phi_w_rad, theta_w_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    d_h = np.array([cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1], d[2]])
+    return tilt_from_direction(d_h)
+
+
+def wrap_pi(angle_rad: float) -> float:
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class ThrustMap:
+    """throttle = hover_throttle * sqrt(T / g), clipped to [0, 1]."""
+
+    hover_throttle: float = 0.5
+    gravity_m_s2: float = 9.81
+
+    def throttle(self, thrust_m_s2: float) -> float:
+        if not math.isfinite(thrust_m_s2):
+            raise ValueError(f"thrust_m_s2 must be finite, got {thrust_m_s2!r}")
+        t = max(0.0, thrust_m_s2)
+        return min(1.0, max(0.0, self.hover_throttle * math.sqrt(t / self.gravity_m_s2)))
+
+    def thrust(self, throttle: float) -> float:
+        """Inverse map, throttle 0..1 to model thrust in m/s^2."""
+        return self.gravity_m_s2 * (max(0.0, throttle) / self.hover_throttle) ** 2
+
+
+class HoverThrottleEstimator:
+    """Online hover-throttle estimate from the vertical acceleration residual.
+
+    Compares the vertical acceleration measured between two vehicle states
+    with the one the model predicts for the thrust that was commanded, and
+    low-passes the ratio of produced to commanded thrust (like PX4's hover
+    thrust estimator). Only the steady component is meaningful: the time
+    constant must stay well above the vehicle's latency.
+    """
+
+    def __init__(self, hover_throttle: float, *, time_constant_s: float, gravity_m_s2: float,
+                 drag_z_per_s: float, minimum: float, maximum: float) -> None:
+        self.hover_throttle = hover_throttle
+        self._tau = time_constant_s
+        self._g = gravity_m_s2
+        self._az = drag_z_per_s
+        self._min, self._max = minimum, maximum
+        self._prev: tuple[float, float] | None = None  # (time_s, vz)
+
+    def update(self, time_s: float, vz_m_s: float, tilt_cos: float,
+               commanded_thrust_m_s2: float | None) -> float:
+        """Feed one vehicle state and the thrust in force since the previous one."""
+        prev, self._prev = self._prev, (time_s, vz_m_s)
+        if prev is None or commanded_thrust_m_s2 is None or commanded_thrust_m_s2 < 1.0:
+            return self.hover_throttle
+        dt = time_s - prev[0]
+        if not 1e-3 < dt < 0.5 or tilt_cos < 0.8:
+            return self.hover_throttle
+        accel_z = (vz_m_s - prev[1]) / dt
+        produced = (accel_z + self._g + self._az * vz_m_s) / tilt_cos
+        ratio = min(2.0, max(0.5, produced / commanded_thrust_m_s2))
+        # produced / commanded = (h_est / h_true)^2, so h_true = h_est / sqrt(ratio).
+        target = self.hover_throttle / math.sqrt(ratio)
+        alpha = dt / (self._tau + dt)
+        est = self.hover_throttle + alpha * (target - self.hover_throttle)
+        self.hover_throttle = min(self._max, max(self._min, est))
+        return self.hover_throttle

@@ -1,0 +1,253 @@
+"""Companion configuration: frozen records, TOML loading and validation.
+
+Points in the configuration are in PX4's local NED frame in metres, as a PX4
+user reads them in a ground station. Every invalid value raises ConfigError
+naming the key (or CLI flag) and the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+MOTION_CLASSES = ("static", "linear", "projectile")
+FAILSAFE_MODES = ("HOLD", "LAND")
+TRACK_CLOCKS = ("auto", "autopilot", "receipt")
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value; `field` names the key or flag."""
+
+    def __init__(self, field_name: str, reason: str) -> None:
+        super().__init__(f"{field_name}: {reason}")
+        self.field = field_name
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    connect: str = "udpin:0.0.0.0:14540"
+    tracks: str | None = None
+    obstacle_sysid_min: int = 100
+    obstacle_sysid_max: int = 199
+    # How obstacle stamps map to the autopilot clock: "autopilot" trusts them,
+    # "receipt" uses a per-system offset, "auto" decides from the first sample.
+    tracks_clock: str = "auto"
+    heartbeat_timeout_s: float = 30.0
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    hold_ned_m: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    waypoints_ned_m: tuple[tuple[float, float, float], ...] = ()
+    waypoint_acceptance_m: float = 0.15
+    yaw_ned_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    default_radius_m: float = 0.4
+    radius_by_id: Mapping[int, float] = field(default_factory=dict)
+    radius_by_class: Mapping[str, float] = field(default_factory=dict)
+    safety_radius_max_m: float = 0.2
+    track_timeout_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class ThrustConfig:
+    """Map from model thrust (m/s^2) to PX4 throttle: hover * sqrt(T / g)."""
+
+    hover_throttle: float = 0.5
+    estimate_hover: bool = True
+    estimator_time_constant_s: float = 1.5
+    hover_throttle_min: float = 0.15
+    hover_throttle_max: float = 0.9
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    stale_state_s: float = 0.3
+    max_nonok_plans: int = 5
+    offboard_stream_s: float = 1.2
+    failsafe_mode: str = "HOLD"
+    position_integrator_gain: float = 0.15
+    position_integrator_limit_m: float = 0.3
+
+
+@dataclass(frozen=True)
+class CompanionConfig:
+    link: LinkConfig = field(default_factory=LinkConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
+    obstacles: ObstacleConfig = field(default_factory=ObstacleConfig)
+    thrust: ThrustConfig = field(default_factory=ThrustConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    planner: Mapping[str, Any] = field(default_factory=dict)
+    log_path: str | None = None
+    arm: bool = False
+
+    def validated(self) -> CompanionConfig:
+        validate(self)
+        return self
+
+
+def _finite(name: str, value: float, *, minimum: float | None = None,
+            maximum: float | None = None, strict_min: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(name, f"expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ConfigError(name, f"must be finite, got {value!r}")
+    if minimum is not None:
+        if strict_min and value <= minimum:
+            raise ConfigError(name, f"must be > {minimum}, got {value!r}")
+        if not strict_min and value < minimum:
+            raise ConfigError(name, f"must be >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ConfigError(name, f"must be <= {maximum}, got {value!r}")
+
+
+def _point(name: str, value: Any) -> tuple[float, float, float]:
+    if not isinstance(value, list | tuple) or len(value) != 3:
+        raise ConfigError(name, f"expected three numbers N,E,D in metres, got {value!r}")
+    for v in value:
+        _finite(name, v)
+    return (float(value[0]), float(value[1]), float(value[2]))
+
+
+def validate(cfg: CompanionConfig) -> None:
+    """Raise ConfigError for the first invalid value."""
+    lk = cfg.link
+    for name, url in (("link.connect", lk.connect), ("link.tracks", lk.tracks)):
+        if url is None and name == "link.tracks":
+            continue
+        if not isinstance(url, str) or not url.startswith(("udpin:", "udpout:")):
+            raise ConfigError(name, f"expected udpin:HOST:PORT or udpout:HOST:PORT, got {url!r}")
+    if not 1 <= lk.obstacle_sysid_min <= lk.obstacle_sysid_max <= 255:
+        raise ConfigError("link.obstacle_sysid_min", "obstacle system ids must be 1..255, min<=max")
+    if lk.tracks_clock not in TRACK_CLOCKS:
+        raise ConfigError("link.tracks_clock", f"must be one of {TRACK_CLOCKS}")
+    _finite("link.heartbeat_timeout_s", lk.heartbeat_timeout_s, minimum=0.0, strict_min=True)
+
+    ms = cfg.mission
+    _point("mission.hold_ned_m", ms.hold_ned_m)
+    for wp in ms.waypoints_ned_m:
+        _point("mission.waypoints_ned_m", wp)
+    _finite("mission.waypoint_acceptance_m", ms.waypoint_acceptance_m, minimum=0.0,
+            strict_min=True)
+    _finite("mission.yaw_ned_rad", ms.yaw_ned_rad, minimum=-math.pi, maximum=math.pi)
+
+    ob = cfg.obstacles
+    _finite("obstacles.default_radius_m", ob.default_radius_m, minimum=0.0, strict_min=True)
+    for oid, r in ob.radius_by_id.items():
+        if not isinstance(oid, int) or not 0 <= oid <= 255:
+            raise ConfigError("obstacles.radius_by_id", f"obstacle id must be 0..255, got {oid!r}")
+        _finite(f"obstacles.radius_by_id[{oid}]", r, minimum=0.0, strict_min=True)
+    for cls, r in ob.radius_by_class.items():
+        if cls not in MOTION_CLASSES:
+            raise ConfigError("obstacles.radius_by_class",
+                              f"unknown class {cls!r}; known: {', '.join(MOTION_CLASSES)}")
+        _finite(f"obstacles.radius_by_class[{cls}]", r, minimum=0.0, strict_min=True)
+    _finite("obstacles.safety_radius_max_m", ob.safety_radius_max_m, minimum=0.0, maximum=2.0)
+    _finite("obstacles.track_timeout_s", ob.track_timeout_s, minimum=0.0, strict_min=True)
+
+    th = cfg.thrust
+    _finite("thrust.hover_throttle", th.hover_throttle, minimum=0.05, maximum=0.95)
+    _finite("thrust.estimator_time_constant_s", th.estimator_time_constant_s, minimum=0.1)
+    if not 0.0 < th.hover_throttle_min <= th.hover_throttle <= th.hover_throttle_max < 1.0:
+        raise ConfigError("thrust.hover_throttle",
+                          "need 0 < hover_throttle_min <= hover_throttle <= hover_throttle_max < 1")
+
+    sf = cfg.safety
+    _finite("safety.stale_state_s", sf.stale_state_s, minimum=0.05, maximum=5.0)
+    if not isinstance(sf.max_nonok_plans, int) or sf.max_nonok_plans < 1:
+        raise ConfigError("safety.max_nonok_plans", "must be an integer >= 1")
+    _finite("safety.offboard_stream_s", sf.offboard_stream_s, minimum=1.0, maximum=10.0)
+    if sf.failsafe_mode not in FAILSAFE_MODES:
+        raise ConfigError("safety.failsafe_mode", f"must be one of {FAILSAFE_MODES}")
+    _finite("safety.position_integrator_gain", sf.position_integrator_gain, minimum=0.0)
+    _finite("safety.position_integrator_limit_m", sf.position_integrator_limit_m, minimum=0.0)
+
+
+_SECTIONS: dict[str, type] = {
+    "link": LinkConfig,
+    "mission": MissionConfig,
+    "obstacles": ObstacleConfig,
+    "thrust": ThrustConfig,
+    "safety": SafetyConfig,
+}
+
+
+def _coerce_section(section: str, cls: type, raw: Any) -> Any:
+    if not isinstance(raw, dict):
+        raise ConfigError(section, "expected a table")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key not in known:
+            raise ConfigError(f"{section}.{key}", f"unknown key; known: {', '.join(known)}")
+        name = f"{section}.{key}"
+        if key == "hold_ned_m":
+            value = _point(name, value)
+        elif key == "waypoints_ned_m":
+            if not isinstance(value, list):
+                raise ConfigError(name, "expected a list of [N, E, D] points")
+            value = tuple(_point(name, wp) for wp in value)
+        elif key == "radius_by_id":
+            if not isinstance(value, dict):
+                raise ConfigError(name, "expected a table of id = radius")
+            try:
+                value = {int(k): v for k, v in value.items()}
+            except ValueError as exc:
+                raise ConfigError(name, f"obstacle ids must be integers ({exc})") from None
+        elif key == "radius_by_class" and not isinstance(value, dict):
+            raise ConfigError(name, "expected a table of class = radius")
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def from_mapping(data: Mapping[str, Any]) -> CompanionConfig:
+    """Build and validate a config from a parsed TOML document."""
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in _SECTIONS:
+            kwargs[key] = _coerce_section(key, _SECTIONS[key], value)
+        elif key == "planner":
+            if not isinstance(value, dict):
+                raise ConfigError("planner", "expected a table")
+            kwargs["planner"] = dict(value)
+        elif key == "log":
+            if not isinstance(value, dict) or set(value) - {"path"}:
+                raise ConfigError("log", "expected a table with key 'path'")
+            kwargs["log_path"] = value.get("path")
+        else:
+            raise ConfigError(key, "unknown section; known: link, mission, obstacles, thrust, "
+                                   "safety, planner, log")
+    return CompanionConfig(**kwargs).validated()
+
+
+def load(path: str | Path) -> CompanionConfig:
+    """Load a TOML config file; missing file or bad TOML raise ConfigError."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError("--config", f"file not found: {p}")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError("--config", f"{p}: invalid TOML ({exc})") from None
+    return from_mapping(data)
+
+
+def replace(cfg: CompanionConfig, **sections: Mapping[str, Any]) -> CompanionConfig:
+    """Return cfg with fields of the named sections replaced, validated."""
+    out = cfg
+    for section, changes in sections.items():
+        if section in _SECTIONS:
+            out = dataclasses.replace(out, **{section: dataclasses.replace(
+                getattr(out, section), **changes)})
+        else:
+            out = dataclasses.replace(out, **{section: changes})
+    return out.validated()

@@ -1,0 +1,252 @@
+"""One control cycle: vehicle state and tracks in, attitude command out (no I/O).
+
+This is the one place that converts between the packages' records:
+mavlink_io's VehicleState / ObstacleMeasurement, perception's Measurement and
+ObstaclePrediction, and the planner's arrays.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from mavlink_io.records import ObstacleMeasurement, VehicleState
+
+from companion.attitude import (
+    HoverThrottleEstimator,
+    ThrustMap,
+    heading_tilt_from_world,
+    world_tilt_from_attitude,
+)
+from companion.config import CompanionConfig
+from mavlink_io import frames
+from perception import Measurement, ObstaclePrediction, Tracker, TrackerConfig
+from planner import Plan, Planner, PlannerConfig
+
+logger = logging.getLogger(__name__)
+
+_CLOCK_MATCH_S = 1.0
+
+
+@dataclass(frozen=True)
+class AttitudeCommand:
+    """What goes to the autopilot: q (w, x, y, z) NED -> FRD and throttle 0..1."""
+
+    q_wxyz: tuple[float, float, float, float]
+    thrust_norm: float
+    roll_ned_rad: float
+    pitch_ned_rad: float
+    yaw_ned_rad: float
+    hover: bool = False
+
+
+@dataclass(frozen=True)
+class CycleRecord:
+    """Everything one cycle decided, for the safety layer and the flight log."""
+
+    time_s: float
+    state: VehicleState
+    x_planner: np.ndarray
+    x_ref: np.ndarray
+    u_world: np.ndarray
+    command: AttitudeCommand
+    plan: Plan | None
+    predictions: tuple[ObstaclePrediction, ...]
+    distances_m: dict[int, float]
+    hover_throttle: float
+    plan_ok: bool
+    rejected_measurements: int = 0
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+def _tracker_config(cfg: CompanionConfig, pcfg: PlannerConfig) -> TrackerConfig:
+    ob = cfg.obstacles
+    return TrackerConfig(
+        ts_s=pcfg.ts_s,
+        horizon_steps=pcfg.horizon_steps,
+        default_radius_m=ob.default_radius_m,
+        radius_by_id=dict(ob.radius_by_id),
+        radius_by_class=dict(ob.radius_by_class),
+        safety_radius_max_m=ob.safety_radius_max_m,
+        track_timeout_s=ob.track_timeout_s,
+    )
+
+
+def planner_config(cfg: CompanionConfig) -> PlannerConfig:
+    overrides = dict(cfg.planner)
+    overrides.setdefault("safety_radius_max_m", cfg.obstacles.safety_radius_max_m)
+    try:
+        return PlannerConfig(**overrides)
+    except TypeError as exc:
+        raise ValueError(f"planner: {exc}") from None
+
+
+class ClockMap:
+    """Maps obstacle stamps to the autopilot clock, one offset per obstacle system."""
+
+    def __init__(self, mode: str) -> None:
+        self._mode = mode
+        self._offsets: dict[int, float] = {}
+
+    def to_vehicle_time(self, meas: ObstacleMeasurement, state: VehicleState) -> float:
+        oid = meas.obstacle_id
+        since_state_s = meas.recv_monotonic_s - state.recv_monotonic_s
+        vehicle_now_s = state.time_boot_ms / 1000.0 + since_state_s
+        if oid not in self._offsets:
+            same_clock = abs(meas.stamp_s - vehicle_now_s) < _CLOCK_MATCH_S
+            if self._mode == "autopilot" or (self._mode == "auto" and same_clock):
+                self._offsets[oid] = math.nan  # marker: stamps already on the vehicle clock
+            else:
+                self._offsets[oid] = vehicle_now_s - meas.stamp_s
+        off = self._offsets[oid]
+        if math.isnan(off):
+            return meas.stamp_s
+        # smallest receipt-minus-stamp is the best estimate of the clock offset
+        self._offsets[oid] = off = min(off, vehicle_now_s - meas.stamp_s)
+        return meas.stamp_s + off
+
+
+class Controller:
+    """Perception, planner, yaw and thrust handling for one vehicle."""
+
+    def __init__(self, cfg: CompanionConfig, planner: Planner | None = None) -> None:
+        self.cfg = cfg
+        self.pcfg = planner.config if planner is not None else planner_config(cfg)
+        self.planner = planner if planner is not None else Planner(self.pcfg)
+        self.tracker = Tracker(_tracker_config(cfg, self.pcfg))
+        self._clock = ClockMap(cfg.link.tracks_clock)
+        g = self.pcfg.gravity_m_s2
+        th = cfg.thrust
+        self._hover = HoverThrottleEstimator(
+            th.hover_throttle, time_constant_s=th.estimator_time_constant_s, gravity_m_s2=g,
+            drag_z_per_s=self.pcfg.drag_per_s[2], minimum=th.hover_throttle_min,
+            maximum=th.hover_throttle_max)
+        self._u_min = np.asarray(self.pcfg.u_min, dtype=float)
+        self._u_max = np.asarray(self.pcfg.u_max, dtype=float)
+        self._u_hover = np.array([g, 0.0, 0.0])
+        self.u_prev = self._u_hover.copy()
+        self._integ_nwu_m = np.zeros(3)
+        self._last_time_s: float | None = None
+        self._nonok = 0
+        waypoints = list(cfg.mission.waypoints_ned_m) or [cfg.mission.hold_ned_m]
+        self._waypoints_nwu = [frames.ned_to_nwu(np.asarray(w, dtype=float)) for w in waypoints]
+        self._wp_index = 0
+        self.yaw_nwu_rad = -cfg.mission.yaw_ned_rad
+
+    # -- references ------------------------------------------------------------------------
+
+    @property
+    def target_nwu_m(self) -> np.ndarray:
+        return self._waypoints_nwu[self._wp_index]
+
+    def _reference(self, pos_nwu_m: np.ndarray) -> np.ndarray:
+        ms = self.cfg.mission
+        if (self._wp_index + 1 < len(self._waypoints_nwu)
+                and np.linalg.norm(pos_nwu_m - self.target_nwu_m) < ms.waypoint_acceptance_m):
+            self._wp_index += 1
+            logger.info("waypoint %d reached, next %s", self._wp_index, self.target_nwu_m)
+        x_ref = np.zeros(8)
+        x_ref[:3] = self.target_nwu_m + self._integ_nwu_m
+        return x_ref
+
+    def _integrate(self, pos_nwu_m: np.ndarray, dt_s: float, obstacle_near: bool) -> None:
+        """Bounded integral action on the position error (offset-free hold)."""
+        sf = self.cfg.safety
+        if sf.position_integrator_gain <= 0.0 or obstacle_near or not 0.0 < dt_s < 0.5:
+            return
+        err = self.target_nwu_m - pos_nwu_m
+        if np.linalg.norm(err) > 0.5:  # only near the set-point
+            return
+        lim = sf.position_integrator_limit_m
+        self._integ_nwu_m = np.clip(self._integ_nwu_m + sf.position_integrator_gain * err * dt_s,
+                                    -lim, lim)
+
+    # -- the cycle -------------------------------------------------------------------------
+
+    def ingest(self, measurements: Iterable[ObstacleMeasurement], state: VehicleState) -> int:
+        """Feed obstacle measurements to the tracker; returns how many were refused."""
+        rejected = 0
+        for m in measurements:
+            t_s = self._clock.to_vehicle_time(m, state)
+            res = self.tracker.update(Measurement(obstacle_id=m.obstacle_id, t_s=t_s,
+                                                  pos_m=np.asarray(m.pos_nwu_m, dtype=float)))
+            if not res.accepted:
+                rejected += 1
+                logger.debug("obstacle %d sample refused: %s", m.obstacle_id, res.reason)
+        return rejected
+
+    def _obstacle_arrays(self, preds: Sequence[ObstaclePrediction], pos_nwu_m: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, float]]:
+        slots, n1 = self.pcfg.max_obstacles, self.pcfg.horizon_steps + 1
+        obs = np.zeros((slots, n1, 3))
+        clr = np.zeros((slots, n1))
+        active = np.zeros(slots, dtype=bool)
+        dist = {p.obstacle_id: float(np.linalg.norm(p.pos_m[0] - pos_nwu_m)) for p in preds}
+        # the nearest over the horizon first, if there are more tracks than slots
+        ranked = sorted(preds, key=lambda p: float(np.min(
+            np.linalg.norm(p.pos_m - pos_nwu_m, axis=1) - p.clearance_m)))
+        if len(ranked) > slots:
+            logger.warning("%d tracks for %d planner slots: the farthest are ignored",
+                           len(ranked), slots)
+        for k, p in enumerate(ranked[:slots]):
+            obs[k], clr[k], active[k] = p.pos_m, p.clearance_m, True
+        return obs, clr, active, dist
+
+    def hover_command(self, state: VehicleState) -> AttitudeCommand:
+        return self._command(state, self._u_hover, hover=True)
+
+    def _command(self, state: VehicleState, u_world: np.ndarray, *, hover: bool = False
+                 ) -> AttitudeCommand:
+        u = np.clip(np.nan_to_num(u_world, nan=0.0), self._u_min, self._u_max)
+        phi_h, theta_h = heading_tilt_from_world(float(u[1]), float(u[2]), state.yaw_rad)
+        roll, pitch, yaw = frames.planner_euler_to_px4(phi_h, theta_h, self.yaw_nwu_rad)
+        q = frames.quat_from_px4_euler(roll, pitch, yaw)
+        thrust = ThrustMap(self._hover.hover_throttle, self.pcfg.gravity_m_s2).throttle(float(u[0]))
+        return AttitudeCommand(q_wxyz=tuple(float(c) for c in q), thrust_norm=thrust,
+                               roll_ned_rad=roll, pitch_ned_rad=pitch, yaw_ned_rad=yaw,
+                               hover=hover)
+
+    def step(self, state: VehicleState, measurements: Iterable[ObstacleMeasurement] = ()
+             ) -> CycleRecord:
+        """Run one cycle on a fresh vehicle state; never raises for numerical trouble."""
+        time_s = state.time_boot_ms / 1000.0
+        rejected = self.ingest(measurements, state)
+        pos = np.asarray(state.pos_nwu_m, dtype=float)
+        vel = np.asarray(state.vel_nwu_m_s, dtype=float)
+        phi_w, theta_w = world_tilt_from_attitude(state.roll_rad, state.pitch_rad, state.yaw_rad)
+        x = np.concatenate([pos, vel, [phi_w, theta_w]])
+        dt = 0.0 if self._last_time_s is None else time_s - self._last_time_s
+        self._last_time_s = time_s
+        self._hover.update(time_s, float(vel[2]), math.cos(phi_w) * math.cos(theta_w),
+                           float(self.u_prev[0]))
+        preds = self.tracker.predict(time_s)
+        obs, clr, active, dist = self._obstacle_arrays(preds, pos)
+        near = any(float(np.min(np.linalg.norm(p.pos_m - pos, axis=1) - p.clearance_m)) < 1.0
+                   for p in preds)
+        self._integrate(pos, dt, near)
+        x_ref = self._reference(pos)
+        notes: list[str] = []
+        plan: Plan | None = None
+        try:
+            plan = self.planner.solve(x, self.u_prev, x_ref, obs, clr, active)
+        except ValueError as exc:  # a state the planner refuses (NaN from the wire, ...)
+            notes.append(f"planner refused input: {exc}")
+            logger.warning("planner refused input: %s", exc)
+        ok = plan is not None and plan.ok
+        self._nonok = 0 if ok else self._nonok + 1
+        hover = plan is None or self._nonok >= self.cfg.safety.max_nonok_plans
+        if hover:
+            u = self._u_hover.copy()
+            notes.append(f"hover command after {self._nonok} non-ok plans")
+        else:
+            u = np.asarray(plan.u0, dtype=float)
+        cmd = self._command(state, u, hover=hover)
+        self.u_prev = np.clip(u, self._u_min, self._u_max)
+        return CycleRecord(time_s=time_s, state=state, x_planner=x, x_ref=x_ref,
+                           u_world=self.u_prev.copy(), command=cmd, plan=plan,
+                           predictions=tuple(preds), distances_m=dist,
+                           hover_throttle=self._hover.hover_throttle, plan_ok=ok,
+                           rejected_measurements=rejected, notes=tuple(notes))

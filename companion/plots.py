@@ -1,0 +1,121 @@
+"""PNG figures of a flight log, like the paper's: paths, distances, solve time, e_traj."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from companion.flightlog import CLASS_NAMES, load
+
+logger = logging.getLogger(__name__)
+
+
+def _slots(data: np.ndarray) -> list[int]:
+    names = data.dtype.names or ()
+    return sorted({int(n[3:n.index("_")]) for n in names if n.startswith("obs") and
+                   n.endswith("_id")})
+
+
+def _avoidance_start(data: np.ndarray, k: int, radius: float) -> int | None:
+    """First cycle where the predicted path of slot k comes within its clearance of the UAV."""
+    names = data.dtype.names or ()
+    steps = sorted({int(n.split("_p")[1].split("_")[0]) for n in names
+                    if n.startswith(f"obs{k}_p") and n.endswith("_n_m")})
+    pos = np.stack([data["pos_n_m"], data["pos_e_m"], data["pos_d_m"]], axis=1)
+    for i in range(len(data)):
+        for j in steps:
+            p = np.array([data[f"obs{k}_p{j}_{a}_m"][i] for a in "ned"])
+            if np.all(np.isfinite(p)) and np.linalg.norm(p - pos[i]) < radius + 0.2:
+                return i
+    return None
+
+
+def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
+    """Write paths.png, distances.png, solve_time.png, e_traj.png; return their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = load(log_path)
+    if data.size < 2 or data.dtype.names is None or "time_s" not in data.dtype.names:
+        raise ValueError(f"{log_path}: not a flight log with at least two rows")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta_path = log_path.with_suffix(log_path.suffix + ".json")
+    title = json.loads(meta_path.read_text()).get("scenario", "") if meta_path.is_file() else ""
+    t = data["time_s"] - data["time_s"][0]
+    slots = [k for k in _slots(data) if np.any(data[f"obs{k}_id"] >= 0)]
+    written: list[Path] = []
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for ax, (a, b, la, lb) in zip(axes, (("pos_e_m", "pos_n_m", "east (m)", "north (m)"),
+                                         ("pos_n_m", "pos_d_m", "north (m)", "up (m)")),
+                                  strict=True):
+        sign = -1.0 if b == "pos_d_m" else 1.0
+        ax.plot(data[a], sign * data[b], "k-", lw=2, label="UAV")
+        for k in slots:
+            oa, ob = a.replace("pos", f"obs{k}"), b.replace("pos", f"obs{k}")
+            m = data[f"obs{k}_id"] >= 0
+            oid = int(np.max(data[f"obs{k}_id"]))
+            ax.plot(data[oa][m], sign * data[ob][m], "-", label=f"obstacle {oid}")
+            i0 = _avoidance_start(data, k, float(np.nanmax(data[f"obs{k}_radius_m"])))
+            if i0 is not None:
+                names = [n for n in data.dtype.names if n.startswith(f"obs{k}_p")
+                         and n.endswith("_n_m")]
+                pa = [data[n.replace("_n_m", "_" + a[4:])][i0] for n in names]
+                pb = [data[n.replace("_n_m", "_" + b[4:])][i0] for n in names]
+                ax.plot(pa, sign * np.asarray(pb), "--o", ms=3,
+                        label=f"prediction of {oid} at t={t[i0]:.2f} s")
+        ax.set_xlabel(la)
+        ax.set_ylabel(lb)
+        ax.axis("equal")
+        ax.grid(True)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"paths {title}")
+    written.append(_save(fig, out_dir / "paths.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for k in slots:
+        m = data[f"obs{k}_id"] >= 0
+        oid = int(np.max(data[f"obs{k}_id"]))
+        ax.plot(t[m], data[f"obs{k}_distance_m"][m], label=f"distance to {oid}")
+        ax.axhline(float(np.nanmax(data[f"obs{k}_radius_m"])), ls="--", lw=1,
+                   color=ax.lines[-1].get_color(), label=f"r_obs {oid}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("distance (m)")
+    ax.grid(True)
+    ax.legend(fontsize=8)
+    written.append(_save(fig, out_dir / "distances.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(t, data["solve_ms"], ".-", lw=1)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("solve time (ms)")
+    ax.grid(True)
+    written.append(_save(fig, out_dir / "solve_time.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for k in slots:
+        oid = int(np.max(data[f"obs{k}_id"]))
+        for c in CLASS_NAMES:
+            ax.semilogy(t, data[f"obs{k}_e_{c}"], label=f"{oid} {c}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("e_traj")
+    ax.grid(True)
+    if slots:
+        ax.legend(fontsize=7)
+    written.append(_save(fig, out_dir / "e_traj.png"))
+    return written
+
+
+def _save(fig: object, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()  # type: ignore[attr-defined]
+    fig.savefig(path, dpi=110)  # type: ignore[attr-defined]
+    plt.close(fig)  # type: ignore[arg-type]
+    logger.info("wrote %s", path)
+    return path

@@ -1,0 +1,71 @@
+"""Heading-frame rotation, world tilt and thrust map of the companion."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from companion.attitude import (
+    HoverThrottleEstimator,
+    ThrustMap,
+    heading_tilt_from_world,
+    thrust_direction_nwu,
+    world_tilt_from_attitude,
+)
+
+angles = st.floats(-0.6, 0.6)
+yaws = st.floats(-math.pi, math.pi)
+
+
+def test_positive_pitch_tilts_thrust_north_and_roll_tilts_it_east():
+    d = thrust_direction_nwu(0.0, 0.2)
+    assert d[0] > 0.19 and abs(d[1]) < 1e-12  # north
+    d = thrust_direction_nwu(0.2, 0.0)
+    assert d[1] < -0.19  # -y in NWU is east
+
+
+def test_heading_rotation_at_90_degrees_swaps_axes():
+    # facing west (+90 deg in NWU): a northward world tilt is a roll to the right
+    phi_h, theta_h = heading_tilt_from_world(0.0, 0.2, math.pi / 2)
+    assert phi_h == pytest.approx(0.2, abs=1e-9)
+    assert theta_h == pytest.approx(0.0, abs=1e-9)
+
+
+@given(angles, angles, yaws)
+def test_heading_command_flown_at_yaw_reproduces_world_thrust_axis(phi_w, theta_w, yaw):
+    phi_h, theta_h = heading_tilt_from_world(phi_w, theta_w, yaw)
+    flown = thrust_direction_nwu(phi_h, theta_h, yaw)
+    np.testing.assert_allclose(flown, thrust_direction_nwu(phi_w, theta_w), atol=1e-9)
+    # and the measured attitude turns back into the same world tilt
+    assert world_tilt_from_attitude(phi_h, theta_h, yaw) == pytest.approx((phi_w, theta_w),
+                                                                          abs=1e-9)
+
+
+def test_thrust_map_hover_and_clipping():
+    m = ThrustMap(hover_throttle=0.42)
+    assert m.throttle(9.81) == pytest.approx(0.42)
+    assert m.throttle(4 * 9.81) == pytest.approx(0.84)
+    assert m.throttle(100.0) == 1.0
+    assert m.throttle(-3.0) == 0.0
+    assert m.thrust(m.throttle(7.0)) == pytest.approx(7.0)
+    with pytest.raises(ValueError, match="thrust_m_s2"):
+        m.throttle(math.nan)
+
+
+def test_hover_estimator_converges_to_the_true_hover_throttle():
+    """A vehicle that needs 0.6 but is flown with 0.5 is learnt within a few seconds."""
+    g, true_h, dt = 9.81, 0.6, 0.05
+    est = HoverThrottleEstimator(0.5, time_constant_s=1.0, gravity_m_s2=g, drag_z_per_s=0.2,
+                                 minimum=0.15, maximum=0.9)
+    vz, t = 0.0, 0.0
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        T_cmd = g  # the planner asks for hover
+        throttle = ThrustMap(est.hover_throttle, g).throttle(T_cmd)
+        produced = g * (throttle / true_h) ** 2
+        vz += dt * (produced - g - 0.2 * vz)
+        t += dt
+        est.update(t, vz + rng.normal(0, 0.005), 1.0, T_cmd)
+    assert est.hover_throttle == pytest.approx(true_h, abs=0.02)

@@ -1,0 +1,109 @@
+"""Config loading and CLI value errors: exit code 2 and one line naming the flag."""
+
+import subprocess
+import sys
+
+import pytest
+
+from companion import config as cfgmod
+from companion.cli import build_parser, config_from_args, main
+from companion.config import CompanionConfig, ConfigError
+
+
+def _run_args(*argv):
+    return config_from_args(build_parser().parse_args(["run", *argv]))
+
+
+def _usage_error(capsys, *argv):
+    with pytest.raises(SystemExit) as exc:
+        main(list(argv))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def test_flags_override_defaults_in_ned():
+    cfg = _run_args("--hold", "1,2,-1.5", "--radius", "101=0.6", "--radius-class",
+                    "projectile=0.3", "--obstacle-radius", "0.5", "--hover-throttle", "0.45",
+                    "--safety-radius-max", "0", "--arm")
+    assert cfg.mission.hold_ned_m == (1.0, 2.0, -1.5)
+    assert cfg.obstacles.radius_by_id == {101: 0.6}
+    assert cfg.obstacles.radius_by_class == {"projectile": 0.3}
+    assert cfg.obstacles.default_radius_m == 0.5
+    assert cfg.obstacles.safety_radius_max_m == 0.0
+    assert cfg.thrust.hover_throttle == 0.45
+    assert cfg.arm is True
+
+
+def test_defaults_do_not_arm():
+    assert _run_args().arm is False
+
+
+@pytest.mark.parametrize(("argv", "flag"), [
+    (["--hold", "1,2"], "--hold"),
+    (["--hold", "a,b,c"], "--hold"),
+    (["--hold", "0,0,nan"], "--hold"),
+    (["--obstacle-radius", "-0.4"], "--obstacle-radius"),
+    (["--radius", "101=-1"], "--radius"),
+    (["--radius", "x=0.4"], "--radius"),
+    (["--radius", "101"], "--radius"),
+    (["--radius-class", "rocket=0.4"], "--radius-class"),
+    (["--hover-throttle", "1.5"], "--hover-throttle"),
+    (["--safety-radius-max", "inf"], "--safety-radius-max"),
+    (["--config", "/nonexistent/c.toml"], "--config"),
+    (["--connect", "tcp:1.2.3.4:5"], "--connect"),
+])
+def test_bad_values_exit_2_naming_the_flag(capsys, argv, flag):
+    err = _usage_error(capsys, "run", *argv)
+    assert flag in err
+
+
+def test_bad_toml_values_name_the_key(tmp_path, capsys):
+    p = tmp_path / "c.toml"
+    p.write_text("[obstacles]\ndefault_radius_m = -1\n")
+    assert "obstacles.default_radius_m" in _usage_error(capsys, "run", "--config", str(p))
+    p.write_text("[obstacles]\nradius_by_class = { rocket = 0.4 }\n")
+    assert "rocket" in _usage_error(capsys, "run", "--config", str(p))
+    p.write_text("[mission]\nhold_ned_m = [0, 0]\n")
+    assert "mission.hold_ned_m" in _usage_error(capsys, "run", "--config", str(p))
+    p.write_text("[mision]\n")
+    assert "unknown section" in _usage_error(capsys, "run", "--config", str(p))
+    p.write_text("this is = = not toml")
+    assert "invalid TOML" in _usage_error(capsys, "run", "--config", str(p))
+
+
+def test_toml_config_round_trip(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text("""
+[link]
+connect = "udpin:0.0.0.0:14550"
+[mission]
+hold_ned_m = [1.0, 0.0, -2.0]
+waypoints_ned_m = [[0, 0, -1], [2, 0, -1]]
+yaw_ned_rad = 0.5
+[obstacles]
+radius_by_id = { 100 = 0.4, 101 = 0.6 }
+[thrust]
+hover_throttle = 0.35
+""")
+    cfg = cfgmod.load(p)
+    assert cfg.link.connect == "udpin:0.0.0.0:14550"
+    assert cfg.mission.waypoints_ned_m == ((0.0, 0.0, -1.0), (2.0, 0.0, -1.0))
+    assert cfg.obstacles.radius_by_id == {100: 0.4, 101: 0.6}
+    # flags still override the file
+    cfg2 = _run_args("--config", str(p), "--hover-throttle", "0.4")
+    assert cfg2.thrust.hover_throttle == 0.4 and cfg2.mission.yaw_ned_rad == 0.5
+
+
+def test_validate_refuses_inconsistent_records():
+    with pytest.raises(ConfigError, match=r"thrust\.hover_throttle"):
+        cfgmod.replace(CompanionConfig(),
+                       thrust={"hover_throttle": 0.95, "hover_throttle_max": 0.9})
+
+
+def test_help_teaches_the_tool():
+    out = subprocess.run([sys.executable, "-m", "companion", "--help"], capture_output=True,
+                         text=True, check=True).stdout
+    for word in ("demo", "run", "plot", "NED", "OFFBOARD"):
+        assert word in out
