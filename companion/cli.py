@@ -199,21 +199,23 @@ def _setup_logging(verbose: int) -> None:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from mavlink_io.autopilot import AutopilotClient
-
     from companion.controller import Controller
     from companion.flightlog import FlightLog
     from companion.runner import LinkError, Runner
     from companion.safety import FlightState
+    from mavlink_io.autopilot import AutopilotClient
 
     _setup_logging(max(1, args.verbose))
     try:
         controller = Controller(cfg)
     except ValueError as exc:
         _usage_error("--config planner", str(exc))
-    client = AutopilotClient.connect(cfg.link.connect, tracks_url=cfg.link.tracks,
-                                     obstacle_sysids=range(cfg.link.obstacle_sysid_min,
-                                                           cfg.link.obstacle_sysid_max + 1))
+    try:
+        client = AutopilotClient.connect(
+            cfg.link.connect, tracks_url=cfg.link.tracks, tracks_clock=cfg.link.tracks_clock,
+            obstacle_sysids=range(cfg.link.obstacle_sysid_min, cfg.link.obstacle_sysid_max + 1))
+    except (OSError, ValueError) as exc:
+        _usage_error("--connect", str(exc))
     log = FlightLog(cfg.log_path, horizon_steps=controller.pcfg.horizon_steps,
                     meta={"config": repr(cfg)}) if cfg.log_path else None
     stop = threading.Event()

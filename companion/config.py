@@ -17,7 +17,7 @@ from typing import Any
 
 MOTION_CLASSES = ("static", "linear", "projectile")
 FAILSAFE_MODES = ("HOLD", "LAND")
-TRACK_CLOCKS = ("auto", "autopilot", "receipt")
+TRACK_CLOCKS = ("vehicle", "foreign")
 
 
 class ConfigError(ValueError):
@@ -35,9 +35,9 @@ class LinkConfig:
     tracks: str | None = None
     obstacle_sysid_min: int = 100
     obstacle_sysid_max: int = 199
-    # How obstacle stamps map to the autopilot clock: "autopilot" trusts them,
-    # "receipt" uses a per-system offset, "auto" decides from the first sample.
-    tracks_clock: str = "auto"
+    # Stamps of a separate tracks link: "vehicle" = already on the autopilot's clock,
+    # "foreign" = the tracker's own clock, mapped by a per-system offset.
+    tracks_clock: str = "vehicle"
     heartbeat_timeout_s: float = 30.0
 
 

@@ -13,7 +13,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from mavlink_io.records import ObstacleMeasurement, VehicleState
 
 from companion.attitude import (
     HoverThrottleEstimator,
@@ -23,13 +22,11 @@ from companion.attitude import (
 )
 from companion.config import CompanionConfig
 from mavlink_io import frames
+from mavlink_io.records import ObstacleMeasurement, VehicleState
 from perception import Measurement, ObstaclePrediction, Tracker, TrackerConfig
 from planner import Plan, Planner, PlannerConfig
 
 logger = logging.getLogger(__name__)
-
-_CLOCK_MATCH_S = 1.0
-
 
 @dataclass(frozen=True)
 class AttitudeCommand:
@@ -76,37 +73,12 @@ def _tracker_config(cfg: CompanionConfig, pcfg: PlannerConfig) -> TrackerConfig:
 
 
 def planner_config(cfg: CompanionConfig) -> PlannerConfig:
-    overrides = dict(cfg.planner)
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in cfg.planner.items()}
     overrides.setdefault("safety_radius_max_m", cfg.obstacles.safety_radius_max_m)
     try:
         return PlannerConfig(**overrides)
     except TypeError as exc:
         raise ValueError(f"planner: {exc}") from None
-
-
-class ClockMap:
-    """Maps obstacle stamps to the autopilot clock, one offset per obstacle system."""
-
-    def __init__(self, mode: str) -> None:
-        self._mode = mode
-        self._offsets: dict[int, float] = {}
-
-    def to_vehicle_time(self, meas: ObstacleMeasurement, state: VehicleState) -> float:
-        oid = meas.obstacle_id
-        since_state_s = meas.recv_monotonic_s - state.recv_monotonic_s
-        vehicle_now_s = state.time_boot_ms / 1000.0 + since_state_s
-        if oid not in self._offsets:
-            same_clock = abs(meas.stamp_s - vehicle_now_s) < _CLOCK_MATCH_S
-            if self._mode == "autopilot" or (self._mode == "auto" and same_clock):
-                self._offsets[oid] = math.nan  # marker: stamps already on the vehicle clock
-            else:
-                self._offsets[oid] = vehicle_now_s - meas.stamp_s
-        off = self._offsets[oid]
-        if math.isnan(off):
-            return meas.stamp_s
-        # smallest receipt-minus-stamp is the best estimate of the clock offset
-        self._offsets[oid] = off = min(off, vehicle_now_s - meas.stamp_s)
-        return meas.stamp_s + off
 
 
 class Controller:
@@ -117,12 +89,11 @@ class Controller:
         self.pcfg = planner.config if planner is not None else planner_config(cfg)
         self.planner = planner if planner is not None else Planner(self.pcfg)
         self.tracker = Tracker(_tracker_config(cfg, self.pcfg))
-        self._clock = ClockMap(cfg.link.tracks_clock)
         g = self.pcfg.gravity_m_s2
         th = cfg.thrust
         self._hover = HoverThrottleEstimator(
             th.hover_throttle, time_constant_s=th.estimator_time_constant_s, gravity_m_s2=g,
-            drag_z_per_s=self.pcfg.drag_per_s[2], minimum=th.hover_throttle_min,
+            drag_z_per_s=self.pcfg.drag_1_s[2], minimum=th.hover_throttle_min,
             maximum=th.hover_throttle_max)
         self._u_min = np.asarray(self.pcfg.u_min, dtype=float)
         self._u_max = np.asarray(self.pcfg.u_max, dtype=float)
@@ -166,12 +137,11 @@ class Controller:
 
     # -- the cycle -------------------------------------------------------------------------
 
-    def ingest(self, measurements: Iterable[ObstacleMeasurement], state: VehicleState) -> int:
+    def ingest(self, measurements: Iterable[ObstacleMeasurement]) -> int:
         """Feed obstacle measurements to the tracker; returns how many were refused."""
         rejected = 0
         for m in measurements:
-            t_s = self._clock.to_vehicle_time(m, state)
-            res = self.tracker.update(Measurement(obstacle_id=m.obstacle_id, t_s=t_s,
+            res = self.tracker.update(Measurement(obstacle_id=m.obstacle_id, t_s=m.t_vehicle_s,
                                                   pos_m=np.asarray(m.pos_nwu_m, dtype=float)))
             if not res.accepted:
                 rejected += 1
@@ -203,7 +173,7 @@ class Controller:
         u = np.clip(np.nan_to_num(u_world, nan=0.0), self._u_min, self._u_max)
         phi_h, theta_h = heading_tilt_from_world(float(u[1]), float(u[2]), state.yaw_rad)
         roll, pitch, yaw = frames.planner_euler_to_px4(phi_h, theta_h, self.yaw_nwu_rad)
-        q = frames.quat_from_px4_euler(roll, pitch, yaw)
+        q = frames.quat_from_euler_zyx(roll, pitch, yaw)
         thrust = ThrustMap(self._hover.hover_throttle, self.pcfg.gravity_m_s2).throttle(float(u[0]))
         return AttitudeCommand(q_wxyz=tuple(float(c) for c in q), thrust_norm=thrust,
                                roll_ned_rad=roll, pitch_ned_rad=pitch, yaw_ned_rad=yaw,
@@ -213,7 +183,7 @@ class Controller:
              ) -> CycleRecord:
         """Run one cycle on a fresh vehicle state; never raises for numerical trouble."""
         time_s = state.time_boot_ms / 1000.0
-        rejected = self.ingest(measurements, state)
+        rejected = self.ingest(measurements)
         pos = np.asarray(state.pos_nwu_m, dtype=float)
         vel = np.asarray(state.vel_nwu_m_s, dtype=float)
         phi_w, theta_w = world_tilt_from_attitude(state.roll_rad, state.pitch_rad, state.yaw_rad)

@@ -11,10 +11,10 @@ import argparse
 import importlib.resources
 import json
 import logging
+import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import tomllib
@@ -84,13 +84,12 @@ def percentiles(values: list[float] | tuple[float, ...]) -> dict[str, float | No
 
 def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bool = False,
         seed: int = 1, sim_args: tuple[str, ...] = (), planner: Any = None,
-        wall_limit_s: float = 300.0) -> dict[str, Any]:
+        wall_limit_s: float = 300.0, sim_grace_s: float = 5.0) -> dict[str, Any]:
     """Fly one scenario end to end; returns the demo summary (the --json shape)."""
-    from mavlink_io.autopilot import AutopilotClient
-
     from companion.controller import Controller
     from companion.flightlog import FlightLog
     from companion.runner import Runner
+    from mavlink_io.autopilot import AutopilotClient
 
     t_wall = time.monotonic()
     radii = {**scenario.radii_m, **cfg.obstacles.radius_by_id}
@@ -105,7 +104,7 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
                     meta={"scenario": scenario.name, "config": repr(cfg)})
     summary_path = out_dir / "sim_summary.json"
     cmd = [sys.executable, "-m", "sim_bridge", "--scenario", str(scenario.path),
-           "--bind", str(_free_udp_port()), "--target", f"127.0.0.1:{client.local_port}",
+           "--bind", str(_free_udp_port()), "--target", f"127.0.0.1:{client.link.local_address[1]}",
            "--seed", str(seed), "--summary-json", str(summary_path), *sim_args]
     if not realtime:
         cmd.append("--lockstep")
@@ -127,7 +126,11 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     runner = Runner(controller, client, log)
     try:
         result = runner.run(sim_finished=finished)
-        finished.wait(timeout=wall_limit_s)
+        if not finished.wait(timeout=sim_grace_s):
+            logger.warning("companion stopped (%s) before the simulator; stopping it",
+                           result.reason)
+            proc.send_signal(signal.SIGINT)
+            finished.wait(timeout=10.0)
     finally:
         if proc.poll() is None:
             proc.terminate()
@@ -156,7 +159,11 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
         "lockstep": not realtime,
         "log": str(log_path),
     }
+    summary["hold_requested_after_s"] = result.hold_requested_after_s
+    summary["sim"] = sim
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    (out_dir / "overhead_ms.json").write_text(json.dumps(list(result.overhead_ms)),
+                                              encoding="utf-8")
     return summary
 
 
@@ -197,7 +204,3 @@ def run_demo(args: argparse.Namespace, cfg: CompanionConfig) -> int:
     else:
         sys.stdout.write(_human(summary) + "\n")
     return 0 if summary["collisions"] == 0 else 1
-
-
-def tmp_out_dir() -> Path:
-    return Path(tempfile.mkdtemp(prefix="companion-demo-"))

@@ -8,12 +8,12 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from mavlink_io.autopilot import AutopilotClient, CommandDenied, CommandTimeout
-from mavlink_io.records import VehicleState
 
 from companion.controller import Controller, CycleRecord
 from companion.flightlog import FlightLog
 from companion.safety import FlightState, SafetyStateMachine, command_problem
+from mavlink_io.autopilot import AutopilotClient, CommandDenied, CommandTimeout
+from mavlink_io.records import VehicleState
 
 logger = logging.getLogger(__name__)
 
@@ -141,7 +141,7 @@ class Runner:
             meas = self.client.drain_obstacles()
             t = state.time_boot_ms / 1000.0
             if next_due_s is not None and t + _DUE_TOLERANCE_S < next_due_s:
-                self.ctl.ingest(meas, state)
+                self.ctl.ingest(meas)
                 continue
             next_due_s = t + self.ctl.pcfg.ts_s if next_due_s is None or \
                 t - next_due_s > self.ctl.pcfg.ts_s else next_due_s + self.ctl.pcfg.ts_s

@@ -107,3 +107,11 @@ def test_help_teaches_the_tool():
                          text=True, check=True).stdout
     for word in ("demo", "run", "plot", "NED", "OFFBOARD"):
         assert word in out
+
+
+def test_shipped_default_config_is_valid_and_holds_the_paper_defaults():
+    from importlib.resources import files
+
+    cfg = cfgmod.load(str(files("companion") / "default.toml"))
+    assert cfg == CompanionConfig(planner=cfg.planner)
+    assert cfg.planner["horizon_steps"] == 40 and cfg.planner["dphi_max_rad"] == 0.08

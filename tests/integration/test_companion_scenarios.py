@@ -1,0 +1,42 @@
+"""The paper's scenarios flown end to end: simulator process + companion over loopback UDP."""
+
+import numpy as np
+import pytest
+
+from companion import flightlog
+from companion.config import CompanionConfig
+from companion.demo import fly, load_scenario
+from companion.safety import FlightState
+
+
+def _fly(name, tmp_path, planner, **kw):
+    return fly(load_scenario(name), CompanionConfig(), out_dir=tmp_path / name, planner=planner,
+               **kw)
+
+
+@pytest.mark.parametrize("name", ["static", "projectile", "pedestrian", "bounce", "multiple"])
+def test_scenario_flown_without_collision(name, tmp_path, shared_planner):
+    s = _fly(name, tmp_path, shared_planner)
+    assert s["collisions"] == 0, s
+    assert s["obstacles"], "the scenario has obstacles and the simulator reports them"
+    for o in s["obstacles"]:
+        assert o["min_distance_m"] >= 0.95 * o["r_obs_m"], o
+    assert s["solve_ms"]["median"] is not None
+    log = flightlog.load(s["log"])
+    offboard = log["safety_state"] == int(FlightState.OFFBOARD)
+    assert offboard.sum() > 40, "the flight ran in OFFBOARD"
+    # the tracker saw every obstacle of the scenario
+    ids = {int(v) for k in range(4) for v in log[f"obs{k}_id"] if v >= 0}
+    assert ids == {o["id"] for o in s["obstacles"]}
+
+
+def test_hover_holds_within_a_decimetre(tmp_path, shared_planner):
+    s = _fly("hover", tmp_path, shared_planner)
+    log = flightlog.load(s["log"])
+    sc = load_scenario("hover")
+    offboard = np.flatnonzero(log["safety_state"] == int(FlightState.OFFBOARD))
+    assert offboard.size > 40
+    settled = offboard[20:]  # one second after engagement
+    pos = np.stack([log["pos_n_m"], log["pos_e_m"], log["pos_d_m"]], axis=1)[settled]
+    err = np.linalg.norm(pos - np.asarray(sc.hold_ned_m), axis=1)
+    assert err.max() < 0.1, err.max()
