@@ -1,1 +1,27 @@
 """The MAVLink wire: connections, typed decoding, command encoding, NED <-> NWU frames."""
+
+from .autopilot import (
+    AutopilotClient,
+    CommandDenied,
+    CommandError,
+    CommandTimeout,
+    px4_mode_name,
+    px4_mode_numbers,
+)
+from .link import LinkUrl, MavlinkLink
+from .records import ClientStats, LinkStats, ObstacleMeasurement, VehicleState
+
+__all__ = [
+    "AutopilotClient",
+    "ClientStats",
+    "CommandDenied",
+    "CommandError",
+    "CommandTimeout",
+    "LinkStats",
+    "LinkUrl",
+    "MavlinkLink",
+    "ObstacleMeasurement",
+    "VehicleState",
+    "px4_mode_name",
+    "px4_mode_numbers",
+]

@@ -1,0 +1,513 @@
+"""PX4 autopilot client: typed decoding, setpoint and command encoding, heartbeats."""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from . import frames
+from .link import MavlinkLink
+from .records import ClientStats, ObstacleMeasurement, VehicleState
+
+logger = logging.getLogger(__name__)
+
+COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
+
+_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+               7: "STABILIZED", 8: "RATTITUDE", 9: "SIMPLE", 10: "TERMINATION"}
+_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
+                   8: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
+_POSCTL_SUB_MODES = {1: "ORBIT", 2: "SLOW"}
+_MODE_ALIASES = {"HOLD": "AUTO.LOITER", "LOITER": "AUTO.LOITER", "LAND": "AUTO.LAND",
+                 "TAKEOFF": "AUTO.TAKEOFF", "RTL": "AUTO.RTL", "MISSION": "AUTO.MISSION"}
+
+
+def px4_mode_name(base_mode: int, custom_mode: int) -> str:
+    """Mode name of a PX4 HEARTBEAT (custom_mode = main << 16 | sub << 24), or "UNKNOWN"."""
+    if not base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return "UNKNOWN"
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    name = _MAIN_MODES.get(main)
+    if name is None:
+        return "UNKNOWN"
+    if name == "AUTO":
+        return f"AUTO.{_AUTO_SUB_MODES[sub]}" if sub in _AUTO_SUB_MODES else "AUTO"
+    if name == "POSCTL" and sub in _POSCTL_SUB_MODES:
+        return f"POSCTL.{_POSCTL_SUB_MODES[sub]}"
+    return name
+
+
+def px4_mode_numbers(mode: str) -> tuple[int, int]:
+    """(main, sub) of a mode name; accepts "OFFBOARD", "HOLD", "LAND" and full names."""
+    if not isinstance(mode, str):
+        raise ValueError(f"mode: expected a mode name, got {mode!r}")
+    name = _MODE_ALIASES.get(mode.upper(), mode.upper())
+    main_name, _, sub_name = name.partition(".")
+    mains = {v: k for k, v in _MAIN_MODES.items()}
+    if main_name not in mains:
+        raise ValueError(f"mode: unknown PX4 mode {mode!r}")
+    main = mains[main_name]
+    if not sub_name:
+        return main, 0
+    subs = {"AUTO": _AUTO_SUB_MODES, "POSCTL": _POSCTL_SUB_MODES}.get(main_name, {})
+    for sub, sname in subs.items():
+        if sname == sub_name:
+            return main, sub
+    raise ValueError(f"mode: unknown PX4 mode {mode!r}")
+
+
+class CommandError(RuntimeError):
+    """A COMMAND_LONG did not succeed."""
+
+
+class CommandDenied(CommandError):  # noqa: N818 (contract name)
+    """The autopilot answered a command with a result other than ACCEPTED."""
+
+    def __init__(self, command: int, result: int) -> None:
+        self.command = command
+        self.result = result
+        super().__init__(f"command {_enum_name('MAV_CMD', command)} refused: "
+                         f"{_enum_name('MAV_RESULT', result)}")
+
+
+class CommandTimeout(CommandError):  # noqa: N818 (contract name)
+    """No COMMAND_ACK arrived after all attempts."""
+
+    def __init__(self, command: int, attempts: int, timeout_s: float) -> None:
+        self.command = command
+        self.attempts = attempts
+        super().__init__(f"command {_enum_name('MAV_CMD', command)}: no COMMAND_ACK after "
+                         f"{attempts} attempts of {timeout_s:g} s")
+
+
+def _enum_name(enum: str, value: int) -> str:
+    entry = mavlink2.enums.get(enum, {}).get(value)
+    return f"{entry.name}({value})" if entry is not None else str(value)
+
+
+class AutopilotClient:
+    """Talks to one PX4 autopilot over ``link``; obstacle tracks on it or on ``tracks_link``.
+
+    The client takes ownership of the links: ``close()`` closes them. ``system_id`` is the
+    autopilot's (None: learned from its first heartbeat); the companion's own frames carry
+    the same system id and component 191. Tracks from ``tracks_link`` use the vehicle's
+    clock unless ``tracks_clock="foreign"``, where each obstacle system gets an offset
+    (smallest receipt time on the vehicle clock minus stamp).
+    """
+
+    def __init__(
+        self,
+        link: MavlinkLink,
+        system_id: int | None = None,
+        obstacle_sysids: Iterable[int] = range(100, 200),
+        *,
+        tracks_link: MavlinkLink | None = None,
+        tracks_clock: str = "vehicle",
+        heartbeat_period_s: float = 1.0,
+        obstacle_queue_len: int = 10000,
+    ) -> None:
+        if system_id is not None and (not isinstance(system_id, int) or not 1 <= system_id <= 255):
+            raise ValueError(f"system_id: expected 1..255 or None, got {system_id!r}")
+        if tracks_clock not in ("vehicle", "foreign"):
+            raise ValueError(f"tracks_clock: 'vehicle' or 'foreign', got {tracks_clock!r}")
+        if not heartbeat_period_s > 0:
+            raise ValueError(f"heartbeat_period_s: must be > 0, got {heartbeat_period_s}")
+        self._link = link
+        self._tracks_link = tracks_link
+        self._obstacle_sysids = frozenset(int(s) for s in obstacle_sysids)
+        self._tracks_clock = tracks_clock
+        self._heartbeat_period_s = heartbeat_period_s
+
+        if system_id is None:
+            system_id = link.autopilot_system
+        self._cond = threading.Condition()
+        self._system_id = system_id
+        self._mode = "UNKNOWN"
+        self._armed = False
+        self._landed = False
+        self._heartbeat_monotonic_s: float | None = None
+        self._att: tuple[float, float, float] | None = None
+        self._att_ms: int | None = None
+        self._have_att_quat = False
+        self._state: VehicleState | None = None
+        self._obstacles: deque[ObstacleMeasurement] = deque(maxlen=obstacle_queue_len)
+        self._clock_offsets_s: dict[int, float] = {}
+        self._acks: dict[int, int] = {}
+        self._counts = {k: 0 for k in ClientStats.__dataclass_fields__
+                        if k not in ("link", "tracks_link")}
+        self._state_listeners: list[Callable[[VehicleState], None]] = []
+        self._cmd_lock = threading.Lock()
+
+        if system_id is not None:
+            link.expect_autopilot(system_id)
+            link.set_source(system_id, COMPANION_COMPONENT)
+        link.add_listener(self._on_autopilot_link)
+        if tracks_link is not None:
+            tracks_link.add_listener(self._on_tracks_link)
+
+        self._stop = threading.Event()
+        self._hb_wake = threading.Event()
+        self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="mavlink-heartbeat",
+                                           daemon=True)
+        self._hb_thread.start()
+
+    @classmethod
+    def connect(cls, url: str, tracks_url: str | None = None, **kwargs: Any) -> AutopilotClient:
+        """Open the link(s) from URLs and build a client that owns them."""
+        link = MavlinkLink(url, name="autopilot")
+        try:
+            tracks = MavlinkLink(tracks_url, name="tracks") if tracks_url else None
+        except Exception:
+            link.close()
+            raise
+        return cls(link, tracks_link=tracks, **kwargs)
+
+    # -------------------------------------------------------------- telemetry
+    @property
+    def link(self) -> MavlinkLink:
+        return self._link
+
+    @property
+    def system_id(self) -> int | None:
+        with self._cond:
+            return self._system_id
+
+    @property
+    def mode(self) -> str:
+        with self._cond:
+            return self._mode
+
+    @property
+    def armed(self) -> bool:
+        with self._cond:
+            return self._armed
+
+    @property
+    def last_heartbeat_monotonic_s(self) -> float | None:
+        with self._cond:
+            return self._heartbeat_monotonic_s
+
+    def wait_heartbeat(self, timeout_s: float) -> int | None:
+        """Block until the autopilot's heartbeat was seen; its system id, or None on timeout."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._heartbeat_monotonic_s is not None, timeout_s)
+            return self._system_id if self._heartbeat_monotonic_s is not None else None
+
+    def latest_state(self) -> VehicleState | None:
+        with self._cond:
+            return self._state
+
+    def wait_state_after(self, time_boot_ms: int, timeout_s: float) -> VehicleState | None:
+        """Block until a state stamped later than ``time_boot_ms`` exists (None on timeout)."""
+        def newer() -> bool:
+            return self._state is not None and self._state.time_boot_ms > time_boot_ms
+
+        with self._cond:
+            self._cond.wait_for(newer, timeout_s)
+            return self._state if newer() else None
+
+    def add_state_listener(self, callback: Callable[[VehicleState], None]) -> None:
+        """Call ``callback(state)`` from the reader thread for every new VehicleState."""
+        with self._cond:
+            self._state_listeners.append(callback)
+
+    def drain_obstacles(self) -> list[ObstacleMeasurement]:
+        """All obstacle measurements received since the last call, oldest first."""
+        with self._cond:
+            out = list(self._obstacles)
+            self._obstacles.clear()
+            return out
+
+    def stats(self) -> ClientStats:
+        with self._cond:
+            counts = dict(self._counts)
+        tracks = self._tracks_link.stats() if self._tracks_link is not None else None
+        return ClientStats(link=self._link.stats(), tracks_link=tracks, **counts)
+
+    # --------------------------------------------------------------- commands
+    def send_attitude_target(self, time_boot_ms: int, q_wxyz: Any, thrust_norm: float) -> bool:
+        """SET_ATTITUDE_TARGET (type_mask 7): q w-x-y-z FRD->NED (unit), thrust 0..1.
+
+        Returns False when there is no autopilot address yet (counted). Bad values raise
+        ValueError and nothing is sent.
+        """
+        if isinstance(time_boot_ms, bool) or not isinstance(time_boot_ms, (int, np.integer)):
+            raise ValueError(f"time_boot_ms: expected an integer, got {time_boot_ms!r}")
+        if not 0 <= int(time_boot_ms) < 2**32:
+            raise ValueError(f"time_boot_ms: out of range 0..2^32-1: {time_boot_ms}")
+        q = np.asarray(q_wxyz, dtype=float).reshape(-1)
+        if q.shape != (4,):
+            raise ValueError(f"q_wxyz: expected 4 values, got shape {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError(f"q_wxyz: not finite: {q.tolist()}")
+        if abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
+            raise ValueError(f"q_wxyz: not a unit quaternion (norm {np.linalg.norm(q):.6f})")
+        thrust = float(thrust_norm)
+        if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
+            raise ValueError(f"thrust_norm: must be finite in [0, 1], got {thrust_norm!r}")
+        target = self._target_system()
+        msg = mavlink2.MAVLink_set_attitude_target_message(
+            int(time_boot_ms), target, mavlink2.MAV_COMP_ID_AUTOPILOT1,
+            TYPE_MASK_ATTITUDE_THRUST, [float(v) for v in q], 0.0, 0.0, 0.0, thrust)
+        sent = self._link.send(msg)
+        self._count("setpoints_sent" if sent else "setpoints_unsent")
+        return sent
+
+    def set_mode(self, mode: str, *, timeout_s: float = 0.5, attempts: int = 3) -> None:
+        """MAV_CMD_DO_SET_MODE to "OFFBOARD", "HOLD" (AUTO.LOITER), "LAND" (AUTO.LAND), ..."""
+        main, sub = px4_mode_numbers(mode)
+        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, (float(base), float(main), float(sub)),
+                          timeout_s=timeout_s, attempts=attempts)
+
+    def arm(self, *, timeout_s: float = 0.5, attempts: int = 3) -> None:
+        self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,),
+                          timeout_s=timeout_s, attempts=attempts)
+
+    def disarm(self, *, force: bool = False, timeout_s: float = 0.5, attempts: int = 3) -> None:
+        params = (0.0, 21196.0) if force else (0.0,)
+        self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params,
+                          timeout_s=timeout_s, attempts=attempts)
+
+    def command_long(self, command: int, params: Iterable[float] = (), *,
+                     timeout_s: float = 0.5, attempts: int = 3) -> None:
+        """Send COMMAND_LONG and wait for its ACK; retries on silence (confirmation = try).
+
+        Raises CommandDenied on DENIED/FAILED/UNSUPPORTED/... at once (TEMPORARILY_REJECTED
+        is retried), CommandTimeout when no ACK came after ``attempts`` tries.
+        """
+        p = [float(v) for v in params]
+        if len(p) > 7:
+            raise ValueError(f"params: at most 7, got {len(p)}")
+        p += [0.0] * (7 - len(p))
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s: must be > 0, got {timeout_s}")
+        if not isinstance(attempts, int) or attempts < 1:
+            raise ValueError(f"attempts: must be an integer >= 1, got {attempts!r}")
+        with self._cmd_lock:
+            last_result: int | None = None
+            for attempt in range(attempts):
+                with self._cond:
+                    self._acks.pop(command, None)
+                msg = mavlink2.MAVLink_command_long_message(
+                    self._target_system(), mavlink2.MAV_COMP_ID_AUTOPILOT1, command,
+                    attempt, *p)
+                if attempt:
+                    self._count("command_retries")
+                self._count("commands_sent")
+                self._link.send(msg)
+                result = self._wait_ack(command, timeout_s)
+                if result is None:
+                    logger.warning("no ACK for %s (try %d/%d)", _enum_name("MAV_CMD", command),
+                                   attempt + 1, attempts)
+                    continue
+                if result == mavlink2.MAV_RESULT_ACCEPTED:
+                    logger.info("%s accepted", _enum_name("MAV_CMD", command))
+                    return
+                if result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED:
+                    last_result = result
+                    logger.warning("%s temporarily rejected (try %d/%d)",
+                                   _enum_name("MAV_CMD", command), attempt + 1, attempts)
+                    continue
+                raise CommandDenied(command, result)
+            if last_result is not None:
+                raise CommandDenied(command, last_result)
+            raise CommandTimeout(command, attempts, timeout_s)
+
+    def close(self) -> None:
+        """Stop the heartbeat thread and close the links. Idempotent."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._hb_wake.set()
+        self._hb_thread.join()
+        self._link.close()
+        if self._tracks_link is not None:
+            self._tracks_link.close()
+
+    def __enter__(self) -> AutopilotClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --------------------------------------------------------------- private
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._cond:
+            self._counts[key] += n
+
+    def _target_system(self) -> int:
+        sysid = self.system_id
+        return sysid if sysid is not None else 1
+
+    def _wait_ack(self, command: int, timeout_s: float) -> int | None:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                result = self._acks.pop(command, None)
+                if result == mavlink2.MAV_RESULT_IN_PROGRESS:
+                    deadline = time.monotonic() + timeout_s
+                elif result is not None:
+                    return result
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+
+    def _heartbeat_loop(self) -> None:
+        while not self._stop.is_set():
+            sysid = self.system_id
+            if sysid is not None:
+                msg = mavlink2.MAVLink_heartbeat_message(
+                    mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID,
+                    0, 0, mavlink2.MAV_STATE_ACTIVE, 3)
+                if self._link.send(msg):
+                    self._count("heartbeats_sent")
+            self._hb_wake.wait(self._heartbeat_period_s)
+            self._hb_wake.clear()
+
+    def _on_autopilot_link(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        sysid = msg.get_srcSystem()
+        mtype = msg.get_type()
+        if sysid in self._obstacle_sysids:
+            if mtype == "LOCAL_POSITION_NED":
+                self._on_obstacle(msg, from_tracks_link=False)
+            return
+        if mtype == "HEARTBEAT":
+            self._on_heartbeat(msg)
+            return
+        with self._cond:
+            own = sysid == self._system_id
+        if not own or msg.get_srcComponent() != mavlink2.MAV_COMP_ID_AUTOPILOT1:
+            if mtype in ("LOCAL_POSITION_NED", "ATTITUDE", "ATTITUDE_QUATERNION"):
+                self._count("ignored_messages")
+            return
+        if mtype == "LOCAL_POSITION_NED":
+            self._on_local_position(msg)
+        elif mtype == "ATTITUDE_QUATERNION":
+            self._on_attitude_quaternion(msg)
+        elif mtype == "ATTITUDE":
+            self._on_attitude(msg)
+        elif mtype == "EXTENDED_SYS_STATE":
+            with self._cond:
+                self._landed = msg.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
+        elif mtype == "COMMAND_ACK":
+            with self._cond:
+                self._counts["acks_rx"] += 1
+                self._acks[msg.command] = msg.result
+                self._cond.notify_all()
+
+    def _on_tracks_link(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        if msg.get_srcSystem() in self._obstacle_sysids and msg.get_type() == "LOCAL_POSITION_NED":
+            self._on_obstacle(msg, from_tracks_link=True)
+
+    def _on_heartbeat(self, msg: mavlink2.MAVLink_message) -> None:
+        if msg.get_srcComponent() != mavlink2.MAV_COMP_ID_AUTOPILOT1:
+            return
+        sysid = msg.get_srcSystem()
+        learned = False
+        with self._cond:
+            if self._system_id is None:
+                if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+                    return
+                self._system_id = sysid
+                learned = True
+            if sysid != self._system_id:
+                return
+            self._counts["heartbeats_rx"] += 1
+            mode = px4_mode_name(msg.base_mode, msg.custom_mode)
+            armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            if mode != self._mode or armed != self._armed:
+                logger.info("autopilot %d: mode %s, %s", sysid, mode,
+                            "armed" if armed else "disarmed")
+            self._mode, self._armed = mode, armed
+            self._heartbeat_monotonic_s = time.monotonic()
+            self._cond.notify_all()
+        if learned:
+            self._link.set_source(sysid, COMPANION_COMPONENT)
+            self._hb_wake.set()  # introduce ourselves now, not a period later
+
+    def _on_attitude_quaternion(self, msg: mavlink2.MAVLink_message) -> None:
+        q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
+        try:
+            euler = frames.planner_euler_from_quat_px4(q)
+        except ValueError:
+            self._count("ignored_messages")
+            return
+        with self._cond:
+            self._have_att_quat = True
+            self._att, self._att_ms = euler, int(msg.time_boot_ms)
+
+    def _on_attitude(self, msg: mavlink2.MAVLink_message) -> None:
+        values = (msg.roll, msg.pitch, msg.yaw)
+        if not all(math.isfinite(v) for v in values):
+            self._count("ignored_messages")
+            return
+        with self._cond:
+            if self._have_att_quat:
+                return
+            self._att = frames.px4_euler_to_planner(*values)
+            self._att_ms = int(msg.time_boot_ms)
+
+    def _on_local_position(self, msg: mavlink2.MAVLink_message) -> None:
+        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+            self._count("ignored_messages")
+            return
+        now = time.monotonic()
+        with self._cond:
+            roll, pitch, yaw = self._att if self._att is not None else (0.0, 0.0, 0.0)
+            state = VehicleState(
+                time_boot_ms=int(msg.time_boot_ms), pos_nwu_m=frames.ned_to_nwu(pos),
+                vel_nwu_m_s=frames.ned_to_nwu(vel), roll_rad=roll, pitch_rad=pitch,
+                yaw_rad=yaw, armed=self._armed, mode=self._mode, landed=self._landed,
+                recv_monotonic_s=now, attitude_time_boot_ms=self._att_ms,
+                system_id=msg.get_srcSystem())
+            self._state = state
+            self._counts["states"] += 1
+            listeners = tuple(self._state_listeners)
+            self._cond.notify_all()
+        for callback in listeners:
+            try:
+                callback(state)
+            except Exception:
+                logger.exception("state listener failed")
+
+    def _on_obstacle(self, msg: mavlink2.MAVLink_message, *, from_tracks_link: bool) -> None:
+        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+        if not np.all(np.isfinite(pos)):
+            self._count("ignored_messages")
+            return
+        now = time.monotonic()
+        sysid = msg.get_srcSystem()
+        stamp_s = msg.time_boot_ms / 1000.0
+        with self._cond:
+            t_vehicle_s = stamp_s
+            if from_tracks_link and self._tracks_clock == "foreign":
+                if self._state is None:
+                    self._counts["ignored_messages"] += 1
+                    return
+                receipt_s = self._state.t_s + (now - self._state.recv_monotonic_s)
+                offset = min(self._clock_offsets_s.get(sysid, math.inf), receipt_s - stamp_s)
+                self._clock_offsets_s[sysid] = offset
+                t_vehicle_s = stamp_s + offset
+            if len(self._obstacles) == self._obstacles.maxlen:
+                self._counts["obstacles_dropped"] += 1
+            self._obstacles.append(ObstacleMeasurement(
+                obstacle_id=sysid, stamp_s=stamp_s, pos_nwu_m=frames.ned_to_nwu(pos),
+                recv_monotonic_s=now, t_vehicle_s=t_vehicle_s,
+                from_tracks_link=from_tracks_link))
+            self._counts["obstacles"] += 1

@@ -1,0 +1,430 @@
+"""AutopilotClient against a fake PX4 autopilot written with raw pymavlink, over loopback UDP."""
+
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavlink_io import (
+    AutopilotClient,
+    CommandDenied,
+    CommandTimeout,
+    MavlinkLink,
+    frames,
+)
+
+pytestmark = pytest.mark.timeout(30)
+
+PX4_POSCTL = 3 << 16
+PX4_OFFBOARD = 6 << 16
+PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
+PX4_AUTO_LAND = (4 << 16) | (6 << 24)
+ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+
+class Endpoint:
+    """A raw MAVLink 2 UDP endpoint with its own identity; records what it receives."""
+
+    def __init__(self, target, system=1, component=1):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.target = target
+        self.mav = mavlink2.MAVLink(None, srcSystem=system, srcComponent=component)
+        self.parser = mavlink2.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.received = []  # (monotonic, msg)
+        self.ack_policy = {}  # command -> result, or None for silence
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    @property
+    def port(self):
+        return self.sock.getsockname()[1]
+
+    def send(self, msg):
+        self.sock.sendto(msg.pack(self.mav), self.target)
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def send_raw(self, data):
+        self.sock.sendto(data, self.target)
+
+    def heartbeat(self, custom_mode=PX4_AUTO_LOITER, base_mode=ARMED,
+                  autopilot=mavlink2.MAV_AUTOPILOT_PX4, mav_type=mavlink2.MAV_TYPE_QUADROTOR):
+        self.send(mavlink2.MAVLink_heartbeat_message(mav_type, autopilot, base_mode,
+                                                     custom_mode, mavlink2.MAV_STATE_ACTIVE, 3))
+
+    def local_position(self, t_ms, pos_ned, vel_ned=(0.0, 0.0, 0.0)):
+        self.send(mavlink2.MAVLink_local_position_ned_message(t_ms, *pos_ned, *vel_ned))
+
+    def attitude_quaternion(self, t_ms, q):
+        self.send(mavlink2.MAVLink_attitude_quaternion_message(t_ms, *q, 0.0, 0.0, 0.0))
+
+    def messages(self, mtype):
+        with self.lock:
+            return [(t, m) for t, m in self.received if m.get_type() == mtype]
+
+    def wait_for(self, mtype, count=1, timeout_s=3.0):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msgs = self.messages(mtype)
+            if len(msgs) >= count:
+                return msgs
+            time.sleep(0.01)
+        raise AssertionError(f"no {count} x {mtype} within {timeout_s} s: {self.messages(mtype)}")
+
+    def _run(self):
+        while not self.stop.is_set():
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            for msg in self.parser.parse_buffer(data) or []:
+                with self.lock:
+                    self.received.append((time.monotonic(), msg))
+                if msg.get_type() == "COMMAND_LONG":
+                    result = self.ack_policy.get(msg.command, mavlink2.MAV_RESULT_ACCEPTED)
+                    if result is not None:
+                        self.send(mavlink2.MAVLink_command_ack_message(msg.command, result))
+
+    def close(self):
+        self.stop.set()
+        self.thread.join()
+        self.sock.close()
+
+
+@pytest.fixture
+def rig():
+    link = MavlinkLink("udpin:127.0.0.1:0", name="test")
+    client = AutopilotClient(link)
+    target = ("127.0.0.1", link.local_address[1])
+    ap = Endpoint(target)
+    ap.heartbeat()
+    assert client.wait_heartbeat(2.0) == 1
+    yield client, ap, target
+    client.close()
+    ap.close()
+
+
+def wait_until(predicate, timeout_s=2.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def test_state_decoding_in_planner_frame(rig):
+    client, ap, _ = rig
+    q = frames.quat_from_euler_zyx(0.1, -0.2, math.pi / 2)  # PX4 euler: nose down, facing east
+    ap.attitude_quaternion(990, q)
+    ap.send(mavlink2.MAVLink_extended_sys_state_message(0, mavlink2.MAV_LANDED_STATE_IN_AIR))
+    ap.local_position(1000, (1.0, 2.0, -3.0), (0.5, -0.25, 0.1))
+    state = client.wait_state_after(0, 2.0)
+    assert state is not None and state.time_boot_ms == 1000
+    np.testing.assert_allclose(state.pos_nwu_m, [1.0, -2.0, 3.0], atol=1e-6)
+    np.testing.assert_allclose(state.vel_nwu_m_s, [0.5, 0.25, -0.1], atol=1e-6)
+    assert state.roll_rad == pytest.approx(0.1, abs=1e-6)
+    assert state.pitch_rad == pytest.approx(0.2, abs=1e-6)
+    assert state.yaw_rad == pytest.approx(-math.pi / 2, abs=1e-6)
+    assert state.attitude_time_boot_ms == 990
+    assert state.armed and state.mode == "AUTO.LOITER" and not state.landed
+    assert state.recv_monotonic_s <= time.monotonic()
+    with pytest.raises(ValueError):
+        state.pos_nwu_m[0] = 5.0  # records are frozen, arrays too
+
+
+def test_attitude_quaternion_preferred_over_attitude(rig):
+    client, ap, _ = rig
+    ap.send(mavlink2.MAVLink_attitude_message(10, 0.3, 0.0, 0.0, 0, 0, 0))
+    ap.local_position(20, (0, 0, -1))
+    s = client.wait_state_after(0, 2.0)
+    assert s.roll_rad == pytest.approx(0.3, abs=1e-6)
+    ap.attitude_quaternion(30, frames.quat_from_euler_zyx(-0.1, 0.0, 0.0))
+    ap.send(mavlink2.MAVLink_attitude_message(40, 0.3, 0.0, 0.0, 0, 0, 0))
+    ap.local_position(50, (0, 0, -1))
+    s = client.wait_state_after(20, 2.0)
+    assert s.roll_rad == pytest.approx(-0.1, abs=1e-6) and s.attitude_time_boot_ms == 30
+
+
+@pytest.mark.parametrize(
+    ("custom_mode", "base_mode", "mode", "armed"),
+    [
+        (PX4_OFFBOARD, ARMED, "OFFBOARD", True),
+        (PX4_AUTO_LAND, ARMED, "AUTO.LAND", True),
+        (PX4_POSCTL, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, "POSCTL", False),
+        ((4 << 16) | (2 << 24), ARMED, "AUTO.TAKEOFF", True),
+        (1 << 16, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, "MANUAL", False),
+        (2 << 16, ARMED, "ALTCTL", True),
+        (PX4_OFFBOARD, mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, "UNKNOWN", True),
+    ],
+)
+def test_modes_armed_and_landed(rig, custom_mode, base_mode, mode, armed):
+    client, ap, _ = rig
+    ap.heartbeat(custom_mode=custom_mode, base_mode=base_mode)
+    ap.send(mavlink2.MAVLink_extended_sys_state_message(0, mavlink2.MAV_LANDED_STATE_ON_GROUND))
+    assert wait_until(lambda: client.mode == mode and client.armed == armed)
+    ap.local_position(100, (0, 0, 0))
+    s = client.wait_state_after(0, 2.0)
+    assert (s.mode, s.armed, s.landed) == (mode, armed, True)
+
+
+def test_obstacles_are_separated_from_the_vehicle(rig):
+    client, ap, target = rig
+    obstacle = Endpoint(target, system=100, component=25)
+    stranger = Endpoint(target, system=42, component=1)
+    try:
+        obstacle.heartbeat(autopilot=mavlink2.MAV_AUTOPILOT_INVALID,
+                           mav_type=mavlink2.MAV_TYPE_GENERIC)
+        obstacle.local_position(500, (4.0, 1.0, -2.0), (9.0, 9.0, 9.0))
+        stranger.heartbeat()
+        stranger.local_position(600, (7.0, 7.0, 7.0))
+        ap.local_position(700, (0.0, 0.0, -1.0))
+        state = client.wait_state_after(0, 2.0)
+        assert wait_until(lambda: client.stats().obstacles == 1)
+        np.testing.assert_allclose(state.pos_nwu_m, [0.0, 0.0, 1.0])
+        (meas,) = client.drain_obstacles()
+        assert meas.obstacle_id == 100 and meas.stamp_s == pytest.approx(0.5)
+        assert meas.t_vehicle_s == pytest.approx(0.5)
+        np.testing.assert_allclose(meas.pos_nwu_m, [4.0, -1.0, 2.0])
+        assert client.drain_obstacles() == []
+        # obstacle and stranger never became the vehicle, nor the reply address
+        assert client.latest_state().time_boot_ms == 700 and client.system_id == 1
+        assert client.link.peer_address == ("127.0.0.1", ap.port)
+        assert client.mode == "AUTO.LOITER"
+        assert client.stats().ignored_messages >= 1
+    finally:
+        obstacle.close()
+        stranger.close()
+
+
+def test_tracks_link_feeds_the_same_queue_with_foreign_clock_offset():
+    link = MavlinkLink("udpin:127.0.0.1:0")
+    tracks = MavlinkLink("udpin:127.0.0.1:0")
+    client = AutopilotClient(link, tracks_link=tracks, tracks_clock="foreign")
+    ap = Endpoint(("127.0.0.1", link.local_address[1]))
+    tracker = Endpoint(("127.0.0.1", tracks.local_address[1]), system=150, component=25)
+    try:
+        ap.heartbeat()
+        ap.local_position(20_000, (0, 0, -1))
+        assert client.wait_state_after(0, 2.0) is not None
+        tracker.local_position(3_000, (1.0, 1.0, -1.0))
+        assert wait_until(lambda: client.stats().obstacles == 1)
+        (m1,) = client.drain_obstacles()
+        assert m1.obstacle_id == 150 and m1.from_tracks_link and m1.stamp_s == 3.0
+        assert m1.t_vehicle_s == pytest.approx(20.0, abs=0.2)  # mapped onto the vehicle clock
+        time.sleep(0.15)  # slower than the stamps advance: the offset stays the smallest
+        tracker.local_position(3_100, (1.0, 1.0, -1.0))
+        assert wait_until(lambda: client.stats().obstacles == 2)
+        (m2,) = client.drain_obstacles()
+        assert m2.t_vehicle_s - m1.t_vehicle_s == pytest.approx(0.1, abs=1e-9)
+        assert client.stats().tracks_link.frames_rx == 2
+    finally:
+        client.close()
+        ap.close()
+        tracker.close()
+
+
+def test_malformed_bytes_are_counted_and_the_link_keeps_working(rig):
+    client, ap, _ = rig
+    rng = np.random.default_rng(5)
+    good = mavlink2.MAVLink_local_position_ned_message(1, 0, 0, 0, 0, 0, 0).pack(
+        mavlink2.MAVLink(None, srcSystem=1, srcComponent=1))
+    corrupted = bytearray(good)
+    corrupted[-1] ^= 0xFF  # bad CRC
+    ap.send_raw(bytes(corrupted))
+    ap.send_raw(good[:7])  # truncated
+    ap.send_raw(bytes([0xFD]) + bytes(rng.integers(0, 256, 40, dtype=np.uint8)))
+    for _ in range(20):
+        ap.send_raw(bytes(rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8)))
+    ap.local_position(2000, (1.0, 0.0, 0.0))
+    state = client.wait_state_after(1500, 2.0)
+    assert state is not None and state.time_boot_ms == 2000
+    stats = client.stats().link
+    assert stats.bad_frames >= 3
+    assert stats.datagrams_rx >= 24
+    ap.heartbeat(custom_mode=PX4_OFFBOARD)
+    assert wait_until(lambda: client.mode == "OFFBOARD")
+
+
+def test_wait_state_after_blocks_until_a_newer_state(rig):
+    client, ap, _ = rig
+    ap.local_position(1000, (0, 0, 0))
+    assert client.wait_state_after(0, 2.0).time_boot_ms == 1000
+    t0 = time.monotonic()
+    assert client.wait_state_after(1000, 0.2) is None
+    assert time.monotonic() - t0 >= 0.19
+    timer = threading.Timer(0.3, ap.local_position, args=(1050, (0, 0, 0)))
+    timer.start()
+    t0 = time.monotonic()
+    state = client.wait_state_after(1000, 3.0)
+    waited = time.monotonic() - t0
+    timer.join()
+    assert state.time_boot_ms == 1050
+    assert 0.25 <= waited < 1.5
+
+
+def test_set_mode_and_arm_are_acknowledged(rig):
+    client, ap, _ = rig
+    client.set_mode("OFFBOARD")
+    client.set_mode("HOLD")
+    client.set_mode("LAND")
+    client.arm()
+    client.disarm()
+    cmds = [m for _, m in ap.wait_for("COMMAND_LONG", 5)]
+    modes = [(c.param1, c.param2, c.param3) for c in cmds[:3]]
+    assert modes == [(129.0, 6.0, 0.0), (129.0, 4.0, 3.0), (129.0, 4.0, 6.0)]  # armed: |128
+    assert all(c.command == mavlink2.MAV_CMD_DO_SET_MODE for c in cmds[:3])
+    assert [(c.command, c.param1) for c in cmds[3:]] == [
+        (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)]
+    assert all((c.target_system, c.target_component, c.confirmation) == (1, 1, 0) for c in cmds)
+    assert all((m.get_srcSystem(), m.get_srcComponent()) == (1, 191) for m in cmds)
+    assert client.stats().acks_rx == 5
+    with pytest.raises(ValueError, match="mode"):
+        client.set_mode("WARP")
+
+
+def test_set_mode_when_disarmed_sends_param1_one(rig):
+    client, ap, _ = rig
+    ap.heartbeat(base_mode=mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+    assert wait_until(lambda: not client.armed)
+    client.set_mode("OFFBOARD")
+    (_, cmd), = ap.wait_for("COMMAND_LONG")
+    assert cmd.param1 == 1.0
+
+
+@pytest.mark.parametrize("result", [mavlink2.MAV_RESULT_DENIED, mavlink2.MAV_RESULT_FAILED,
+                                    mavlink2.MAV_RESULT_UNSUPPORTED])
+def test_refused_command_raises_command_denied_at_once(rig, result):
+    client, ap, _ = rig
+    ap.ack_policy[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = result
+    t0 = time.monotonic()
+    with pytest.raises(CommandDenied) as info:
+        client.arm(timeout_s=1.0)
+    assert time.monotonic() - t0 < 0.9
+    assert (info.value.command, info.value.result) == (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                       result)
+    assert len(ap.messages("COMMAND_LONG")) == 1
+
+
+def test_silence_is_retried_then_command_timeout(rig):
+    client, ap, _ = rig
+    ap.ack_policy[mavlink2.MAV_CMD_DO_SET_MODE] = None
+    t0 = time.monotonic()
+    with pytest.raises(CommandTimeout):
+        client.set_mode("OFFBOARD", timeout_s=0.2)
+    assert 0.55 <= time.monotonic() - t0 < 1.5
+    cmds = [m for _, m in ap.wait_for("COMMAND_LONG", 3)]
+    assert [c.confirmation for c in cmds] == [0, 1, 2]
+    assert client.stats().command_retries == 2
+
+
+def test_attitude_target_round_trip(rig):
+    client, ap, _ = rig
+    q = frames.quat_px4_from_planner_euler(0.1, 0.2, -0.5)
+    assert client.send_attitude_target(1234, q, 0.55)
+    (_, msg), = ap.wait_for("SET_ATTITUDE_TARGET")
+    assert msg.type_mask == 7 and msg.time_boot_ms == 1234
+    assert (msg.target_system, msg.target_component) == (1, 1)
+    assert (msg.get_srcSystem(), msg.get_srcComponent()) == (1, 191)
+    np.testing.assert_allclose(msg.q, q, atol=1e-6)
+    assert msg.thrust == pytest.approx(0.55)
+    assert frames.planner_euler_from_quat_px4(msg.q) == pytest.approx((0.1, 0.2, -0.5), abs=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("q", "thrust", "field"),
+    [
+        ([math.nan, 0, 0, 1], 0.5, "q_wxyz"),
+        ([1.0, 0.1, 0, 0], 0.5, "q_wxyz"),
+        ([1.0, 0, 0], 0.5, "q_wxyz"),
+        ([1.0, 0, 0, 0], 1.2, "thrust_norm"),
+        ([1.0, 0, 0, 0], -0.01, "thrust_norm"),
+        ([1.0, 0, 0, 0], math.inf, "thrust_norm"),
+    ],
+)
+def test_bad_setpoints_are_refused(rig, q, thrust, field):
+    client, ap, _ = rig
+    with pytest.raises(ValueError, match=field):
+        client.send_attitude_target(10, q, thrust)
+    with pytest.raises(ValueError, match="time_boot_ms"):
+        client.send_attitude_target(-1, [1.0, 0, 0, 0], 0.5)
+    time.sleep(0.05)
+    assert ap.messages("SET_ATTITUDE_TARGET") == []
+
+
+def test_heartbeat_rate_and_identity(rig):
+    _, ap, _ = rig
+    time.sleep(2.3)
+    beats = ap.messages("HEARTBEAT")
+    assert 2 <= len(beats) <= 4
+    periods = np.diff([t for t, _ in beats])
+    assert np.all((periods > 0.8) & (periods < 1.2))
+    for _, hb in beats:
+        assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 191)
+        assert hb.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
+        assert hb.autopilot == mavlink2.MAV_AUTOPILOT_INVALID
+        assert hb.get_msgbuf()[0] == mavlink2.PROTOCOL_MARKER_V2  # MAVLink 2 framing
+
+
+def test_replies_go_only_to_the_autopilot_heartbeat_address():
+    link = MavlinkLink("udpin:127.0.0.1:0")
+    client = AutopilotClient(link)
+    target = ("127.0.0.1", link.local_address[1])
+    obstacle = Endpoint(target, system=100, component=25)
+    ap = Endpoint(target)
+    try:
+        obstacle.heartbeat(autopilot=mavlink2.MAV_AUTOPILOT_INVALID)
+        time.sleep(0.1)
+        assert not client.send_attitude_target(1, [1.0, 0, 0, 0], 0.5)  # no autopilot yet
+        assert client.stats().setpoints_unsent == 1
+        ap.heartbeat()
+        assert client.wait_heartbeat(2.0) == 1
+        obstacle.heartbeat(autopilot=mavlink2.MAV_AUTOPILOT_INVALID)
+        obstacle.local_position(5, (0, 0, 0))
+        time.sleep(0.1)
+        assert client.send_attitude_target(2, [1.0, 0, 0, 0], 0.5)
+        ap.wait_for("SET_ATTITUDE_TARGET")
+        time.sleep(0.1)
+        assert obstacle.messages("SET_ATTITUDE_TARGET") == []
+        assert obstacle.messages("HEARTBEAT") == []
+    finally:
+        client.close()
+        ap.close()
+        obstacle.close()
+
+
+def test_udpout_sends_to_the_target():
+    ap = Endpoint(("127.0.0.1", 1))  # its target is fixed below, after the link exists
+    client = AutopilotClient.connect(f"udpout:127.0.0.1:{ap.port}", system_id=7)
+    try:
+        ap.target = ("127.0.0.1", client.link.local_address[1])
+        assert client.send_attitude_target(3, [1.0, 0, 0, 0], 0.4)
+        (_, msg), = ap.wait_for("SET_ATTITUDE_TARGET")
+        assert msg.target_system == 7 and msg.get_srcSystem() == 7
+        ap.mav.srcSystem = 7
+        ap.local_position(9, (1, 2, 3))
+        assert client.wait_state_after(0, 2.0).time_boot_ms == 9
+    finally:
+        client.close()
+        ap.close()
+
+
+def test_close_joins_threads():
+    before = threading.active_count()
+    client = AutopilotClient.connect("udpin:127.0.0.1:0",
+                                     tracks_url="udpin:127.0.0.1:0")
+    assert threading.active_count() == before + 3
+    client.close()
+    client.close()
+    assert threading.active_count() == before
+
