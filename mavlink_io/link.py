@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import socket
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -17,6 +18,7 @@ logger = logging.getLogger(__name__)
 MessageCallback = Callable[[mavlink2.MAVLink_message, tuple[str, int]], None]
 
 _MAX_DATAGRAM = 65535
+_BAD_WARNING_PERIOD_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,7 @@ class MavlinkLink:
         self._listeners: list[MessageCallback] = []
         self._counts = dict.fromkeys(LinkStats.__dataclass_fields__, 0)
         self._peer: tuple[str, int] | None = None
+        self._next_bad_warning_s = 0.0
 
         self._encoder = mavlink2.MAVLink(None, srcSystem=source_system,
                                          srcComponent=source_component)
@@ -165,6 +168,10 @@ class MavlinkLink:
 
     def send(self, msg: mavlink2.MAVLink_message) -> bool:
         """Encode ``msg`` as MAVLink 2 and send it to the peer; False if there is none yet."""
+        if self._stop.is_set():
+            self._count("tx_errors")
+            logger.debug("link %s: send after close dropped", self.name)
+            return False
         peer = self.peer_address
         if peer is None:
             self._count("tx_no_peer")
@@ -227,20 +234,24 @@ class MavlinkLink:
         except Exception as exc:  # a parser bug must not kill the reader
             msgs = []
             self._count("bad_frames")
-            logger.warning("link %s: parser error from %s: %s", self.name, addr, exc)
+            self._log_bad(addr, f"parser error {exc}")
         leftover = self._parser.buf_len()
         if leftover:
             # A MAVLink frame never spans datagrams: what is left is a truncated frame.
             self._count("bad_frames")
-            logger.debug("link %s: %d truncated bytes from %s", self.name, leftover, addr)
+            self._log_bad(addr, f"{leftover} truncated bytes")
             self._parser.buf = bytearray()
             self._parser.buf_index = 0
             self._parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
         for msg in msgs:
-            if isinstance(msg, (mavlink2.MAVLink_bad_data, mavlink2.MAVLink_unknown)):
+            if isinstance(msg, mavlink2.MAVLink_bad_data):
                 self._count("bad_frames")
-                logger.debug("link %s: bad frame from %s: %s", self.name, addr,
-                             getattr(msg, "reason", msg.get_type()))
+                self._log_bad(addr, msg.reason)
+                continue
+            if isinstance(msg, mavlink2.MAVLink_unknown):
+                # not in common.xml: its CRC cannot be checked, so it is not used
+                self._count("unknown_frames")
+                logger.debug("link %s: %s from %s", self.name, msg.get_type(), addr)
                 continue
             self._count("frames_rx")
             if msg.get_type() == "HEARTBEAT":
@@ -254,6 +265,16 @@ class MavlinkLink:
                     self._count("callback_errors")
                     logger.exception("link %s: listener failed on %s", self.name,
                                      msg.get_type())
+
+    def _log_bad(self, addr: tuple[str, int], reason: str) -> None:
+        """Warn about malformed input at most every few seconds, debug-log each one."""
+        now = time.monotonic()
+        if now >= self._next_bad_warning_s:
+            self._next_bad_warning_s = now + _BAD_WARNING_PERIOD_S
+            logger.warning("link %s: malformed MAVLink from %s (%s); %d bad frames so far",
+                           self.name, addr, reason, self.stats().bad_frames)
+        else:
+            logger.debug("link %s: malformed MAVLink from %s: %s", self.name, addr, reason)
 
     def _note_heartbeat(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
         if msg.get_srcComponent() != self._autopilot_component:

@@ -80,6 +80,7 @@ class LinkStats:
     bytes_rx: int = 0
     frames_rx: int = 0
     bad_frames: int = 0
+    unknown_frames: int = 0
     frames_tx: int = 0
     tx_no_peer: int = 0
     tx_errors: int = 0
