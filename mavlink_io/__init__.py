@@ -1,14 +1,8 @@
 """The MAVLink wire: connections, typed decoding, command encoding, NED <-> NWU frames."""
 
-from .autopilot import (
-    AutopilotClient,
-    CommandDenied,
-    CommandError,
-    CommandTimeout,
-    px4_mode_name,
-    px4_mode_numbers,
-)
+from .autopilot import AutopilotClient
 from .link import LinkUrl, MavlinkLink
+from .px4 import CommandDenied, CommandError, CommandTimeout, px4_mode_name, px4_mode_numbers
 from .records import ClientStats, LinkStats, ObstacleMeasurement, VehicleState
 
 __all__ = [

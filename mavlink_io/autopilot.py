@@ -15,85 +15,19 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from . import frames
 from .link import MavlinkLink
+from .px4 import (
+    CommandDenied,
+    CommandTimeout,
+    enum_name,
+    px4_mode_name,
+    px4_mode_numbers,
+)
 from .records import ClientStats, ObstacleMeasurement, VehicleState
 
 logger = logging.getLogger(__name__)
 
 COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
-
-_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-               7: "STABILIZED", 8: "RATTITUDE", 9: "SIMPLE", 10: "TERMINATION"}
-_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
-                   8: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
-_POSCTL_SUB_MODES = {1: "ORBIT", 2: "SLOW"}
-_MODE_ALIASES = {"HOLD": "AUTO.LOITER", "LOITER": "AUTO.LOITER", "LAND": "AUTO.LAND",
-                 "TAKEOFF": "AUTO.TAKEOFF", "RTL": "AUTO.RTL", "MISSION": "AUTO.MISSION"}
-
-
-def px4_mode_name(base_mode: int, custom_mode: int) -> str:
-    """Mode name of a PX4 HEARTBEAT (custom_mode = main << 16 | sub << 24), or "UNKNOWN"."""
-    if not base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-        return "UNKNOWN"
-    main = (custom_mode >> 16) & 0xFF
-    sub = (custom_mode >> 24) & 0xFF
-    name = _MAIN_MODES.get(main)
-    if name is None:
-        return "UNKNOWN"
-    if name == "AUTO":
-        return f"AUTO.{_AUTO_SUB_MODES[sub]}" if sub in _AUTO_SUB_MODES else "AUTO"
-    if name == "POSCTL" and sub in _POSCTL_SUB_MODES:
-        return f"POSCTL.{_POSCTL_SUB_MODES[sub]}"
-    return name
-
-
-def px4_mode_numbers(mode: str) -> tuple[int, int]:
-    """(main, sub) of a mode name; accepts "OFFBOARD", "HOLD", "LAND" and full names."""
-    if not isinstance(mode, str):
-        raise ValueError(f"mode: expected a mode name, got {mode!r}")
-    name = _MODE_ALIASES.get(mode.upper(), mode.upper())
-    main_name, _, sub_name = name.partition(".")
-    mains = {v: k for k, v in _MAIN_MODES.items()}
-    if main_name not in mains:
-        raise ValueError(f"mode: unknown PX4 mode {mode!r}")
-    main = mains[main_name]
-    if not sub_name:
-        return main, 0
-    subs = {"AUTO": _AUTO_SUB_MODES, "POSCTL": _POSCTL_SUB_MODES}.get(main_name, {})
-    for sub, sname in subs.items():
-        if sname == sub_name:
-            return main, sub
-    raise ValueError(f"mode: unknown PX4 mode {mode!r}")
-
-
-class CommandError(RuntimeError):
-    """A COMMAND_LONG did not succeed."""
-
-
-class CommandDenied(CommandError):  # noqa: N818 (contract name)
-    """The autopilot answered a command with a result other than ACCEPTED."""
-
-    def __init__(self, command: int, result: int) -> None:
-        self.command = command
-        self.result = result
-        super().__init__(f"command {_enum_name('MAV_CMD', command)} refused: "
-                         f"{_enum_name('MAV_RESULT', result)}")
-
-
-class CommandTimeout(CommandError):  # noqa: N818 (contract name)
-    """No COMMAND_ACK arrived after all attempts."""
-
-    def __init__(self, command: int, attempts: int, timeout_s: float) -> None:
-        self.command = command
-        self.attempts = attempts
-        super().__init__(f"command {_enum_name('MAV_CMD', command)}: no COMMAND_ACK after "
-                         f"{attempts} attempts of {timeout_s:g} s")
-
-
-def _enum_name(enum: str, value: int) -> str:
-    entry = mavlink2.enums.get(enum, {}).get(value)
-    return f"{entry.name}({value})" if entry is not None else str(value)
-
 
 class AutopilotClient:
     """Talks to one PX4 autopilot over ``link``; obstacle tracks on it or on ``tracks_link``.
@@ -122,14 +56,20 @@ class AutopilotClient:
             raise ValueError(f"tracks_clock: 'vehicle' or 'foreign', got {tracks_clock!r}")
         if not heartbeat_period_s > 0:
             raise ValueError(f"heartbeat_period_s: must be > 0, got {heartbeat_period_s}")
+        obstacle_ids = frozenset(obstacle_sysids)
+        if not all(isinstance(i, int) and 1 <= i <= 255 for i in obstacle_ids):
+            raise ValueError(f"obstacle_sysids: system ids must be integers 1..255, "
+                             f"got {sorted(obstacle_ids, key=str)}")
         self._link = link
         self._tracks_link = tracks_link
-        self._obstacle_sysids = frozenset(int(s) for s in obstacle_sysids)
+        self._obstacle_sysids = obstacle_ids
         self._tracks_clock = tracks_clock
         self._heartbeat_period_s = heartbeat_period_s
 
         if system_id is None:
             system_id = link.autopilot_system
+        if system_id is not None and system_id in obstacle_ids:
+            raise ValueError(f"system_id: {system_id} is also in obstacle_sysids")
         self._cond = threading.Condition()
         self._system_id = system_id
         self._mode = "UNKNOWN"
@@ -281,6 +221,16 @@ class AutopilotClient:
         self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params,
                           timeout_s=timeout_s, attempts=attempts)
 
+    def set_message_interval(self, message_id: int, rate_hz: float, *,
+                             timeout_s: float = 0.5, attempts: int = 3) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: ask for ``message_id`` at ``rate_hz`` (0: stop)."""
+        if not (math.isfinite(rate_hz) and rate_hz >= 0):
+            raise ValueError(f"rate_hz: must be finite and >= 0, got {rate_hz!r}")
+        interval_us = -1.0 if rate_hz == 0 else 1e6 / rate_hz
+        self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                          (float(message_id), interval_us), timeout_s=timeout_s,
+                          attempts=attempts)
+
     def command_long(self, command: int, params: Iterable[float] = (), *,
                      timeout_s: float = 0.5, attempts: int = 3) -> None:
         """Send COMMAND_LONG and wait for its ACK; retries on silence (confirmation = try).
@@ -310,16 +260,16 @@ class AutopilotClient:
                 self._link.send(msg)
                 result = self._wait_ack(command, timeout_s)
                 if result is None:
-                    logger.warning("no ACK for %s (try %d/%d)", _enum_name("MAV_CMD", command),
+                    logger.warning("no ACK for %s (try %d/%d)", enum_name("MAV_CMD", command),
                                    attempt + 1, attempts)
                     continue
                 if result == mavlink2.MAV_RESULT_ACCEPTED:
-                    logger.info("%s accepted", _enum_name("MAV_CMD", command))
+                    logger.info("%s accepted", enum_name("MAV_CMD", command))
                     return
                 if result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED:
                     last_result = result
                     logger.warning("%s temporarily rejected (try %d/%d)",
-                                   _enum_name("MAV_CMD", command), attempt + 1, attempts)
+                                   enum_name("MAV_CMD", command), attempt + 1, attempts)
                     continue
                 raise CommandDenied(command, result)
             if last_result is not None:

@@ -428,3 +428,19 @@ def test_close_joins_threads():
     client.close()
     assert threading.active_count() == before
 
+
+
+def test_message_interval_request(rig):
+    client, ap, _ = rig
+    client.set_message_interval(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50.0)
+    (_, cmd), = ap.wait_for("COMMAND_LONG")
+    assert cmd.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+    assert (cmd.param1, cmd.param2) == (32.0, 20000.0)
+
+
+def test_client_option_checks():
+    with MavlinkLink("udpin:127.0.0.1:0") as link:
+        for kwargs in ({"system_id": 0}, {"system_id": 150}, {"tracks_clock": "gps"},
+                       {"obstacle_sysids": [100, 300]}, {"heartbeat_period_s": 0}):
+            with pytest.raises(ValueError, match=next(iter(kwargs))):
+                AutopilotClient(link, **kwargs)
