@@ -29,6 +29,7 @@ logger = logging.getLogger(__name__)
 COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
 
+
 class AutopilotClient:
     """Talks to one PX4 autopilot over ``link``; obstacle tracks on it or on ``tracks_link``.
 
@@ -56,6 +57,9 @@ class AutopilotClient:
             raise ValueError(f"tracks_clock: 'vehicle' or 'foreign', got {tracks_clock!r}")
         if not heartbeat_period_s > 0:
             raise ValueError(f"heartbeat_period_s: must be > 0, got {heartbeat_period_s}")
+        if not isinstance(obstacle_queue_len, int) or obstacle_queue_len < 1:
+            raise ValueError(f"obstacle_queue_len: must be an integer >= 1, "
+                             f"got {obstacle_queue_len!r}")
         obstacle_ids = frozenset(obstacle_sysids)
         if not all(isinstance(i, int) and 1 <= i <= 255 for i in obstacle_ids):
             raise ValueError(f"obstacle_sysids: system ids must be integers 1..255, "
@@ -105,12 +109,15 @@ class AutopilotClient:
     def connect(cls, url: str, tracks_url: str | None = None, **kwargs: Any) -> AutopilotClient:
         """Open the link(s) from URLs and build a client that owns them."""
         link = MavlinkLink(url, name="autopilot")
+        tracks = None
         try:
             tracks = MavlinkLink(tracks_url, name="tracks") if tracks_url else None
+            return cls(link, tracks_link=tracks, **kwargs)
         except Exception:
             link.close()
+            if tracks is not None:
+                tracks.close()
             raise
-        return cls(link, tracks_link=tracks, **kwargs)
 
     # -------------------------------------------------------------- telemetry
     @property
@@ -185,14 +192,18 @@ class AutopilotClient:
             raise ValueError(f"time_boot_ms: expected an integer, got {time_boot_ms!r}")
         if not 0 <= int(time_boot_ms) < 2**32:
             raise ValueError(f"time_boot_ms: out of range 0..2^32-1: {time_boot_ms}")
-        q = np.asarray(q_wxyz, dtype=float).reshape(-1)
+        try:
+            q = np.asarray(q_wxyz, dtype=float).reshape(-1)
+            thrust = float(thrust_norm)
+        except (TypeError, ValueError):
+            raise ValueError(f"q_wxyz/thrust_norm: not numbers: {q_wxyz!r}, "
+                             f"{thrust_norm!r}") from None
         if q.shape != (4,):
             raise ValueError(f"q_wxyz: expected 4 values, got shape {q.shape}")
         if not np.all(np.isfinite(q)):
             raise ValueError(f"q_wxyz: not finite: {q.tolist()}")
         if abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
             raise ValueError(f"q_wxyz: not a unit quaternion (norm {np.linalg.norm(q):.6f})")
-        thrust = float(thrust_norm)
         if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
             raise ValueError(f"thrust_norm: must be finite in [0, 1], got {thrust_norm!r}")
         target = self._target_system()
