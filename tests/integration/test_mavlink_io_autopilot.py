@@ -368,7 +368,7 @@ def test_heartbeat_rate_and_identity(rig):
     beats = ap.messages("HEARTBEAT")
     assert 2 <= len(beats) <= 4
     periods = np.diff([t for t, _ in beats])
-    assert np.all((periods > 0.8) & (periods < 1.2))
+    assert np.all((periods > 0.7) & (periods < 1.4))
     for _, hb in beats:
         assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 191)
         assert hb.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER

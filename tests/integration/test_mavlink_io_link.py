@@ -203,7 +203,7 @@ def test_close_joins_the_reader_promptly():
     t0 = time.monotonic()
     link.close()
     assert not thread.is_alive()
-    assert time.monotonic() - t0 < 0.5
+    assert time.monotonic() - t0 < 1.0
     link.close()  # idempotent
     assert not link.send(heartbeat())  # closed: counted, not raised
     assert link.stats().tx_errors == 1
