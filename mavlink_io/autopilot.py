@@ -28,6 +28,7 @@ logger = logging.getLogger(__name__)
 
 COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
+_IN_PROGRESS_MAX_WAITS = 10
 
 
 class AutopilotClient:
@@ -314,12 +315,15 @@ class AutopilotClient:
         return sysid if sysid is not None else 1
 
     def _wait_ack(self, command: int, timeout_s: float) -> int | None:
-        deadline = time.monotonic() + timeout_s
+        start = time.monotonic()
+        deadline = start + timeout_s
         with self._cond:
             while True:
                 result = self._acks.pop(command, None)
                 if result == mavlink2.MAV_RESULT_IN_PROGRESS:
-                    deadline = time.monotonic() + timeout_s
+                    # progress extends the wait, up to _IN_PROGRESS_MAX_WAITS timeouts in all
+                    deadline = min(time.monotonic() + timeout_s,
+                                   start + _IN_PROGRESS_MAX_WAITS * timeout_s)
                 elif result is not None:
                     return result
                 remaining = deadline - time.monotonic()

@@ -92,8 +92,11 @@ class Endpoint:
                     self.received.append((time.monotonic(), msg))
                 if msg.get_type() == "COMMAND_LONG":
                     result = self.ack_policy.get(msg.command, mavlink2.MAV_RESULT_ACCEPTED)
-                    if result is not None:
-                        self.send(mavlink2.MAVLink_command_ack_message(msg.command, result))
+                    for r in result if isinstance(result, list) else [result]:
+                        if isinstance(r, float):  # a pause between answers, in seconds
+                            time.sleep(r)
+                        elif r is not None:
+                            self.send(mavlink2.MAVLink_command_ack_message(msg.command, r))
 
     def close(self):
         self.stop.set()
@@ -444,3 +447,39 @@ def test_client_option_checks():
                        {"obstacle_sysids": [100, 300]}, {"heartbeat_period_s": 0}):
             with pytest.raises(ValueError, match=next(iter(kwargs))):
                 AutopilotClient(link, **kwargs)
+
+
+def test_temporarily_rejected_is_retried_then_denied(rig):
+    client, ap, _ = rig
+    ap.ack_policy[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = (
+        mavlink2.MAV_RESULT_TEMPORARILY_REJECTED)
+    with pytest.raises(CommandDenied) as info:
+        client.arm(timeout_s=0.3)
+    assert info.value.result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+    assert [m.confirmation for _, m in ap.messages("COMMAND_LONG")] == [0, 1, 2]
+
+
+def test_ack_from_another_system_is_not_taken(rig):
+    client, ap, target = rig
+    ap.ack_policy[mavlink2.MAV_CMD_DO_SET_MODE] = None
+    other = Endpoint(target, system=2)
+    try:
+        timer = threading.Timer(0.05, other.send, args=(mavlink2.MAVLink_command_ack_message(
+            mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_RESULT_ACCEPTED),))
+        timer.start()
+        with pytest.raises(CommandTimeout):
+            client.set_mode("HOLD", timeout_s=0.15, attempts=1)
+        timer.join()
+    finally:
+        other.close()
+
+
+def test_in_progress_extends_the_wait(rig):
+    client, ap, _ = rig
+    in_progress = mavlink2.MAV_RESULT_IN_PROGRESS
+    ap.ack_policy[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = [
+        in_progress, 0.2, in_progress, 0.2, mavlink2.MAV_RESULT_ACCEPTED]
+    t0 = time.monotonic()
+    client.arm(timeout_s=0.3, attempts=1)  # accepted 0.4 s later, past one timeout
+    assert time.monotonic() - t0 >= 0.35
+    assert len(ap.messages("COMMAND_LONG")) == 1
