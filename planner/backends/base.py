@@ -1,0 +1,115 @@
+"""What every solver back-end provides, and a zero-copy caller for casadi Functions."""
+
+from __future__ import annotations
+
+import logging
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from planner.config import PlannerConfig
+from planner.model import NU, NX
+from planner.problem import Problem
+
+logger = logging.getLogger(__name__)
+
+
+class Buffered:
+    """Calls a casadi Function on numpy arrays it owns (no per-call conversion).
+
+    casadi converts numpy arguments element by element on every ordinary call; its buffer
+    interface binds the memory once. Inputs may be shared with another Buffered's outputs.
+    """
+
+    def __init__(self, f: ca.Function, inputs: dict[int, np.ndarray] | None = None) -> None:
+        self.f = f
+        self.buf, self._trigger = f.buffer()
+        inputs = inputs or {}
+        self.ins = []
+        for i in range(f.n_in()):
+            a = inputs.get(i)
+            if a is None:
+                a = np.zeros(f.nnz_in(i))
+            if a.dtype != np.float64 or not a.flags.c_contiguous or a.size != f.nnz_in(i):
+                raise ValueError(f"Buffered input {f.name_in(i)}: "
+                                 f"need {f.nnz_in(i)} contiguous floats")
+            self.buf.set_arg(i, memoryview(a))
+            self.ins.append(a)
+        self.outs = []
+        for i in range(f.n_out()):
+            a = np.zeros(f.nnz_out(i))
+            self.buf.set_res(i, memoryview(a))
+            self.outs.append(a)
+
+    def __call__(self) -> list[np.ndarray]:
+        self._trigger()
+        return self.outs
+
+
+@dataclass
+class BackendResult:
+    """Raw outcome of one back-end solve; the planner turns it into a Plan."""
+
+    v: np.ndarray  # stacked primal solution (problem layout)
+    u_traj: np.ndarray  # [N, 3]
+    x_traj: np.ndarray  # [N+1, 8], Euler rollout of u_traj from x0
+    ok: bool
+    reason: str
+    iterations: int
+    cost: float
+    max_clearance_violation_m: float
+    max_rate_violation_rad: float
+
+
+class Backend(ABC):
+    """One way to solve the problem of planner.problem; same problem for every back-end."""
+
+    name: str = "base"
+
+    def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
+        self.cfg = cfg
+        self.problem = problem
+        self.layout = problem.layout
+        self._eval = Buffered(problem.evaluate_function())
+
+    @abstractmethod
+    def solve(self, v_guess: np.ndarray, p: np.ndarray, budget_ms: float,
+              shift_duals: bool) -> BackendResult:
+        """Solve from the primal guess v_guess with parameters p within about budget_ms."""
+
+    def reset(self) -> None:  # noqa: B027 - optional hook
+        """Forget dual warm starts (after a fallback or a jump in the problem)."""
+
+    def evaluate(self, v: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float,
+                                                              float, float]:
+        """(u_traj, x_traj, clearance violation, rate violation, cost) of a primal vector."""
+        self._eval.ins[0][:] = v
+        self._eval.ins[1][:] = p
+        u, x, viol, rate, cost = self._eval()
+        n = self.layout.n
+        return (u.reshape(n, NU).copy(), x.reshape(n + 1, NX).copy(), float(viol[0]),
+                float(max(rate[0], 0.0)), float(cost[0]))
+
+    def result(self, v: np.ndarray, p: np.ndarray, ok: bool, reason: str,
+               iterations: int) -> BackendResult:
+        u, x, viol, rate, cost = self.evaluate(v, p)
+        finite = bool(np.all(np.isfinite(v)) and np.isfinite(cost))
+        if not finite:
+            ok, reason = False, "nan"
+        return BackendResult(v=v.copy(), u_traj=u, x_traj=x, ok=ok, reason=reason,
+                             iterations=iterations, cost=cost,
+                             max_clearance_violation_m=max(viol, 0.0),
+                             max_rate_violation_rad=rate)
+
+
+def shift_duals(lam: np.ndarray | None, block: int, tail: int) -> np.ndarray | None:
+    """Shift a stage-blocked multiplier vector one stage ahead (last stage repeated)."""
+    if lam is None:
+        return None
+    out = lam.copy()
+    body = len(lam) - tail
+    if body >= 2 * block:
+        out[: body - block] = lam[block:body]
+    return out

@@ -1,0 +1,116 @@
+"""Multiple-shooting NLP back-ends through casadi.nlpsol: fatrop and ipopt.
+
+Both solve the exact problem of planner.problem (sphere constraints as distances, with
+the same slack); fatrop detects the OCP structure from the variable order
+x0, u0, x1, ... with dynamics first in every stage.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import casadi as ca
+import numpy as np
+
+from planner.backends.base import Backend, BackendResult, Buffered
+from planner.config import PlannerConfig
+from planner.problem import Problem
+
+logger = logging.getLogger(__name__)
+
+_OK_STATUSES = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Feasible_Point_Found"}
+
+
+class _NlpBackend(Backend):
+    plugin = "ipopt"
+
+    def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
+        super().__init__(cfg, problem)
+        nlp = {"x": problem.v, "p": problem.p, "f": problem.cost, "g": problem.g}
+        self._solver = ca.nlpsol(f"{self.name}_nlp", self.plugin, nlp, self._options())
+        self._bounds = Buffered(problem.bounds_function())
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+
+    def _options(self) -> dict:
+        raise NotImplementedError
+
+    def _set_budget(self, budget_ms: float) -> None:
+        """Per-call wall-time cap where the solver supports one."""
+
+    def reset(self) -> None:
+        self._lam_x = None
+        self._lam_g = None
+
+    def solve(self, v_guess: np.ndarray, p: np.ndarray, budget_ms: float,
+              shift_duals: bool) -> BackendResult:
+        self._bounds.ins[0][:] = p
+        lbx, ubx, lbg, ubg = (a.copy() for a in self._bounds())
+        args = {"x0": v_guess, "p": p, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
+        if self._lam_x is not None and self._lam_g is not None:
+            args["lam_x0"] = self._shift(self._lam_x, x=True) if shift_duals else self._lam_x
+            args["lam_g0"] = self._shift(self._lam_g, x=False) if shift_duals else self._lam_g
+        self._set_budget(budget_ms)
+        t0 = time.perf_counter()
+        try:
+            sol = self._solver(**args)
+        except RuntimeError as exc:  # casadi raises on evaluation errors
+            logger.warning("%s failed: %s", self.name, exc)
+            return self.result(np.asarray(v_guess, dtype=float), p, False, "exception", 0)
+        stats = self._solver.stats()
+        v = np.asarray(sol["x"], dtype=float).ravel()
+        status = str(stats.get("return_status", "unknown"))
+        ok = bool(stats.get("success", False)) or status in _OK_STATUSES
+        iters = int(stats.get("iter_count", 0))
+        if ok:
+            self._lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
+            self._lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
+        else:
+            self.reset()
+        logger.debug("%s: %s in %.2f ms", self.name, status, (time.perf_counter() - t0) * 1e3)
+        return self.result(v, p, ok, "ok" if ok else status, iters)
+
+    def _shift(self, lam: np.ndarray, x: bool) -> np.ndarray:
+        lay = self.layout
+        block = lay.z_idx(1) if x else lay.n_con // lay.n
+        out = lam.copy()
+        tail = (lay.n_var - lay.z_idx(lay.n)) if x else 0
+        body = len(lam) - tail
+        out[: body - block] = lam[block:body]
+        return out
+
+
+class FatropBackend(_NlpBackend):
+    """casadi + fatrop on the multiple-shooting form."""
+
+    name = "fatrop"
+    plugin = "fatrop"
+
+    def _options(self) -> dict:
+        return {
+            "structure_detection": "auto",
+            "equality": self.problem.equality,
+            "expand": True,
+            "print_time": False,
+            "debug": False,
+            "fatrop": {"print_level": 0, "max_iter": self.cfg.nlp_max_iter,
+                       "tol": self.cfg.nlp_tol, "mu_init": 1e-1},
+        }
+
+
+class IpoptBackend(_NlpBackend):
+    """ipopt on the multiple-shooting form: the robust fallback."""
+
+    name = "ipopt"
+    plugin = "ipopt"
+
+    def _options(self) -> dict:
+        return {
+            "expand": True,
+            "print_time": False,
+            "ipopt": {"print_level": 0, "sb": "yes", "max_iter": self.cfg.nlp_max_iter,
+                      "tol": self.cfg.nlp_tol, "max_wall_time": self.cfg.deadline_ms / 1e3,
+                      "warm_start_init_point": "yes", "mu_init": 1e-2,
+                      "linear_solver": "mumps"},
+        }

@@ -1,0 +1,288 @@
+"""The planner object: validation, warm start, deadline, fallback chain and the final guard.
+
+Plan.status values:
+  "ok"                          primary back-end solved within the deadline
+  "late"                        primary solved but past deadline_ms (plan is fresh and valid)
+  "fallback:<backend>:<why>"    primary failed; the named fallback back-end solved it
+  "fallback:shifted:<why>"      every back-end failed; the previous plan shifted by one step
+Any status may end in "+u0_projected" when the final guard had to move u0 into the input
+box or the rate window of u_prev. Only "ok" has plan.ok == True.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.backends import BACKEND_CLASSES, DEFAULT_BACKEND, Backend, BackendResult
+from planner.config import PlannerConfig
+from planner.model import NU, NX, euler_np
+from planner.problem import NW, NZ, Problem
+
+logger = logging.getLogger(__name__)
+
+PROJECTION_TOL = 1e-7
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One NMPC solution in the planner frame (NWU)."""
+
+    u0: np.ndarray  # [3] = (T m/s^2, phi_ref rad, theta_ref rad)
+    u_traj: np.ndarray  # [N, 3]
+    x_traj: np.ndarray  # [N+1, 8], forward-Euler prediction of u_traj from x
+    ok: bool
+    status: str
+    solve_ms: float
+    iterations: int
+    cost: float
+    max_clearance_violation_m: float
+    max_rate_violation_rad: float
+    backend: str
+
+
+def _as_array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: not a numeric array ({exc})") from None
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+    return a
+
+
+class Planner:
+    """NMPC of Lindqvist et al. (2020); built, compiled and exercised once in __init__."""
+
+    def __init__(self, config: PlannerConfig | None = None, *,
+                 backends: list[Backend] | None = None) -> None:
+        self.cfg = cfg = config or PlannerConfig()
+        self.problem = Problem(cfg)
+        self.layout = self.problem.layout
+        if backends is None:
+            primary = DEFAULT_BACKEND if cfg.backend == "auto" else cfg.backend
+            names = [primary] + [b for b in cfg.fallback_backends if b != primary]
+            backends = [BACKEND_CLASSES[b](cfg, self.problem) for b in names]
+        if not backends:
+            raise ValueError("backends: need at least one back-end")
+        self.backends = backends
+        self.backend_name = backends[0].name
+        self.stats: Counter[str] = Counter()
+        self._u_min = np.asarray(cfg.u_min, dtype=float)
+        self._u_max = np.asarray(cfg.u_max, dtype=float)
+        self._dmax = np.array([np.inf, cfg.dphi_max_rad, cfg.dtheta_max_rad])
+        self._v_prev: np.ndarray | None = None
+        self._warm_up()
+
+    # ------------------------------------------------------------------ public
+    def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
+              obs_pos_m: np.ndarray, clearance_m: np.ndarray, active: np.ndarray) -> Plan:
+        """One control step. Raises ValueError (naming the field) on bad input only."""
+        t0 = time.perf_counter()
+        x, u_prev, x_ref, obs, clr, act = self._validate(x, u_prev, x_ref, obs_pos_m,
+                                                         clearance_m, active)
+        x, u_prev = self._sanitise(x, u_prev)
+        c, r, a = self.problem.pack_obstacles(obs, clr, act)
+        p = self.problem.pack(x, u_prev, x_ref, c, r, a)
+        guess = self._guess(x, u_prev)
+        deadline = self.cfg.deadline_ms
+        res: BackendResult | None = None
+        status = ""
+        used = self.backends[0].name
+        reason = ""
+        for i, be in enumerate(self.backends):
+            left = deadline - (time.perf_counter() - t0) * 1e3
+            if i > 0 and left <= 0.0:
+                break
+            r_i = self._run(be, guess, p, left)
+            if r_i.ok:
+                res, used = r_i, be.name
+                late = (time.perf_counter() - t0) * 1e3 > deadline
+                status = ("late" if late else "ok") if i == 0 else f"fallback:{be.name}:{reason}"
+                break
+            reason = reason or f"{be.name}_{r_i.reason}"
+            be.reset()
+        if res is None:
+            res = self._shifted(guess, p)
+            used = "shifted"
+            status = f"fallback:shifted:{reason or 'deadline'}"
+        u0 = res.u_traj[0].copy()
+        u0_safe = self._guard(u0, u_prev)
+        if np.max(np.abs(u0_safe - u0)) > PROJECTION_TOL:
+            status += "+u0_projected"
+            self.stats["u0_projected"] += 1
+            logger.warning("u0 projected into limits (%s): %s -> %s", status, u0, u0_safe)
+        res.u_traj[0] = u0_safe
+        self._v_prev = res.v.copy()
+        self._v_prev[self.layout.w_idx(0): self.layout.w_idx(0) + NU] = u0_safe
+        ok = status == "ok"
+        self.stats["solves"] += 1
+        self.stats[status.split(":")[0].split("+")[0]] += 1
+        if not ok:
+            logger.info("plan not ok: %s", status)
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        return self._plan(res, u0_safe, ok, status, solve_ms, used)
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. after the companion re-engages)."""
+        self._v_prev = None
+        for be in self.backends:
+            be.reset()
+
+    # ----------------------------------------------------------------- helpers
+    def _run(self, be: Backend, guess: np.ndarray, p: np.ndarray, left_ms: float
+             ) -> BackendResult:
+        try:
+            return be.solve(guess, p, max(left_ms, 0.0), shift_duals=self._v_prev is not None)
+        except Exception as exc:  # numerical trouble must never escape solve()
+            logger.exception("back-end %s raised", be.name)
+            self.stats["exceptions"] += 1
+            n = self.layout.n
+            return BackendResult(v=guess.copy(), u_traj=np.zeros((n, NU)),
+                                 x_traj=np.zeros((n + 1, NX)), ok=False,
+                                 reason=f"exception:{type(exc).__name__}", iterations=0,
+                                 cost=float("nan"), max_clearance_violation_m=float("nan"),
+                                 max_rate_violation_rad=float("nan"))
+
+    def _validate(self, x, u_prev, x_ref, obs_pos_m, clearance_m, active):
+        cfg = self.cfg
+        n1 = cfg.horizon_steps + 1
+        x = _as_array(x, "x", (NX,))
+        u_prev = _as_array(u_prev, "u_prev", (NU,))
+        x_ref = _as_array(x_ref, "x_ref", (NX,))
+        for name, a in (("x", x), ("u_prev", u_prev), ("x_ref", x_ref)):
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name}: contains NaN or inf")
+        obs = np.asarray(obs_pos_m, dtype=float)
+        if obs.ndim != 3 or obs.shape[1:] != (n1, 3):
+            raise ValueError(f"obs_pos_m: expected shape (slots, {n1}, 3), got {obs.shape}")
+        k = obs.shape[0]
+        if k > cfg.max_obstacles:
+            raise ValueError(f"obs_pos_m: {k} obstacle slots, more than max_obstacles="
+                             f"{cfg.max_obstacles}")
+        clr = _as_array(clearance_m, "clearance_m", (k, n1))
+        act_raw = np.asarray(active)
+        if act_raw.shape != (k,):
+            raise ValueError(f"active: expected shape ({k},), got {act_raw.shape}")
+        if act_raw.dtype != bool and not np.all(np.isin(act_raw, (0, 1))):
+            raise ValueError("active: must be booleans (or 0/1)")
+        act = act_raw.astype(bool)
+        if np.any(act):
+            if not np.all(np.isfinite(obs[act])):
+                raise ValueError("obs_pos_m: NaN or inf in an active slot")
+            if not np.all(np.isfinite(clr[act][:, 1:])):
+                raise ValueError("clearance_m: NaN or inf in an active slot")
+            if np.any(clr[act][:, 1:] < 0.0):
+                raise ValueError("clearance_m: negative clearance in an active slot")
+        return x, u_prev, x_ref, obs, clr, act
+
+    def _sanitise(self, x: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Clip a measured state the model cannot use and a u_prev outside the box."""
+        cfg = self.cfg
+        x = x.copy()
+        lim = cfg.max_abs_angle_rad
+        if np.any(np.abs(x[6:8]) > lim):
+            self.stats["state_clipped"] += 1
+            x[6:8] = np.clip(x[6:8], -lim, lim)
+        speed = float(np.linalg.norm(x[3:6]))
+        if speed > cfg.max_speed_m_s:
+            self.stats["state_clipped"] += 1
+            x[3:6] *= cfg.max_speed_m_s / speed
+        u_c = np.clip(u_prev, self._u_min, self._u_max)
+        if np.any(u_c != u_prev):
+            self.stats["u_prev_clipped"] += 1
+        return x, u_c
+
+    def _guess(self, x: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Previous solution shifted by one stage, or hover; z_0 = [x, u_prev]."""
+        lay = self.layout
+        n = lay.n
+        if self._v_prev is None:
+            z = np.tile(np.concatenate([x, u_prev]), (n + 1, 1))
+            w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (n, 1))
+        else:
+            z_old, w_old = lay.split(self._v_prev)
+            z = np.empty_like(z_old)
+            w = np.empty_like(w_old)
+            z[:-1] = z_old[1:]
+            w[:-1] = w_old[1:]
+            w[-1] = w_old[-1]
+            z[-1, :NX] = euler_np(z_old[-1, :NX], w_old[-1, :NU], cfg=self.cfg)
+            z[-1, NX:] = w_old[-1, :NU]
+        z[0] = np.concatenate([x, u_prev])
+        v = lay.stack(z, w)
+        if not np.all(np.isfinite(v)):
+            self._v_prev = None
+            return self._guess(x, u_prev)
+        return v
+
+    def _shifted(self, guess: np.ndarray, p: np.ndarray) -> BackendResult:
+        """The shifted previous plan, projected onto box and rate limits from u_prev."""
+        lay = self.layout
+        z, w = lay.split(guess)
+        u_prev = z[0, NX:]
+        u = w[:, :NU].copy()
+        prev = u_prev
+        for k in range(lay.n):
+            u[k] = self._guard(u[k], prev)
+            prev = u[k]
+        w = np.hstack([u, np.zeros((lay.n, 1))])
+        x = z[0, :NX]
+        zz = np.empty((lay.n + 1, NZ))
+        zz[0] = z[0]
+        for k in range(lay.n):
+            zz[k + 1, :NX] = euler_np(zz[k, :NX], u[k], cfg=self.cfg)
+            zz[k + 1, NX:] = u[k]
+        assert w.shape[1] == NW and np.allclose(zz[0, :NX], x)
+        v = lay.stack(zz, w)
+        res = self.backends[0].result(v, p, True, "shifted", 0)
+        if not np.all(np.isfinite(res.u_traj)):
+            hover = np.tile(self.cfg.u_ref, (lay.n, 1))
+            res.u_traj[:] = hover
+        return res
+
+    def _guard(self, u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Project an input into the box and the rate window of u_prev (never NaN)."""
+        u = np.where(np.isfinite(u), u, np.asarray(self.cfg.u_ref))
+        lo = np.maximum(self._u_min, u_prev - self._dmax)
+        hi = np.minimum(self._u_max, u_prev + self._dmax)
+        return np.clip(u, lo, hi)
+
+    def _plan(self, res: BackendResult, u0: np.ndarray, ok: bool, status: str,
+              solve_ms: float, backend: str) -> Plan:
+        arrays = []
+        for a in (u0, res.u_traj, res.x_traj):
+            b = np.array(a, dtype=float)
+            b.setflags(write=False)
+            arrays.append(b)
+        return Plan(u0=arrays[0], u_traj=arrays[1], x_traj=arrays[2], ok=ok, status=status,
+                    solve_ms=solve_ms, iterations=int(res.iterations), cost=float(res.cost),
+                    max_clearance_violation_m=float(res.max_clearance_violation_m),
+                    max_rate_violation_rad=float(res.max_rate_violation_rad),
+                    backend=backend)
+
+    def _warm_up(self) -> None:
+        """First solves at start-up (hover, then an obstacle), on every back-end."""
+        cfg = self.cfg
+        n1 = cfg.horizon_steps + 1
+        x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        u = np.asarray(cfg.u_ref, dtype=float)
+        obs = np.zeros((cfg.max_obstacles, n1, 3))
+        obs[0] = [2.0, 0.0, 1.0]
+        clr = np.full((cfg.max_obstacles, n1), 0.5)
+        act = np.zeros(cfg.max_obstacles, dtype=bool)
+        p_free = self.problem.pack(x, u, x, *self.problem.pack_obstacles(obs, clr, act))
+        act[0] = True
+        p_obs = self.problem.pack(x, u, x, *self.problem.pack_obstacles(obs, clr, act))
+        for be in self.backends:
+            for p in (p_free, p_obs):
+                r = self._run(be, self._guess(x, u), p, 1e3)
+                if not r.ok:
+                    logger.warning("warm-up solve of %s: %s", be.name, r.reason)
+            be.reset()
+        self._v_prev = None
+        self.stats.clear()

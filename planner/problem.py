@@ -1,0 +1,214 @@
+"""The NMPC of eq. 8 as a stage-local multiple-shooting problem, shared by every back-end.
+
+Stage k (k = 0..N-1) has the augmented state z_k = [x_k (8), u_{k-1} (3)] and the stage
+input w_k = [u_k (3), s_k (1)], s_k >= 0 a slack shared by the obstacle constraints of the
+stage. Carrying u_{k-1} in the state makes the smoothness cost and the rate limit (eq. 6)
+stage-local. Under forward Euler p_{k+1} = p_k + Ts v_k, so the sphere constraint of
+prediction step j = k+1 (eqs. 3-5) is a function of z_k alone:
+
+    |p_k + Ts v_k - c_{i,k+1}| + s_k >= clearance_{i,k+1}     for every active slot i.
+
+Cost (eq. 2): sum_k |x_k - x_ref|^2_Qx + |u_k - u_ref|^2_Qu + |u_k - u_{k-1}|^2_Qdu
++ w_lin s_k + w_quad s_k^2, plus |x_N - x_ref|^2_Qx.
+
+Variable vector (what fatrop and HPIPM want): [z_0, w_0, z_1, w_1, ..., z_{N-1}, w_{N-1}, z_N].
+Constraint vector per stage: dynamics (11 rows) then rate (2 rows) then obstacles (M rows).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from planner.config import PlannerConfig
+from planner.model import NU, NX, euler_ca
+
+logger = logging.getLogger(__name__)
+
+NZ = NX + NU  # augmented state
+NW = NU + 1  # input + slack
+DIST_EPS_M2 = 1e-8
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Index bookkeeping of the stacked variable and constraint vectors."""
+
+    n: int  # horizon
+    m: int  # obstacle slots
+
+    @property
+    def n_var(self) -> int:
+        return self.n * (NZ + NW) + NZ
+
+    @property
+    def ng_stage(self) -> int:
+        return 2 + self.m
+
+    @property
+    def n_con(self) -> int:
+        return self.n * (NZ + self.ng_stage)
+
+    def z_idx(self, k: int) -> int:
+        return k * (NZ + NW)
+
+    def w_idx(self, k: int) -> int:
+        return k * (NZ + NW) + NZ
+
+    def split(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Stacked vector -> (z[N+1, 11], w[N, 4])."""
+        v = np.asarray(v, dtype=float).ravel()
+        body = v[: self.n * (NZ + NW)].reshape(self.n, NZ + NW)
+        z = np.vstack([body[:, :NZ], v[-NZ:][None, :]])
+        return z, body[:, NZ:]
+
+    def stack(self, z: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """(z[N+1, 11], w[N, 4]) -> stacked vector."""
+        body = np.hstack([z[:-1], w])
+        return np.concatenate([body.ravel(), z[-1]])
+
+
+class Problem:
+    """Symbolic NMPC: cost, constraints and their bounds as functions of runtime parameters.
+
+    Parameters (all numeric at solve time): x0[8], u_prev[3], x_ref[8], centres c[N, 3M]
+    and clearances r[N, M] for prediction steps j = 1..N, active[M] in {0, 1}.
+    """
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        self.cfg = cfg
+        n, m = cfg.horizon_steps, cfg.max_obstacles
+        self.layout = Layout(n, m)
+        lay = self.layout
+        self.v = ca.SX.sym("v", lay.n_var)
+        self.n_p = 2 * NX + NU + n * 4 * m + m
+        self.p = ca.SX.sym("p", self.n_p)
+        o = 0
+        self.x0 = self.p[o: o + NX]
+        o += NX
+        self.u_prev = self.p[o: o + NU]
+        o += NU
+        self.x_ref = self.p[o: o + NX]
+        o += NX
+        self.c = ca.reshape(self.p[o: o + n * 3 * m], n, 3 * m)
+        o += n * 3 * m
+        self.r = ca.reshape(self.p[o: o + n * m], n, m)
+        o += n * m
+        self.active = self.p[o: o + m]
+
+        qx = ca.diag(ca.DM(cfg.q_x))
+        qu = ca.diag(ca.DM(cfg.q_u))
+        qdu = ca.diag(ca.DM(cfg.q_du))
+        u_ref = ca.DM(cfg.u_ref)
+        zs = [self.v[lay.z_idx(k): lay.z_idx(k) + NZ] for k in range(n + 1)]
+        ws = [self.v[lay.w_idx(k): lay.w_idx(k) + NW] for k in range(n)]
+        self.zs, self.ws = zs, ws
+
+        cost = 0
+        g_parts, lbg_parts, ubg_parts = [], [], []
+        dmax = ca.DM([cfg.dphi_max_rad, cfg.dtheta_max_rad])
+        inf = ca.inf
+        for k in range(n):
+            x, up = zs[k][:NX], zs[k][NX:]
+            u, s = ws[k][:NU], ws[k][NU]
+            ex = x - self.x_ref
+            eu = u - u_ref
+            du = u - up
+            cost += ca.bilin(qx, ex, ex) + ca.bilin(qu, eu, eu) + ca.bilin(qdu, du, du)
+            cost += cfg.slack_weight_lin * s + cfg.slack_weight_quad * s * s
+            # dynamics first (fatrop / HPIPM stage order): z_{k+1} - F(z_k, w_k) = 0
+            g_parts.append(zs[k + 1] - ca.vertcat(euler_ca(x, u, cfg=cfg), u))
+            lbg_parts.append(ca.DM.zeros(NZ))
+            ubg_parts.append(ca.DM.zeros(NZ))
+            # rate limit on phi_ref, theta_ref
+            g_parts.append(u[1:3] - up[1:3])
+            lbg_parts.append(-dmax)
+            ubg_parts.append(dmax)
+            if m:
+                p_next = x[0:3] + cfg.ts_s * x[3:6]
+                for i in range(m):
+                    ci = self.c[k, 3 * i: 3 * i + 3].T
+                    d = p_next - ci
+                    g_parts.append(ca.sqrt(ca.dot(d, d) + DIST_EPS_M2) + s)
+                    lbg_parts.append(ca.if_else(self.active[i] > 0.5, self.r[k, i], -inf))
+                    ubg_parts.append(inf)
+        ex = zs[n][:NX] - self.x_ref
+        cost += ca.bilin(qx, ex, ex)
+        self.cost = cost
+        self.g = ca.vertcat(*g_parts)
+        self.lbg = ca.vertcat(*lbg_parts)
+        self.equality = ([True] * NZ + [False] * lay.ng_stage) * n
+        self.ubg = ca.vertcat(*ubg_parts)
+
+        # variable bounds: z_0 = [x0, u_prev]; u_k in the box; s_k >= 0; other states free
+        lbx = [ca.vertcat(self.x0, self.u_prev)]
+        ubx = [ca.vertcat(self.x0, self.u_prev)]
+        u_lo = ca.DM([*list(cfg.u_min), 0.0])
+        u_hi = ca.DM([*list(cfg.u_max), inf])
+        for _ in range(n):
+            lbx += [u_lo, -inf * ca.DM.ones(NZ)]
+            ubx += [u_hi, inf * ca.DM.ones(NZ)]
+        self.lbx = ca.vertcat(*lbx)
+        self.ubx = ca.vertcat(*ubx)
+
+    def bounds_function(self) -> ca.Function:
+        """(p) -> (lbx, ubx, lbg, ubg)."""
+        return ca.Function("bounds", [self.p], [self.lbx, self.ubx, self.lbg, self.ubg],
+                           ["p"], ["lbx", "ubx", "lbg", "ubg"])
+
+    def evaluate_function(self) -> ca.Function:
+        """(v, p) -> (u_traj[N*3], x_roll[(N+1)*8], clearance violation, rate violation, cost).
+
+        x_roll is the forward-Euler rollout of the plan's inputs from x0 (what the plan
+        really predicts); violations are measured on it against the exact spheres.
+        """
+        cfg, lay = self.cfg, self.layout
+        n, m = lay.n, lay.m
+        us = [self.ws[k][:NU] for k in range(n)]
+        x = self.x0
+        xs = [x]
+        viol = ca.SX(0)
+        for k in range(n):
+            x = euler_ca(x, us[k], cfg=cfg)
+            xs.append(x)
+            for i in range(m):
+                d = x[0:3] - self.c[k, 3 * i: 3 * i + 3].T
+                dist = ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+                viol = ca.fmax(viol, self.active[i] * (self.r[k, i] - dist))
+        rate = ca.SX(0)
+        up = self.u_prev
+        dmax = ca.DM([cfg.dphi_max_rad, cfg.dtheta_max_rad])
+        for k in range(n):
+            rate = ca.fmax(rate, ca.mmax(ca.fabs(us[k][1:3] - up[1:3]) - dmax))
+            up = us[k]
+        return ca.Function(
+            "evaluate", [self.v, self.p],
+            [ca.vertcat(*us), ca.vertcat(*xs), viol, rate, self.cost],
+            ["v", "p"], ["u", "x", "viol", "rate", "cost"])
+
+    def pack(self, x0: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray, c: np.ndarray,
+             r: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """Numeric parameter vector (casadi's column-major order for the matrices)."""
+        return np.concatenate([x0, u_prev, x_ref, c.ravel(order="F"), r.ravel(order="F"), act])
+
+    def pack_obstacles(self, obs_pos_m: np.ndarray, clearance_m: np.ndarray,
+                       active: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Validated arrays (slots, N+1, ...) -> (c[N, 3M], r[N, M], active[M]) for j = 1..N.
+
+        Inactive slots are replaced by harmless values, so their content never matters.
+        """
+        m = self.cfg.max_obstacles
+        n = self.cfg.horizon_steps
+        c = np.zeros((n, 3 * m))
+        r = np.zeros((n, m))
+        act = np.zeros(m)
+        k = obs_pos_m.shape[0]
+        for i in range(k):
+            if active[i]:
+                c[:, 3 * i: 3 * i + 3] = obs_pos_m[i, 1:, :]
+                r[:, i] = clearance_m[i, 1:]
+                act[i] = 1.0
+        return c, r, act
