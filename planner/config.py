@@ -44,7 +44,7 @@ class PlannerConfig:
     slack_weight_lin: float = 1.0e4
     slack_weight_quad: float = 1.0e4
     # SQP real-time iteration: extra iterations when the predicted clearance is violated.
-    rti_max_iterations: int = 2
+    rti_max_iterations: int = 4
     rti_violation_tol_m: float = 1.0e-4
     rti_fresh_qp: bool = False
     hpipm_mode: str = "speed"

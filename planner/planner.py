@@ -56,12 +56,16 @@ def _as_array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
 
 
 class Planner:
-    """NMPC of Lindqvist et al. (2020); built, compiled and exercised once in __init__."""
+    """NMPC of Lindqvist et al. (2020); built, compiled and exercised once in __init__.
+
+    backends: optional ready-made back-ends (sharing one Problem), tried in order; by
+    default config.backend followed by config.fallback_backends.
+    """
 
     def __init__(self, config: PlannerConfig | None = None, *,
                  backends: list[Backend] | None = None) -> None:
         self.cfg = cfg = config or PlannerConfig()
-        self.problem = Problem(cfg)
+        self.problem = backends[0].problem if backends else Problem(cfg)
         self.layout = self.problem.layout
         if backends is None:
             primary = DEFAULT_BACKEND if cfg.backend == "auto" else cfg.backend

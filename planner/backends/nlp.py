@@ -110,7 +110,7 @@ class IpoptBackend(_NlpBackend):
             "expand": True,
             "print_time": False,
             "ipopt": {"print_level": 0, "sb": "yes", "max_iter": self.cfg.nlp_max_iter,
-                      "tol": self.cfg.nlp_tol, "max_wall_time": self.cfg.deadline_ms / 1e3,
+                      "tol": self.cfg.nlp_tol, "max_wall_time": 0.9 * self.cfg.deadline_ms / 1e3,
                       "warm_start_init_point": "yes", "mu_init": 1e-2,
                       "linear_solver": "mumps"},
         }

@@ -1,0 +1,241 @@
+"""Planner behaviour: hover, limits, the projectile run, fallbacks and input validation."""
+
+import numpy as np
+import pytest
+
+from planner import Planner, PlannerConfig
+from planner.backends.base import Backend
+from planner.backends.rti import SqpRtiHpipm
+from planner.bench import R_OBS_M, closed_loop, obstacle_positions
+from planner.model import rk4_np
+from planner.problem import Problem
+
+CFG = PlannerConfig()
+N, M = CFG.horizon_steps, CFG.max_obstacles
+HOVER_X = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+U_MIN, U_MAX = np.array(CFG.u_min), np.array(CFG.u_max)
+DMAX = np.array([CFG.dphi_max_rad, CFG.dtheta_max_rad])
+TOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def planner() -> Planner:
+    return Planner(CFG)
+
+
+def no_obstacles():
+    return np.zeros((M, N + 1, 3)), np.zeros((M, N + 1)), np.zeros(M, dtype=bool)
+
+
+def assert_valid(plan, u_prev):
+    assert np.all(np.isfinite(plan.u0)) and np.all(np.isfinite(plan.u_traj))
+    assert np.all(np.isfinite(plan.x_traj))
+    assert plan.u_traj.shape == (N, 3) and plan.x_traj.shape == (N + 1, 8)
+    assert np.all(plan.u_traj >= U_MIN - TOL) and np.all(plan.u_traj <= U_MAX + TOL)
+    np.testing.assert_array_equal(plan.u0, plan.u_traj[0])
+    assert np.all(np.abs(plan.u0[1:] - u_prev[1:]) <= DMAX + TOL)
+    steps = np.abs(np.diff(plan.u_traj[:, 1:], axis=0))
+    assert np.all(steps <= DMAX + 1e-6)
+
+
+def test_no_obstacle_converges_to_hover(planner):
+    planner.reset()
+    x = np.array([0.4, -0.3, 0.7, 0.2, 0.0, -0.1, 0.05, -0.05])
+    u_prev = np.array(CFG.u_ref)
+    for _ in range(120):
+        plan = planner.solve(x, u_prev, HOVER_X, *no_obstacles())
+        assert plan.ok, plan.status
+        assert_valid(plan, u_prev)
+        for _ in range(10):
+            x = rk4_np(x, plan.u0, 0.005, cfg=CFG)
+        u_prev = np.array(plan.u0)
+    np.testing.assert_allclose(plan.u0, CFG.u_ref, atol=2e-3)
+    np.testing.assert_allclose(x[:3], HOVER_X[:3], atol=2e-2)
+    assert plan.max_clearance_violation_m == 0.0
+
+
+def test_hover_plan_at_rest_is_hover(planner):
+    planner.reset()
+    plan = planner.solve(HOVER_X, np.array(CFG.u_ref), HOVER_X, *no_obstacles())
+    np.testing.assert_allclose(plan.u_traj, np.tile(CFG.u_ref, (N, 1)), atol=1e-6)
+    np.testing.assert_allclose(plan.x_traj, np.tile(HOVER_X, (N + 1, 1)), atol=1e-6)
+    assert plan.backend == "sqp_rti_hpipm" and plan.status == "ok"
+
+
+def test_far_goto_respects_box_and_rate_limits(planner):
+    planner.reset()
+    x, u_prev = HOVER_X.copy(), np.array(CFG.u_ref)
+    ref = np.array([4.0, -3.0, 2.5, 0, 0, 0, 0, 0])
+    saturated = False
+    for _ in range(40):
+        plan = planner.solve(x, u_prev, ref, *no_obstacles())
+        assert_valid(plan, u_prev)
+        saturated |= bool(np.any(np.abs(plan.u_traj[:, 1:]) > 0.35 - 1e-6))
+        for _ in range(10):
+            x = rk4_np(x, plan.u0, 0.005, cfg=CFG)
+        u_prev = np.array(plan.u0)
+    assert saturated  # the limits were actually in play
+
+
+def test_projectile_run_clears_every_sphere(planner):
+    run = closed_loop(planner, 2)
+    assert run["min_distance_m"] >= R_OBS_M
+    assert max(run["viol"]) <= 1e-3
+    assert max(run["rate"]) <= 1e-9
+    assert all(s == "ok" for s in run["statuses"])
+
+
+def test_predicted_trajectory_clears_spheres(planner):
+    planner.reset()
+    j = np.arange(N + 1)
+    obs, clr, act = no_obstacles()
+    obs[0] = obstacle_positions(j * CFG.ts_s, 1, CFG.gravity_m_s2)[0]
+    clr[0] = R_OBS_M + CFG.safety_radius_max_m * j / N
+    act[0] = True
+    plan = planner.solve(HOVER_X, np.array(CFG.u_ref), HOVER_X, obs, clr, act)
+    d = np.linalg.norm(plan.x_traj[1:, :3] - obs[0, 1:], axis=1) - clr[0, 1:]
+    assert plan.ok and np.min(d) >= -1e-4
+    assert plan.max_clearance_violation_m == pytest.approx(max(0.0, -np.min(d)), abs=1e-9)
+
+
+def test_inactive_slots_are_ignored_even_if_garbage(planner):
+    planner.reset()
+    obs, clr, act = no_obstacles()
+    obs[3] = np.nan
+    clr[3] = -5.0
+    plan = planner.solve(HOVER_X, np.array(CFG.u_ref), HOVER_X, obs, clr, act)
+    assert plan.ok
+    np.testing.assert_allclose(plan.u0, CFG.u_ref, atol=1e-6)
+
+
+def test_fewer_slots_than_max_are_accepted(planner):
+    planner.reset()
+    plan = planner.solve(HOVER_X, np.array(CFG.u_ref), HOVER_X, np.zeros((0, N + 1, 3)),
+                         np.zeros((0, N + 1)), np.zeros(0, dtype=bool))
+    assert plan.ok
+
+
+def test_u_prev_outside_box_still_gives_valid_u0(planner):
+    planner.reset()
+    u_prev = np.array([20.0, 0.9, -0.9])
+    plan = planner.solve(HOVER_X, u_prev, HOVER_X, *no_obstacles())
+    assert_valid(plan, np.clip(u_prev, U_MIN, U_MAX))
+
+
+def test_wild_state_is_clipped_not_raised(planner):
+    planner.reset()
+    x = np.array([0, 0, 1, 60.0, 0, 0, 2.5, -2.5])
+    plan = planner.solve(x, np.array(CFG.u_ref), HOVER_X, *no_obstacles())
+    assert_valid(plan, np.array(CFG.u_ref))
+    assert planner.stats["state_clipped"] >= 1
+
+
+# ----------------------------------------------------------------- failures
+class Raising(Backend):
+    name = "raising"
+
+    def solve(self, v_guess, p, budget_ms, shift_duals):
+        raise RuntimeError("numerical trouble")
+
+
+class NanBackend(SqpRtiHpipm):
+    name = "nan"
+
+    def solve(self, v_guess, p, budget_ms, shift_duals):
+        res = super().solve(v_guess, p, budget_ms, shift_duals)
+        return self.result(np.full_like(res.v, np.nan), p, True, "ok", 1)
+
+
+@pytest.fixture(scope="module")
+def problem() -> Problem:
+    return Problem(CFG)
+
+
+def _run_short(pl, steps=6):
+    x, u_prev = HOVER_X.copy(), np.array([9.0, 0.1, -0.1])
+    j = np.arange(N + 1)
+    obs, clr, act = no_obstacles()
+    clr[0] = R_OBS_M + CFG.safety_radius_max_m * j / N
+    act[0] = True
+    plans = []
+    for k in range(steps):
+        obs[0] = obstacle_positions(k * CFG.ts_s + j * CFG.ts_s, 1, CFG.gravity_m_s2)[0]
+        plan = pl.solve(x, u_prev, HOVER_X, obs, clr, act)
+        assert_valid(plan, u_prev)
+        plans.append(plan)
+        x = rk4_np(x, plan.u0, CFG.ts_s, cfg=CFG)
+        u_prev = np.array(plan.u0)
+    return plans
+
+
+def test_raising_backend_falls_back_to_shifted_plan(problem):
+    pl = Planner(CFG, backends=[Raising(CFG, problem)])
+    plans = _run_short(pl)
+    assert all(not p.ok and p.status.startswith("fallback:shifted:") for p in plans)
+    assert all(p.backend == "shifted" for p in plans)
+    assert pl.stats["exceptions"] == len(plans)
+
+
+def test_nan_backend_never_returns_nan(problem):
+    pl = Planner(CFG, backends=[NanBackend(CFG, problem)])
+    plans = _run_short(pl, 3)
+    assert all(p.status.startswith("fallback:shifted:nan") for p in plans)
+
+
+def test_failing_primary_falls_back_to_next_backend(problem):
+    from planner.backends.nlp import IpoptBackend
+    cfg = PlannerConfig(deadline_ms=2000.0)  # ipopt needs more than 40 ms from a cold start
+    pl = Planner(cfg, backends=[Raising(cfg, problem), IpoptBackend(cfg, problem)])
+    plans = _run_short(pl, 3)
+    assert all(p.status.startswith("fallback:ipopt:") and p.backend == "ipopt" for p in plans)
+    assert all(not p.ok for p in plans)
+
+
+def test_tiny_deadline_is_flagged_and_valid(problem):
+    cfg = PlannerConfig(deadline_ms=1e-3)
+    pl = Planner(cfg, backends=[SqpRtiHpipm(cfg, problem)])
+    plans = _run_short(pl, 4)
+    assert all(p.status == "late" and not p.ok for p in plans)
+    assert all(p.solve_ms > cfg.deadline_ms for p in plans)
+
+
+# ----------------------------------------------------------------- bad input
+def _args():
+    obs, clr, act = no_obstacles()
+    return dict(x=HOVER_X.copy(), u_prev=np.array(CFG.u_ref), x_ref=HOVER_X.copy(),
+                obs_pos_m=obs, clearance_m=clr, active=act)
+
+
+def _bad(field, value):
+    a = _args()
+    a[field] = value
+    return a
+
+
+def _active_with(field, value):
+    a = _args()
+    a["active"][0] = True
+    a["clearance_m"][0] = 0.5
+    a[field][0, 5] = value
+    return a
+
+
+@pytest.mark.parametrize(("field", "kwargs"), [
+    ("x", _bad("x", np.zeros(7))),
+    ("x", _bad("x", np.array([0, 0, np.nan, 0, 0, 0, 0, 0]))),
+    ("u_prev", _bad("u_prev", np.array([9.81, np.inf, 0]))),
+    ("x_ref", _bad("x_ref", np.zeros((8, 1)))),
+    ("obs_pos_m", _bad("obs_pos_m", np.zeros((M, N, 3)))),
+    ("obs_pos_m", _bad("obs_pos_m", np.zeros((M + 1, N + 1, 3)))),
+    ("clearance_m", _bad("clearance_m", np.zeros((M, N)))),
+    ("active", _bad("active", np.zeros(M - 1, dtype=bool))),
+    ("active", _bad("active", np.full(M, 0.5))),
+    ("obs_pos_m", _active_with("obs_pos_m", np.nan)),
+    ("clearance_m", _active_with("clearance_m", -0.1)),
+    ("clearance_m", _active_with("clearance_m", np.inf)),
+])
+def test_bad_input_raises_value_error_naming_the_field(planner, field, kwargs):
+    before = planner.stats["solves"]
+    with pytest.raises(ValueError, match=field):
+        planner.solve(**kwargs)
+    assert planner.stats["solves"] == before
