@@ -46,7 +46,7 @@ class PlannerConfig:
     # SQP real-time iteration: extra iterations when the predicted clearance is violated.
     rti_max_iterations: int = 4
     rti_violation_tol_m: float = 1.0e-4
-    rti_fresh_qp: bool = False
+    rti_margin_m: float = 0.01
     hpipm_mode: str = "speed"
     hpipm_iter_max: int = 50
     qp_inf: float = 1.0e3
@@ -90,6 +90,7 @@ class PlannerConfig:
                      "max_speed_m_s", "rti_violation_tol_m"):
             finite_pos(name)
         finite_pos("safety_radius_max_m", allow_zero=True)
+        finite_pos("rti_margin_m", allow_zero=True)
         for name, n in (("drag_1_s", 3), ("q_x", 8), ("q_u", 3), ("q_du", 3), ("u_min", 3),
                         ("u_max", 3)):
             v = getattr(self, name)

@@ -21,10 +21,14 @@ class Buffered:
 
     casadi converts numpy arguments element by element on every ordinary call; its buffer
     interface binds the memory once. Inputs may be shared with another Buffered's outputs.
+    Conic solvers write their results only if the result pointers are bound again before
+    every call (rebind_outputs=True).
     """
 
-    def __init__(self, f: ca.Function, inputs: dict[int, np.ndarray] | None = None) -> None:
+    def __init__(self, f: ca.Function, inputs: dict[int, np.ndarray] | None = None,
+                 rebind_outputs: bool = False) -> None:
         self.f = f
+        self.rebind_outputs = rebind_outputs
         self.buf, self._trigger = f.buffer()
         inputs = inputs or {}
         self.ins = []
@@ -44,8 +48,15 @@ class Buffered:
             self.outs.append(a)
 
     def __call__(self) -> list[np.ndarray]:
+        if self.rebind_outputs:  # conic plugins drop the result pointers after a call
+            for i, a in enumerate(self.outs):
+                self.buf.set_res(i, memoryview(a))
         self._trigger()
         return self.outs
+
+    def stats(self) -> dict:
+        """Solver statistics of the last call (return_status, iter_count, ...)."""
+        return dict(self.buf.stats())
 
 
 @dataclass

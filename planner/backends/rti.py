@@ -1,31 +1,85 @@
 """SQP real-time iteration; each QP solved by HPIPM through casadi.conic.
 
 Per iteration: linearise the stage-local problem at the current guess (one casadi
-Function), solve the structured QP in the deviations (HPIPM, N stages of 11 states and
-4 inputs), check the QP's KKT residuals (HPIPM's speed mode can stop at its iteration
-limit with a wrong answer), and take the full step. The sphere constraint is linearised
-as the tangent half-space at the guess, which lies in the feasible side of the sphere;
-its slack keeps the QP feasible. A further iteration runs only while the plan's rollout
-still violates a sphere by more than rti_violation_tol_m.
+Function), solve the structured QP in the deviations (HPIPM: N stages of 11 states and
+4 inputs), check HPIPM's return status, and take the full step. The sphere constraint is
+linearised as the tangent half-space at the guess; it lies in the feasible side of the
+sphere, and its slack keeps the QP feasible. A further iteration runs only while the
+rollout of the plan still violates a sphere by more than rti_violation_tol_m.
+
+The QP is built for several slot counts (1, 2, 4, ... max_obstacles): active obstacles
+are packed into the smallest variant that holds them, so inactive slots cost nothing.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 
 import casadi as ca
 import numpy as np
 
 from planner.backends.base import Backend, BackendResult, Buffered
 from planner.config import PlannerConfig
+from planner.model import NU, NX
 from planner.problem import NW, NZ, Problem
 
 logger = logging.getLogger(__name__)
 
-PRIMAL_TOL = 1e-6
+# Bounds equal to +-inf are masked out by the HPIPM interface on its first call, so a row
+# that switches between inactive and active keeps a finite (never binding) bound.
 INACTIVE_BOUND = 50.0
-STATIONARITY_TOL = 1e-4
+HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
+
+
+def slot_variants(max_obstacles: int) -> tuple[int, ...]:
+    """Slot counts a QP is built for: powers of two below max_obstacles, and max itself."""
+    out, k = [], 1
+    while k < max_obstacles:
+        out.append(k)
+        k *= 2
+    out.append(max_obstacles)
+    return tuple(out)
+
+
+class _Variant:
+    """Linearisation, QP and rollout for one slot count."""
+
+    def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
+        self.problem = problem
+        lay = problem.layout
+        n, m = lay.n, lay.m
+        v, p = problem.v, problem.p
+        hess, grad = ca.hessian(problem.cost, v)
+        jac = ca.jacobian(problem.g, v)
+        hess_dm = ca.Function("h", [v, p], [hess])(np.zeros(lay.n_var), np.zeros(problem.n_p))
+        inf = cfg.qp_inf
+        # obstacle rows get a small margin for the linearisation error of the dynamics
+        margin = ca.DM(([0.0] * (NZ + 2) + [cfg.rti_margin_m] * m) * n)
+        lba = ca.fmax(problem.lbg + margin - problem.g, -INACTIVE_BOUND)
+        uba = ca.fmin(problem.ubg - problem.g, inf)
+        lbx = ca.fmax(problem.lbx - v, -inf)
+        ubx = ca.fmin(problem.ubx - v, inf)
+        lin = ca.Function(f"rti_lin_{m}", [v, p], [grad, jac, lba, uba, lbx, ubx])
+        opts = {
+            "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
+            "inf": inf, "error_on_fail": False, "print_time": False,
+            "hpipm": {"mode": cfg.hpipm_mode, "iter_max": cfg.hpipm_iter_max,
+                      "warm_start": 0},
+        }
+        qp = ca.conic(f"rti_qp_{m}", "hpipm", {"h": hess.sparsity(), "a": jac.sparsity()},
+                      opts)
+        self.lin = Buffered(lin)
+        g_a, a_a, lba_a, uba_a, lbx_a, ubx_a = self.lin.outs
+        names = qp.name_in()
+        h_arr = np.array(hess_dm.nonzeros(), dtype=float)
+        ins = {names.index("h"): h_arr, names.index("g"): g_a, names.index("a"): a_a,
+               names.index("lba"): lba_a, names.index("uba"): uba_a,
+               names.index("lbx"): lbx_a, names.index("ubx"): ubx_a}
+        self.qp = Buffered(qp, ins, rebind_outputs=True)
+        self.dv = self.qp.outs[qp.name_out().index("x")]
+        self.eval = Buffered(problem.evaluate_function())
 
 
 class SqpRtiHpipm(Backend):
@@ -35,113 +89,86 @@ class SqpRtiHpipm(Backend):
 
     def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
         super().__init__(cfg, problem)
-        lay = self.layout
-        n, m = lay.n, lay.m
-        v, p = problem.v, problem.p
-        hess, grad = ca.hessian(problem.cost, v)
-        jac = ca.jacobian(problem.g, v)
-        hess_dm = ca.Function("h", [v, p], [hess])(np.zeros(lay.n_var), np.zeros(problem.n_p))
-        self._hess_sp = hess.sparsity()
-        self._jac_sp = jac.sparsity()
-        inf = cfg.qp_inf
-        # Bounds equal to +-inf are masked out by the HPIPM interface once and for all, so a
-        # row switching between inactive and active (an obstacle slot) keeps a finite bound.
-        lba = ca.fmax(problem.lbg - problem.g, -INACTIVE_BOUND)
-        uba = ca.fmin(problem.ubg - problem.g, inf)
-        lbx = ca.fmax(problem.lbx - v, -inf)
-        ubx = ca.fmin(problem.ubx - v, inf)
-        lin = ca.Function("rti_lin", [v, p], [grad, jac, lba, uba, lbx, ubx])
-        # KKT check of the QP solution: 0 = H dv + g + A' lam_a + lam_x, primal feasibility
-        dv = ca.SX.sym("dv", lay.n_var)
-        lam_a = ca.SX.sym("lam_a", lay.n_con)
-        lam_x = ca.SX.sym("lam_x", lay.n_var)
-        g_s = ca.SX.sym("g", lay.n_var)
-        a_nz = ca.SX.sym("a", self._jac_sp.nnz())
-        lba_s, uba_s = ca.SX.sym("lba", lay.n_con), ca.SX.sym("uba", lay.n_con)
-        lbx_s, ubx_s = ca.SX.sym("lbx", lay.n_var), ca.SX.sym("ubx", lay.n_var)
-        a_mat = ca.SX(self._jac_sp, a_nz)
-        h_mat = ca.DM(hess_dm)
-        stat = ca.mmax(ca.fabs(ca.mtimes(h_mat, dv) + g_s + ca.mtimes(a_mat.T, lam_a) + lam_x))
-        av = ca.mtimes(a_mat, dv)
-        prim = ca.mmax(ca.vertcat(ca.fmax(lba_s - av, 0), ca.fmax(av - uba_s, 0),
-                                  ca.fmax(lbx_s - dv, 0), ca.fmax(dv - ubx_s, 0)))
-        kkt = ca.Function("rti_kkt", [dv, lam_a, lam_x, g_s, a_nz, lba_s, uba_s, lbx_s, ubx_s],
-                          [prim, stat])
-        opts = {
-            "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
-            "inf": inf, "error_on_fail": False, "print_time": False,
-            "hpipm": {"mode": cfg.hpipm_mode, "iter_max": cfg.hpipm_iter_max,
-                      "warm_start": 0},
-        }
-        qp = ca.conic("rti_qp", "hpipm", {"h": self._hess_sp, "a": self._jac_sp}, opts)
+        self.variants: dict[int, _Variant] = {}
+        for k in slot_variants(cfg.max_obstacles):
+            sub = problem if k == cfg.max_obstacles else Problem(replace(cfg, max_obstacles=k))
+            self.variants[k] = _Variant(cfg, sub)
+        self.qp_failures = 0
 
-        self._lin = Buffered(lin)
-        g_a, a_a, lba_a, uba_a, lbx_a, ubx_a = self._lin.outs
-        names = qp.name_in()
-        h_arr = np.array(hess_dm.nonzeros(), dtype=float)
-        ins = {names.index("h"): h_arr, names.index("g"): g_a, names.index("a"): a_a,
-               names.index("lba"): lba_a, names.index("uba"): uba_a,
-               names.index("lbx"): lbx_a, names.index("ubx"): ubx_a}
-        self._qp_fn, self._qp_ins = qp, ins
-        self._qp = Buffered(qp, ins)
-        out_names = qp.name_out()
-        self._qp_out = [out_names.index(k) for k in ("x", "lam_a", "lam_x")]
-        self._dv = np.zeros(lay.n_var)
-        self._qlam_a = np.zeros(lay.n_con)
-        self._qlam_x = np.zeros(lay.n_var)
-        self._kkt = Buffered(kkt, {0: self._dv, 1: self._qlam_a, 2: self._qlam_x, 3: g_a,
-                                   4: a_a, 5: lba_a, 6: uba_a, 7: lbx_a, 8: ubx_a})
-        self.fresh_qp_calls = 0
+    def _compact(self, p: np.ndarray) -> tuple[_Variant, np.ndarray]:
+        """Pick the smallest variant holding every active slot; pack p for it."""
+        n, m = self.layout.n, self.layout.m
+        o = 2 * NX + NU
+        act = p[o + 4 * n * m:]
+        idx = np.flatnonzero(act > 0.5)
+        k = next(s for s in self.variants if s >= idx.size)
+        var = self.variants[k]
+        if k == m:
+            return var, p
+        c = p[o: o + 3 * n * m].reshape(3 * m, n)  # column-major (n, 3m) -> rows = columns
+        r = p[o + 3 * n * m: o + 4 * n * m].reshape(m, n)
+        cols = (3 * idx[:, None] + np.arange(3)).ravel()
+        c_k = np.zeros((3 * k, n))
+        c_k[: cols.size] = c[cols]
+        r_k = np.zeros((k, n))
+        r_k[: idx.size] = r[idx]
+        a_k = np.zeros(k)
+        a_k[: idx.size] = 1.0
+        return var, np.concatenate([p[:o], c_k.ravel(), r_k.ravel(), a_k])
 
-    def _solve_qp(self, fresh: bool) -> None:
-        """Run HPIPM; a fresh solver memory when asked (the interface keeps state across
-        calls that can stall the next solve when the active set changes)."""
-        if fresh:
-            self._qp = Buffered(self._qp_fn, self._qp_ins)
-            self.fresh_qp_calls += 1
-        outs = self._qp()
-        np.copyto(self._dv, outs[self._qp_out[0]])
-        np.copyto(self._qlam_a, outs[self._qp_out[1]])
-        np.copyto(self._qlam_x, outs[self._qp_out[2]])
-
-    def _iterate(self, v: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, bool, str]:
-        self._lin.ins[0][:] = v
-        self._lin.ins[1][:] = p
-        self._lin()
-        scale = 1.0 + float(np.max(np.abs(self._lin.outs[0])))
-        reason = "qp"
-        for attempt in range(2):
-            self._solve_qp(fresh=self.cfg.rti_fresh_qp or attempt > 0)
-            prim, stat = self._kkt()
-            dv = self._dv
-            if not np.all(np.isfinite(dv)):
-                reason = "qp_nan"
-            elif prim[0] > PRIMAL_TOL or stat[0] > STATIONARITY_TOL * scale:
-                reason = f"qp_kkt(prim={prim[0]:.1e},stat={stat[0]:.1e})"
-            else:
-                return v + dv, True, "ok"
-        return v, False, reason
+    def _iterate(self, var: _Variant, v: np.ndarray, p: np.ndarray
+                 ) -> tuple[np.ndarray, bool, str, int]:
+        var.lin.ins[0][:] = v
+        var.lin.ins[1][:] = p
+        var.lin()
+        var.qp()
+        st = var.qp.stats()
+        status = int(st.get("return_status", -1))
+        qp_iter = int(st.get("iter_count", 0))
+        dv = var.dv
+        if status != 0 or not np.all(np.isfinite(dv)):
+            self.qp_failures += 1
+            return v, False, f"qp_{HPIPM_STATUS.get(status, status)}", qp_iter
+        return v + dv, True, "ok", qp_iter
 
     def solve(self, v_guess: np.ndarray, p: np.ndarray, budget_ms: float,
               shift_duals: bool) -> BackendResult:
         t0 = time.perf_counter()
+        var, p_k = self._compact(p)
         v = np.asarray(v_guess, dtype=float).copy()
-        it = 0
-        ok, reason = False, "not_run"
-        res = None
+        it = qp_iters = 0
+        best: BackendResult | None = None
+        reason = "not_run"
         while it < self.cfg.rti_max_iterations:
-            v_new, ok, reason = self._iterate(v, p)
+            v_new, ok, reason, n_qp = self._iterate(var, v, p_k)
             it += 1
+            qp_iters += n_qp
             if not ok:
                 break
             v = v_new
-            res = self.result(v, p, True, "ok", it)
-            if res.max_clearance_violation_m <= self.cfg.rti_violation_tol_m:
+            best = self._result(var, v, p_k, qp_iters)
+            if best.max_clearance_violation_m <= self.cfg.rti_violation_tol_m:
                 break
-            if (time.perf_counter() - t0) * 1e3 * (it + 1) / it > budget_ms:
+            elapsed = (time.perf_counter() - t0) * 1e3
+            if elapsed * (it + 1) / it > budget_ms:
                 break
-        if res is None or (not ok and it == 1):
-            return self.result(v, p, False, reason, it)
-        if not ok:
-            res.reason = f"ok(after {reason})"
+        if best is None:
+            return self._result(var, v, p_k, qp_iters, ok=False, reason=reason)
+        if reason != "ok":
+            best.reason = f"ok({reason} in iteration {it})"
+        return best
+
+    def _result(self, var: _Variant, v: np.ndarray, p: np.ndarray, iters: int,
+                ok: bool = True, reason: str = "ok") -> BackendResult:
+        var.eval.ins[0][:] = v
+        var.eval.ins[1][:] = p
+        u, x, viol, rate, cost = var.eval()
+        n = self.layout.n
+        res = BackendResult(v=v.copy(), u_traj=u.reshape(n, NU).copy(),
+                            x_traj=x.reshape(n + 1, NX).copy(), ok=ok, reason=reason,
+                            iterations=iters, cost=float(cost[0]),
+                            max_clearance_violation_m=max(float(viol[0]), 0.0),
+                            max_rate_violation_rad=max(float(rate[0]), 0.0))
+        if not (np.all(np.isfinite(res.v)) and np.isfinite(res.cost)):
+            res.ok, res.reason = False, "nan"
         return res
