@@ -239,3 +239,50 @@ def test_bad_input_raises_value_error_naming_the_field(planner, field, kwargs):
     with pytest.raises(ValueError, match=field):
         planner.solve(**kwargs)
     assert planner.stats["solves"] == before
+
+
+class OutOfBox(SqpRtiHpipm):
+    name = "out_of_box"
+
+    def solve(self, v_guess, p, budget_ms, shift_duals):
+        res = super().solve(v_guess, p, budget_ms, shift_duals)
+        res.u_traj[0] = [20.0, 0.3, -0.3]
+        return res
+
+
+def test_out_of_limits_u0_is_projected_and_flagged(problem):
+    pl = Planner(CFG, backends=[OutOfBox(CFG, problem)])
+    u_prev = np.array(CFG.u_ref)
+    plan = pl.solve(HOVER_X, u_prev, HOVER_X, *no_obstacles())
+    assert plan.status.endswith("+u0_projected") and not plan.ok
+    np.testing.assert_allclose(plan.u0, [U_MAX[0], 0.08, -0.08])
+    assert_valid(plan, u_prev)
+
+
+def test_mismatched_plant_with_latency_and_noise_stays_valid(planner):
+    """Weaker motors, faster attitude loop, one step of latency, noisy state."""
+    from dataclasses import replace
+    plant = replace(CFG, tau_phi_s=0.3, tau_theta_s=0.3, drag_1_s=(0.2, 0.2, 0.3))
+    rng = np.random.default_rng(1)
+    planner.reset()
+    j = np.arange(N + 1)
+    obs, clr, act = no_obstacles()
+    clr[:2] = R_OBS_M + CFG.safety_radius_max_m * j / N
+    act[:2] = True
+    x, u_prev, u_applied = HOVER_X.copy(), np.array(CFG.u_ref), np.array(CFG.u_ref)
+    min_d = np.inf
+    for k in range(60):
+        obs[:2] = obstacle_positions(k * CFG.ts_s + j * CFG.ts_s, 2, CFG.gravity_m_s2)
+        x_meas = x + rng.normal(0, [0.01] * 3 + [0.05] * 3 + [0.01] * 2)
+        plan = planner.solve(x_meas, u_prev, HOVER_X, obs, clr, act)
+        assert_valid(plan, u_prev)
+        for s in range(10):
+            u_eff = u_applied * np.array([0.9, 1.0, 1.0])
+            x = rk4_np(x, u_eff, 0.005, cfg=plant)
+            t = k * CFG.ts_s + (s + 1) * 0.005
+            p_obs = obstacle_positions(np.array([t]), 2, CFG.gravity_m_s2)[:, 0]
+            min_d = min(min_d, float(np.min(np.linalg.norm(p_obs - x[:3], axis=1))))
+        u_applied = np.array(plan.u0)  # applied one step late
+        u_prev = np.array(plan.u0)
+    assert min_d >= R_OBS_M - 0.05
+    assert planner.stats["exceptions"] == 0
