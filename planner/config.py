@@ -47,8 +47,10 @@ class PlannerConfig:
     rti_max_iterations: int = 4
     rti_violation_tol_m: float = 1.0e-4
     rti_margin_m: float = 0.01
+    rti_inside_weight_z: float = 3.0
     hpipm_mode: str = "speed"
     hpipm_iter_max: int = 50
+    hpipm_warm_start: int = 0
     qp_inf: float = 1.0e3
     nlp_max_iter: int = 100
     nlp_tol: float = 1.0e-6
@@ -91,6 +93,7 @@ class PlannerConfig:
             finite_pos(name)
         finite_pos("safety_radius_max_m", allow_zero=True)
         finite_pos("rti_margin_m", allow_zero=True)
+        finite_pos("rti_inside_weight_z")
         for name, n in (("drag_1_s", 3), ("q_x", 8), ("q_u", 3), ("q_du", 3), ("u_min", 3),
                         ("u_max", 3)):
             v = getattr(self, name)

@@ -109,6 +109,7 @@ class Problem:
 
         cost = 0
         g_parts, lbg_parts, ubg_parts = [], [], []
+        self._obstacle_rows: list[int] = []  # index in g_parts of every obstacle row
         dmax = ca.DM([cfg.dphi_max_rad, cfg.dtheta_max_rad])
         inf = ca.inf
         for k in range(n):
@@ -132,12 +133,14 @@ class Problem:
                 for i in range(m):
                     ci = self.c[k, 3 * i: 3 * i + 3].T
                     d = p_next - ci
+                    self._obstacle_rows.append(len(g_parts))
                     g_parts.append(ca.sqrt(ca.dot(d, d) + DIST_EPS_M2) + s)
                     lbg_parts.append(ca.if_else(self.active[i] > 0.5, self.r[k, i], -inf))
                     ubg_parts.append(inf)
         ex = zs[n][:NX] - self.x_ref
         cost += ca.bilin(qx, ex, ex)
         self.cost = cost
+        self._g_parts = g_parts
         self.g = ca.vertcat(*g_parts)
         self.lbg = ca.vertcat(*lbg_parts)
         self.equality = ([True] * NZ + [False] * lay.ng_stage) * n
@@ -153,6 +156,43 @@ class Problem:
             ubx += [u_hi, inf * ca.DM.ones(NZ)]
         self.lbx = ca.vertcat(*lbx)
         self.ubx = ca.vertcat(*ubx)
+
+    def halfspace_g(self, v_bar: ca.SX, inside_weight_z: float) -> ca.SX:
+        """g with every sphere row replaced by the half-space n'(p_{k+1} - c) + s_k.
+
+        n depends on the linearisation point v_bar only (treat it as constant). Outside
+        the sphere n is the tangent normal (p_bar - c)/|p_bar - c|, which makes the row the
+        first-order expansion of the distance. Inside, where the tangent normal says little,
+        n is the offset from the obstacle's path (perpendicular to its velocity) with its
+        vertical part weighted by inside_weight_z: thrust moves the vehicle vertically at
+        once, while sideways motion must wait for the attitude. Any unit n gives a
+        half-space outside the sphere, so the row stays conservative.
+        """
+        cfg, lay = self.cfg, self.layout
+        n, m = lay.n, lay.m
+        parts = list(self._g_parts)
+        row = 0
+        wz = ca.DM([1.0, 1.0, inside_weight_z])
+        for k in range(n):
+            zb = v_bar[lay.z_idx(k): lay.z_idx(k) + NZ]
+            z = self.zs[k]
+            s = self.ws[k][NU]
+            pb_next = zb[0:3] + cfg.ts_s * zb[3:6]
+            p_next = z[0:3] + cfg.ts_s * z[3:6]
+            k0, k1 = max(k - 1, 0), min(k + 1, n - 1)
+            for i in range(m):
+                ci = self.c[k, 3 * i: 3 * i + 3].T
+                vo = self.c[k1, 3 * i: 3 * i + 3].T - self.c[k0, 3 * i: 3 * i + 3].T
+                o_hat = vo / ca.sqrt(ca.dot(vo, vo) + 1e-12)
+                d = pb_next - ci
+                dist = ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+                n_out = d / dist
+                d_perp = (d - ca.dot(d, o_hat) * o_hat) * wz + ca.DM([0.0, 0.0, 1e-4])
+                n_in = d_perp / ca.norm_2(d_perp)
+                nrm = ca.if_else(dist >= self.r[k, i], n_out, n_in)
+                parts[self._obstacle_rows[row]] = ca.dot(nrm, p_next - ci) + s
+                row += 1
+        return ca.vertcat(*parts)
 
     def bounds_function(self) -> ca.Function:
         """(p) -> (lbx, ubx, lbg, ubg)."""

@@ -51,22 +51,25 @@ class _Variant:
         lay = problem.layout
         n, m = lay.n, lay.m
         v, p = problem.v, problem.p
+        v_bar = ca.SX.sym("v_bar", lay.n_var)
+        g_lin = problem.halfspace_g(v_bar, cfg.rti_inside_weight_z)
         hess, grad = ca.hessian(problem.cost, v)
-        jac = ca.jacobian(problem.g, v)
+        jac = ca.jacobian(g_lin, v)
         hess_dm = ca.Function("h", [v, p], [hess])(np.zeros(lay.n_var), np.zeros(problem.n_p))
         inf = cfg.qp_inf
         # obstacle rows get a small margin for the linearisation error of the dynamics
         margin = ca.DM(([0.0] * (NZ + 2) + [cfg.rti_margin_m] * m) * n)
-        lba = ca.fmax(problem.lbg + margin - problem.g, -INACTIVE_BOUND)
-        uba = ca.fmin(problem.ubg - problem.g, inf)
+        lba = ca.fmax(problem.lbg + margin - g_lin, -INACTIVE_BOUND)
+        uba = ca.fmin(problem.ubg - g_lin, inf)
         lbx = ca.fmax(problem.lbx - v, -inf)
         ubx = ca.fmin(problem.ubx - v, inf)
-        lin = ca.Function(f"rti_lin_{m}", [v, p], [grad, jac, lba, uba, lbx, ubx])
+        outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
+        lin = ca.Function(f"rti_lin_{m}", [v, p], outs)
         opts = {
             "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
             "inf": inf, "error_on_fail": False, "print_time": False,
             "hpipm": {"mode": cfg.hpipm_mode, "iter_max": cfg.hpipm_iter_max,
-                      "warm_start": 0},
+                      "warm_start": cfg.hpipm_warm_start},
         }
         qp = ca.conic(f"rti_qp_{m}", "hpipm", {"h": hess.sparsity(), "a": jac.sparsity()},
                       opts)

@@ -85,11 +85,13 @@ def test_projectile_run_clears_every_sphere(planner):
     assert all(s == "ok" for s in run["statuses"])
 
 
-def test_predicted_trajectory_clears_spheres(planner):
+@pytest.mark.parametrize("t0_s", [0.0, 0.2])
+def test_predicted_trajectory_clears_spheres(planner, t0_s):
+    """First plan for the projectile, seen at launch or late (0.55 s before it passes)."""
     planner.reset()
     j = np.arange(N + 1)
     obs, clr, act = no_obstacles()
-    obs[0] = obstacle_positions(j * CFG.ts_s, 1, CFG.gravity_m_s2)[0]
+    obs[0] = obstacle_positions(t0_s + j * CFG.ts_s, 1, CFG.gravity_m_s2)[0]
     clr[0] = R_OBS_M + CFG.safety_radius_max_m * j / N
     act[0] = True
     plan = planner.solve(HOVER_X, np.array(CFG.u_ref), HOVER_X, obs, clr, act)
