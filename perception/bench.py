@@ -1,0 +1,192 @@
+"""Perception benchmark: ``python -m perception.bench --json``.
+
+Seeded synthetic tracks (``perception.synthetic``: quadratic-drag truth, irregular
+30-100 Hz samples, noise, dropouts) through the tracker. Prints one JSON object:
+
+* ``classification[name]``: fraction of samples with the right class after the first M
+  samples, samples from release to the first projectile class (ball tracks), flips
+  (changes away from a right class) and class changes;
+* ``prediction_error_m[name]``: error of the predicted position 1 s and 2 s ahead against
+  the truth, median and max (ball tracks: from release on);
+* ``timing_ms``: update + classify + predict per track and per frame for 1 and 8 tracks
+  (one frame = one sample of every track, then one ``predict`` of all), median and p99;
+* ``tracker``: gated / re-initialised counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import logging
+import os
+import sys
+import time
+
+import numpy as np
+
+from perception.config import TrackerConfig
+from perception.records import Measurement, MotionClass
+from perception.synthetic import SyntheticTrack, all_tracks
+from perception.tracker import Tracker
+
+logger = logging.getLogger(__name__)
+
+HORIZONS_S = (1.0, 2.0)
+
+
+def run_track(tr: SyntheticTrack, cfg: TrackerConfig) -> dict:
+    """Classification and prediction metrics of one synthetic track."""
+    trk = Tracker(cfg)
+    m = cfg.window_m
+    classes: list[MotionClass | None] = []
+    errs: dict[float, list[float]] = {h: [] for h in HORIZONS_S}
+    steps = {h: round(h / cfg.ts_s) for h in HORIZONS_S}
+    for t, p in zip(tr.t_s, tr.pos_m, strict=True):
+        trk.update(Measurement(tr.obstacle_id, float(t), p))
+        track = trk.track(tr.obstacle_id)
+        classes.append(track.motion_class if track is not None else None)
+        if tr.name == "jump" or len(classes) <= m:
+            continue
+        if tr.release_s is not None and t < tr.release_s:
+            continue
+        preds = trk.predict(float(t))
+        if not preds:
+            continue
+        for h in HORIZONS_S:
+            if t + h <= tr.t_end_s and steps[h] <= cfg.horizon_steps:
+                truth = tr.truth_at(t + h)
+                errs[h].append(float(np.linalg.norm(preds[0].pos_m[steps[h]] - truth)))
+    right = [c is lab for c, lab in zip(classes, tr.labels, strict=True)]
+    scored = right[m:]
+    flips = sum(1 for a, b in itertools.pairwise(scored) if a and not b)
+    changes = sum(1 for a, b in itertools.pairwise(classes[m:]) if a is not b)
+    out: dict = {
+        "samples": len(classes),
+        "fraction_correct": round(float(np.mean(scored)), 4) if scored else None,
+        "flips": flips,
+        "class_changes": changes,
+    }
+    if tr.release_s is not None:
+        after = [i for i, t in enumerate(tr.t_s) if t >= tr.release_s]
+        first = next((k + 1 for k, i in enumerate(after)
+                      if classes[i] is MotionClass.PROJECTILE), None)
+        out["samples_to_projectile"] = first
+        flight = [classes[i] for i in after[first - 1:]] if first else []
+        out["flips_after_projectile"] = sum(
+            1 for a, b in itertools.pairwise(flight)
+            if a is MotionClass.PROJECTILE and b is not MotionClass.PROJECTILE)
+    pe = {}
+    for h in HORIZONS_S:
+        e = np.asarray(errs[h])
+        pe[f"{h:g}s"] = ({"median": round(float(np.median(e)), 4),
+                          "max": round(float(e.max()), 4), "n": int(e.size)}
+                         if e.size else None)
+    st = trk.stats
+    return {"class": out, "pred": pe,
+            "tracker": {"gated": st.gated, "reinitialised": st.reinitialised,
+                        "motion_onsets": st.motion_onsets}}
+
+
+def timing(cfg: TrackerConfig, n_tracks: int, seed: int, repeats: int) -> dict:
+    """Per-frame and per-track time of update + classify + predict, in ms."""
+    per_frame: list[float] = []
+    for r in range(repeats):
+        base = all_tracks(seed + 10 * r)
+        tracks = [base[k % len(base)] for k in range(n_tracks)]
+        n = min(len(tr.t_s) for tr in tracks)
+        trk = Tracker(cfg)
+        for i in range(n):
+            t_frame = max(float(tr.t_s[i]) for tr in tracks)
+            ms = [Measurement(200 + k, float(tr.t_s[i]), tr.pos_m[i])
+                  for k, tr in enumerate(tracks)]
+            t0 = time.perf_counter()
+            for meas in ms:
+                trk.update(meas)
+            trk.predict(t_frame)
+            per_frame.append((time.perf_counter() - t0) * 1e3)
+    a = np.asarray(per_frame[n_tracks:])  # drop the creation frame
+    return {
+        "frames": int(a.size),
+        "frame_ms": {"median": round(float(np.median(a)), 4),
+                     "p99": round(float(np.percentile(a, 99)), 4)},
+        "per_track_ms": {"median": round(float(np.median(a)) / n_tracks, 4),
+                         "p99": round(float(np.percentile(a, 99)) / n_tracks, 4)},
+    }
+
+
+def run(seeds: int = 20, seed: int = 0, timing_repeats: int = 5,
+        cfg: TrackerConfig | None = None) -> dict:
+    cfg = cfg or TrackerConfig()
+    per: dict[str, list[dict]] = {}
+    for s in range(seeds):
+        for tr in all_tracks(seed + 100 * s):
+            per.setdefault(tr.name, []).append(run_track(tr, cfg))
+    classification = {}
+    prediction = {}
+    tracker = {}
+    for name, rs in per.items():
+        c = [r["class"] for r in rs]
+        entry = {
+            "fraction_correct_mean": round(float(np.mean([x["fraction_correct"] for x in c])),
+                                           4),
+            "fraction_correct_min": round(float(np.min([x["fraction_correct"] for x in c])), 4),
+            "flips_total": int(sum(x["flips"] for x in c)),
+            "tracks_with_flips": int(sum(1 for x in c if x["flips"] > 0)),
+            "class_changes_total": int(sum(x["class_changes"] for x in c)),
+        }
+        if "samples_to_projectile" in c[0]:
+            stp = [x["samples_to_projectile"] for x in c]
+            ok = [v for v in stp if v is not None]
+            entry["samples_to_projectile"] = {
+                "median": float(np.median(ok)) if ok else None,
+                "max": int(max(ok)) if ok else None,
+                "never": int(sum(1 for v in stp if v is None)),
+                "within_3": int(sum(1 for v in ok if v <= 3)),
+            }
+            entry["flips_after_projectile_total"] = int(
+                sum(x["flips_after_projectile"] for x in c))
+        classification[name] = entry
+        if name != "jump":
+            pe = {}
+            for h in ("1s", "2s"):
+                vals = [r["pred"][h] for r in rs if r["pred"][h] is not None]
+                if vals:
+                    pe[h] = {"median": round(float(np.median([v["median"] for v in vals])), 4),
+                             "max": round(float(np.max([v["max"] for v in vals])), 4)}
+            prediction[name] = pe
+        tracker[name] = {k: int(sum(r["tracker"][k] for r in rs))
+                         for k in ("gated", "reinitialised", "motion_onsets")}
+    return {
+        "seeds": seeds,
+        "seed": seed,
+        "window_m": cfg.window_m,
+        "ts_s": cfg.ts_s,
+        "horizon_steps": cfg.horizon_steps,
+        "classification": classification,
+        "prediction_error_m": prediction,
+        "timing_ms": {"tracks_1": timing(cfg, 1, seed, timing_repeats),
+                      "tracks_8": timing(cfg, 8, seed, timing_repeats),
+                      "target_per_track_ms": 0.2},
+        "tracker": tracker,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    ap = argparse.ArgumentParser(prog="python -m perception.bench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", action="store_true", help="print one JSON object (default)")
+    ap.add_argument("--seeds", type=int, default=20, help="synthetic sets per track kind")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--timing-repeats", type=int, default=5)
+    ap.add_argument("--config", help="tracker TOML (default: built-in defaults)")
+    args = ap.parse_args(argv)
+    cfg = TrackerConfig.from_toml(args.config) if args.config else TrackerConfig()
+    result = run(args.seeds, args.seed, args.timing_repeats, cfg)
+    sys.stdout.write(json.dumps(result, indent=None if args.json else 2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,160 @@
+"""Tracker configuration: one frozen dataclass, loadable from TOML, validated on construction."""
+
+from __future__ import annotations
+
+import logging
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+_CLASS_NAMES = ("static", "linear", "projectile")
+
+
+def _frozen_map(value: Any, name: str, key_type: type) -> Mapping:
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{name} must be a mapping, got {type(value).__name__}")
+    out = {}
+    for k, v in value.items():
+        try:
+            key = key_type(k)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{name}: bad key {k!r}") from exc
+        try:
+            val = float(v)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{name}[{k!r}] must be a number") from exc
+        if not (math.isfinite(val) and val >= 0.0):
+            raise ValueError(f"{name}[{k!r}] must be finite and >= 0, got {v!r}")
+        out[key] = val
+    return MappingProxyType(out)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Parameters of the obstacle tracker (frame NWU, z up; SI units).
+
+    Filter: two filterpy Kalman filters per track on [x, y, z, vx, vy, vz], one constant
+    velocity (static and linear hypotheses), one with gravity and linear drag as input and
+    the floor bounce (projectile hypothesis). Process noise is filterpy's piecewise white
+    noise acceleration with the given standard deviations.
+    """
+
+    ts_s: float = 0.05
+    horizon_steps: int = 40
+    window_m: int = 5
+    track_timeout_s: float = 0.5
+    # measurement and process noise
+    meas_noise_m: float = 0.01
+    cv_accel_noise_m_s2: float = 4.0
+    projectile_accel_noise_m_s2: float = 2.0
+    init_vel_std_m_s: float = 1.0
+    onset_vel_std_m_s: float = 8.0
+    # gating: an innovation is gated when it exceeds, for both filters,
+    # min(gate_speed_m_s * dt, gate_max_m) + gate_sigma * sqrt(largest innovation variance)
+    gate_speed_m_s: float = 15.0
+    gate_max_m: float = 0.5
+    gate_sigma: float = 4.0
+    # innovation squared Mahalanobis distance above which a filter treats the sample as a
+    # manoeuvre (velocity covariance reset); both filters at once = motion onset
+    maneuver_d2: float = 16.0
+    reinit_after: int = 3
+    # physics of the projectile hypothesis
+    gravity_m_s2: float = 9.81
+    drag_per_s: tuple[float, float, float] = (0.1, 0.1, 0.1)
+    floor_z_m: float = 0.0
+    body_radius_m: float = 0.1
+    body_radius_by_id: Mapping[int, float] = field(default_factory=dict)
+    restitution: float = 0.7
+    restitution_tangential: float = 1.0
+    restitution_std: float = 0.1
+    rest_speed_m_s: float = 0.3
+    # class selection
+    static_speed_m_s: float = 0.1
+    switch_margin: float = 0.0
+    # radii and clearance
+    default_radius_m: float = 0.4
+    radius_by_id: Mapping[int, float] = field(default_factory=dict)
+    radius_by_class: Mapping[str, float] = field(default_factory=dict)
+    safety_radius_max_m: float = 0.2
+    cov_inflation_k_sigma: float = 0.0
+    max_tracks: int = 64
+
+    def __post_init__(self) -> None:
+        positive = (
+            "ts_s", "track_timeout_s", "meas_noise_m", "cv_accel_noise_m_s2",
+            "projectile_accel_noise_m_s2", "init_vel_std_m_s", "onset_vel_std_m_s",
+            "gate_speed_m_s", "gate_max_m", "gate_sigma", "maneuver_d2", "gravity_m_s2",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (
+                math.isfinite(v) and v > 0
+            ):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        nonneg = (
+            "body_radius_m", "restitution_std", "rest_speed_m_s", "static_speed_m_s",
+            "switch_margin", "default_radius_m", "safety_radius_max_m",
+            "cov_inflation_k_sigma",
+        )
+        for name in nonneg:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (
+                math.isfinite(v) and v >= 0
+            ):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not isinstance(self.floor_z_m, int | float) or not math.isfinite(self.floor_z_m):
+            raise ValueError(f"floor_z_m must be finite, got {self.floor_z_m!r}")
+        for name, lo in (("horizon_steps", 1), ("window_m", 2), ("reinit_after", 1),
+                         ("max_tracks", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+        for name in ("restitution", "restitution_tangential"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or not (0.0 <= v <= 1.0):
+                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
+        try:
+            drag = tuple(float(b) for b in self.drag_per_s)
+        except (TypeError, ValueError) as exc:
+            raise ValueError("drag_per_s must be three numbers") from exc
+        if len(drag) != 3 or not all(math.isfinite(b) and b >= 0 for b in drag):
+            raise ValueError(f"drag_per_s must be three finite numbers >= 0, got {drag!r}")
+        object.__setattr__(self, "drag_per_s", drag)
+        object.__setattr__(self, "radius_by_id", _frozen_map(self.radius_by_id,
+                                                             "radius_by_id", int))
+        object.__setattr__(self, "body_radius_by_id", _frozen_map(self.body_radius_by_id,
+                                                                  "body_radius_by_id", int))
+        by_class = _frozen_map(self.radius_by_class, "radius_by_class", str)
+        bad = sorted(set(by_class) - set(_CLASS_NAMES))
+        if bad:
+            raise ValueError(f"radius_by_class: unknown class(es) {bad}; use {_CLASS_NAMES}")
+        object.__setattr__(self, "radius_by_class", by_class)
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> TrackerConfig:
+        """Load from a TOML file: keys at top level or in a ``[tracker]`` table."""
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+        return cls.from_mapping(data.get("tracker", data))
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any]) -> TrackerConfig:
+        """Build from a plain mapping; unknown keys raise ValueError naming them."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown tracker config key(s): {unknown}")
+        kwargs = dict(data)
+        if "drag_per_s" in kwargs:
+            kwargs["drag_per_s"] = tuple(kwargs["drag_per_s"])
+        return cls(**kwargs)
+
+    def bounce_plane_z_m(self, obstacle_id: int) -> float:
+        """Height of the ball centre at floor contact: floor plus the body radius."""
+        return self.floor_z_m + self.body_radius_by_id.get(obstacle_id, self.body_radius_m)

@@ -1,0 +1,174 @@
+"""Seeded synthetic obstacle tracks for tests and the benchmark.
+
+The truth is deliberately not the tracker's model: balls fly with quadratic air drag
+(a = g - k |v| v) and bounce with their own restitution; samples come at irregular
+30-100 Hz with Gaussian noise and dropouts.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.records import MotionClass
+
+logger = logging.getLogger(__name__)
+
+G = 9.81
+
+
+@dataclass(frozen=True)
+class SyntheticTrack:
+    """Noisy samples of one obstacle plus the dense truth and the true class per sample."""
+
+    name: str
+    obstacle_id: int
+    t_s: np.ndarray  # (n,)
+    pos_m: np.ndarray  # (n, 3) measured (noise, outliers, jumps)
+    labels: tuple[MotionClass, ...]  # true class per sample
+    truth_t_s: np.ndarray  # dense truth times
+    truth_pos_m: np.ndarray  # dense truth positions (without measurement jumps)
+    release_s: float | None = None
+    bounce_s: tuple[float, ...] = ()
+    t_end_s: float = 0.0
+
+    def truth_at(self, t_s: float | np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(t_s, self.truth_t_s, self.truth_pos_m[:, i])
+                         for i in range(3)], axis=-1)
+
+
+def sample_times(rng: np.random.Generator, t0: float, t1: float, *, rate_lo_hz: float = 30.0,
+                 rate_hi_hz: float = 100.0, dropout_prob: float = 0.02,
+                 dropout_s: tuple[float, float] = (0.05, 0.15)) -> np.ndarray:
+    """Irregular timestamps in [t0, t1] with random dropouts."""
+    out = []
+    t = t0 + rng.uniform(0.0, 1.0 / rate_hi_hz)
+    while t <= t1:
+        out.append(t)
+        t += rng.uniform(1.0 / rate_hi_hz, 1.0 / rate_lo_hz)
+        if rng.random() < dropout_prob:
+            t += rng.uniform(*dropout_s)
+    return np.asarray(out)
+
+
+def ball_truth(p0: np.ndarray, v0: np.ndarray, t_release: float, t_end: float, *,
+               drag_k_per_m: float = 0.04, plane_z_m: float = 0.1, restitution: float = 0.75,
+               restitution_tangential: float = 0.95, t_start: float = 0.0,
+               dt: float = 5e-4) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Held still at p0 until t_release, then quadratic-drag flight with floor bounces."""
+    ts = np.arange(t_start, t_end + dt, dt)
+    pos = np.empty((ts.shape[0], 3))
+    p = np.array(p0, dtype=float)
+    v = np.array(v0, dtype=float)
+    bounces: list[float] = []
+
+    def acc(vel: np.ndarray) -> np.ndarray:
+        return np.array([0.0, 0.0, -G]) - drag_k_per_m * np.linalg.norm(vel) * vel
+
+    for i, t in enumerate(ts):
+        pos[i] = p
+        if t + dt <= t_release:
+            continue
+        # RK4 on (p, v)
+        k1v = acc(v)
+        k1p = v
+        k2v = acc(v + 0.5 * dt * k1v)
+        k2p = v + 0.5 * dt * k1v
+        k3v = acc(v + 0.5 * dt * k2v)
+        k3p = v + 0.5 * dt * k2v
+        k4v = acc(v + dt * k3v)
+        k4p = v + dt * k3v
+        p = p + dt / 6 * (k1p + 2 * k2p + 2 * k3p + k4p)
+        v = v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        if p[2] < plane_z_m and v[2] < 0:
+            p[2] = 2 * plane_z_m - p[2]
+            v[2] = -restitution * v[2]
+            v[:2] *= restitution_tangential
+            bounces.append(float(t + dt))
+    return ts, pos, bounces
+
+
+def _finish(name: str, oid: int, rng: np.random.Generator, ts_truth: np.ndarray,
+            pos_truth: np.ndarray, t_samples: np.ndarray, noise_m: float,
+            label_fn, **kw) -> SyntheticTrack:
+    truth = np.stack([np.interp(t_samples, ts_truth, pos_truth[:, i]) for i in range(3)], -1)
+    meas = truth + rng.normal(0.0, noise_m, truth.shape)
+    labels = tuple(label_fn(t) for t in t_samples)
+    return SyntheticTrack(name, oid, t_samples, meas, labels, ts_truth, pos_truth,
+                          t_end_s=float(ts_truth[-1]), **kw)
+
+
+def static_object(seed: int = 0, oid: int = 100, duration_s: float = 4.0,
+                  noise_m: float = 0.01) -> SyntheticTrack:
+    rng = np.random.default_rng(seed)
+    ts = np.array([0.0, duration_s])
+    pos = np.array([[2.0, 1.0, 1.0]] * 2)
+    t = sample_times(rng, 0.0, duration_s)
+    return _finish("static", oid, rng, ts, pos, t, noise_m, lambda _t: MotionClass.STATIC)
+
+
+def pedestrian(seed: int = 0, oid: int = 101, duration_s: float = 5.0, speed_m_s: float = 1.2,
+               noise_m: float = 0.01) -> SyntheticTrack:
+    """Walking at constant speed, marker at 1 m bobbing 2 cm at the 2 Hz step rate."""
+    rng = np.random.default_rng(seed)
+    ts = np.arange(0.0, duration_s + 1e-3, 1e-3)
+    head = np.deg2rad(30.0)
+    pos = np.empty((ts.shape[0], 3))
+    pos[:, 0] = speed_m_s * np.cos(head) * ts
+    pos[:, 1] = -2.0 + speed_m_s * np.sin(head) * ts
+    pos[:, 2] = 1.0 + 0.02 * np.sin(2 * np.pi * 2.0 * ts)
+    t = sample_times(rng, 0.0, duration_s)
+    return _finish("pedestrian", oid, rng, ts, pos, t, noise_m, lambda _t: MotionClass.LINEAR)
+
+
+def thrown_ball(seed: int = 0, oid: int = 102, noise_m: float = 0.005,
+                v0: tuple[float, float, float] = (4.5, 0.5, 3.5),
+                hold_s: float = 1.0, bounce_once: bool = False) -> SyntheticTrack:
+    """Held at 1.2 m, released (at a random instant) and flown to the floor.
+
+    With ``bounce_once`` the track continues after the first bounce until just before
+    the second floor contact.
+    """
+    rng = np.random.default_rng(seed)
+    t_rel = hold_s + rng.uniform(0.0, 0.03)
+    p0 = np.array([0.0, 0.0, 1.2])
+    ts, pos, bounces = ball_truth(p0, np.asarray(v0, float), t_rel, t_rel + 4.0)
+    if bounce_once and len(bounces) >= 2:
+        t_end = bounces[1] - 0.02
+    elif bounces:
+        t_end = bounces[0] - 0.02 if not bounce_once else ts[-1]
+    else:
+        t_end = ts[-1]
+    keep = ts <= t_end
+    ts, pos = ts[keep], pos[keep]
+    t = sample_times(rng, 0.0, float(ts[-1]))
+
+    def label(tt: float) -> MotionClass:
+        return MotionClass.STATIC if tt < t_rel else MotionClass.PROJECTILE
+
+    name = "bounce" if bounce_once else "thrown"
+    return _finish(name, oid, rng, ts, pos, t, noise_m, label, release_s=t_rel,
+                   bounce_s=tuple(b for b in bounces if b <= t_end))
+
+
+def jump_track(seed: int = 0, oid: int = 104, duration_s: float = 4.0, noise_m: float = 0.01,
+               outlier_s: float = 1.5, jump_s: float = 2.5) -> SyntheticTrack:
+    """Static object: one 1 m outlier at ``outlier_s``, a persistent 1 m shift from ``jump_s``."""
+    rng = np.random.default_rng(seed)
+    t = sample_times(rng, 0.0, duration_s)
+    ts = np.array([0.0, jump_s - 1e-6, jump_s, duration_s])
+    pos = np.array([[1.0, 2.0, 0.8], [1.0, 2.0, 0.8], [2.0, 2.0, 0.8], [2.0, 2.0, 0.8]])
+    tr = _finish("jump", oid, rng, ts, pos, t, noise_m, lambda _t: MotionClass.STATIC)
+    meas = tr.pos_m.copy()
+    k = int(np.searchsorted(t, outlier_s))
+    meas[k, 0] += 1.0
+    return SyntheticTrack(tr.name, oid, t, meas, tr.labels, ts, pos, t_end_s=duration_s)
+
+
+def all_tracks(seed: int = 0) -> list[SyntheticTrack]:
+    """The benchmark set: static, pedestrian, thrown ball, bouncing ball, 1 m jump."""
+    return [static_object(seed), pedestrian(seed + 1), thrown_ball(seed + 2),
+            thrown_ball(seed + 3, oid=103, v0=(3.0, 0.3, 2.0), hold_s=0.5, bounce_once=True),
+            jump_track(seed + 4)]

@@ -1,0 +1,149 @@
+"""Tracker: obstacle tracks by id; ``update(measurement)`` and ``predict(t_s)``."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from numbers import Integral, Real
+
+import numpy as np
+
+from perception.config import TrackerConfig
+from perception.records import Measurement, ObstaclePrediction, TrackerStats, UpdateResult
+from perception.track import ModelCache, Track
+
+logger = logging.getLogger(__name__)
+
+
+class Tracker:
+    """Kalman-filter obstacle tracks with trajectory class selection (paper sec. II-E).
+
+    Time is the measurement clock (seconds). Bad samples are refused with a reason and
+    counted; nothing raises to the caller from ``update``.
+    """
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config if config is not None else TrackerConfig()
+        self._cache = ModelCache(self.config)
+        self._tracks: dict[int, Track] = {}
+        self._rejected: Counter[str] = Counter()
+        self._accepted = 0
+        self._gated = 0
+        self._reinit = 0
+        self._expired = 0
+        self._onsets = 0
+        self._created = 0
+
+    # ------------------------------------------------------------------ step methods
+
+    def update(self, meas: Measurement) -> UpdateResult:
+        """Fuse one measurement; returns whether it was accepted and why not."""
+        reason = self._validate(meas)
+        if reason is not None:
+            return self._reject(reason, meas)
+        oid = int(meas.obstacle_id)
+        t_s = float(meas.t_s)
+        pos = meas.pos_m
+        track = self._tracks.get(oid)
+        if track is not None:
+            if t_s < track.t_last_s:
+                return self._reject("out_of_order", meas)
+            if t_s == track.t_last_s:
+                return self._reject("duplicate_timestamp", meas)
+            if t_s - track.t_last_s > self.config.track_timeout_s:
+                logger.info("track %d: stale for %.3f s, restarted", oid, t_s - track.t_last_s)
+                del self._tracks[oid]
+                self._expired += 1
+                track = None
+        if track is None:
+            if len(self._tracks) >= self.config.max_tracks:
+                return self._reject("too_many_tracks", meas)
+            self._tracks[oid] = Track(oid, t_s, np.array(pos, dtype=float), self._cache)
+            self._created += 1
+            self._accepted += 1
+            return UpdateResult(True, None, "new_track")
+        try:
+            accepted, why, event = track.update(t_s, pos)
+        except Exception:  # a track in an unknown state is dropped, the caller carries on
+            logger.exception("track %d: update failed, track dropped", oid)
+            del self._tracks[oid]
+            return self._reject("internal_error", meas)
+        if not accepted:
+            self._gated += 1
+            self._rejected[why or "rejected"] += 1
+            return UpdateResult(False, why, None)
+        self._accepted += 1
+        if event == "reinitialised":
+            self._reinit += 1
+        elif event == "motion_onset":
+            self._onsets += 1
+        return UpdateResult(True, None, event)
+
+    def predict(self, t_s: float) -> tuple[ObstaclePrediction, ...]:
+        """Predictions of every live track at ``t_s + j * ts_s``; expires stale tracks."""
+        if not isinstance(t_s, Real) or not math.isfinite(float(t_s)):
+            raise ValueError(f"t_s must be a finite number, got {t_s!r}")
+        t_s = float(t_s)
+        self.expire(t_s)
+        return tuple(self._tracks[k].predict(t_s) for k in sorted(self._tracks))
+
+    # ------------------------------------------------------------------ life cycle
+
+    def expire(self, t_s: float) -> int:
+        """Drop tracks whose last sample is older than ``track_timeout_s``."""
+        stale = [k for k, tr in self._tracks.items()
+                 if t_s - tr.t_last_s > self.config.track_timeout_s]
+        for k in stale:
+            logger.info("track %d: expired at %.3f s", k, t_s)
+            del self._tracks[k]
+        self._expired += len(stale)
+        return len(stale)
+
+    def remove(self, obstacle_id: int) -> bool:
+        """Forget a track; True if it existed."""
+        return self._tracks.pop(obstacle_id, None) is not None
+
+    @property
+    def track_ids(self) -> tuple[int, ...]:
+        return tuple(sorted(self._tracks))
+
+    def track(self, obstacle_id: int) -> Track | None:
+        """The live track of an id (read-only use: inspection, plotting)."""
+        return self._tracks.get(obstacle_id)
+
+    @property
+    def stats(self) -> TrackerStats:
+        return TrackerStats(
+            accepted=self._accepted, rejected=dict(self._rejected), gated=self._gated,
+            reinitialised=self._reinit, expired=self._expired, motion_onsets=self._onsets,
+            tracks_created=self._created, active_tracks=len(self._tracks),
+        )
+
+    # ------------------------------------------------------------------ helpers
+
+    def _reject(self, reason: str, meas: object) -> UpdateResult:
+        self._rejected[reason] += 1
+        logger.debug("measurement refused (%s): %r", reason, meas)
+        return UpdateResult(False, reason, None)
+
+    @staticmethod
+    def _validate(meas: object) -> str | None:
+        if not isinstance(meas, Measurement):
+            return "bad_type"
+        oid = meas.obstacle_id
+        if isinstance(oid, bool) or not isinstance(oid, Integral):
+            return "bad_id"
+        t = meas.t_s
+        if isinstance(t, bool) or not isinstance(t, Real):
+            return "bad_time"
+        if not math.isfinite(float(t)):
+            return "non_finite_time"
+        pos = meas.pos_m
+        if not isinstance(pos, np.ndarray) or pos.dtype.kind != "f":
+            return "bad_position_type"
+        if pos.shape != (3,):
+            return "bad_shape"
+        if not np.isfinite(pos).all():
+            return "non_finite_position"
+        return None
