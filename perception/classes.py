@@ -45,25 +45,60 @@ def phi_psi(tau: np.ndarray, drag: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     """
     tau = np.asarray(tau, dtype=float).reshape(-1, 1)
     b = np.asarray(drag, dtype=float).reshape(1, 3)
+    if (b > 0.0).all():
+        decay = np.exp(-tau * b)
+        phi = (1.0 - decay) / b
+        return decay, phi, (tau - phi) / b
     nz = b > 0.0
     b_safe = np.where(nz, b, 1.0)
-    bt = tau * b_safe
     decay = np.where(nz, np.exp(-tau * b), 1.0)
-    phi = np.where(nz, -np.expm1(-bt) / b_safe, tau)
+    phi = np.where(nz, -np.expm1(-tau * b_safe) / b_safe, tau)
     psi = np.where(nz, (tau - phi) / b_safe, 0.5 * tau * tau)
     return decay, phi, psi
 
 
+def phi_psi_scalar(dt: float, drag: tuple[float, float, float]) -> tuple[tuple, tuple, tuple]:
+    """``phi_psi`` for one offset with plain floats (no array allocation)."""
+    dec, ph, ps = [], [], []
+    for b in drag:
+        if b > 0.0:
+            e = math.exp(-b * dt)
+            f = -math.expm1(-b * dt) / b
+            dec.append(e)
+            ph.append(f)
+            ps.append((dt - f) / b)
+        else:
+            dec.append(1.0)
+            ph.append(dt)
+            ps.append(0.5 * dt * dt)
+    return tuple(dec), tuple(ph), tuple(ps)
+
+
 def free_flight(x0: np.ndarray, tau: np.ndarray, gravity_m_s2: float,
-                drag: np.ndarray) -> np.ndarray:
-    """Projectile states at offsets ``tau`` without floor contact, shape (n, 6)."""
-    decay, phi, psi = phi_psi(tau, drag)
+                drag: np.ndarray,
+                coef: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Projectile states at offsets ``tau`` without floor contact, shape (n, 6).
+
+    ``coef`` may carry precomputed ``phi_psi(tau, drag)``.
+    """
+    decay, phi, psi = phi_psi(tau, drag) if coef is None else coef
     out = np.empty((decay.shape[0], 6))
     out[:, :3] = x0[:3] + phi * x0[3:]
     out[:, 3:] = decay * x0[3:]
     out[:, 2] -= psi[:, 2] * gravity_m_s2
     out[:, 5] -= phi[:, 2] * gravity_m_s2
     return out
+
+
+def free_flight_one(x0: np.ndarray, dt: float, gravity_m_s2: float,
+                    drag: tuple[float, float, float]) -> np.ndarray:
+    """``free_flight`` for a single offset."""
+    dec, ph, ps = phi_psi_scalar(dt, drag)
+    x = [float(v) for v in x0]
+    return np.array([
+        x[0] + ph[0] * x[3], x[1] + ph[1] * x[4], x[2] + ph[2] * x[5] - ps[2] * gravity_m_s2,
+        dec[0] * x[3], dec[1] * x[4], dec[2] * x[5] - ph[2] * gravity_m_s2,
+    ])
 
 
 def static_states(x0: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -142,13 +177,15 @@ def _resting(x: np.ndarray, tau: np.ndarray, model: ProjectileModel) -> np.ndarr
     return out
 
 
-def projectile_states(x0: np.ndarray, tau: np.ndarray,
-                      model: ProjectileModel) -> tuple[np.ndarray, float | None]:
+def projectile_states(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
+                      coef: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                      ) -> tuple[np.ndarray, float | None]:
     """Projectile class (eq. 11) with floor bounces, at monotonic offsets ``tau``.
 
     ``tau`` is ascending and >= 0 (forward) or descending and <= 0 (backward). The start
     is clamped to the bounce plane (the floor is solid). Returns the states (n, 6) and the
-    offset of the first bounce met (None if none).
+    offset of the first bounce met (None if none). ``coef`` may carry precomputed
+    ``phi_psi(tau, drag)`` for the first flight segment.
     """
     tau = np.asarray(tau, dtype=float).reshape(-1)
     n = tau.shape[0]
@@ -175,7 +212,7 @@ def projectile_states(x0: np.ndarray, tau: np.ndarray,
         if resting:
             out[start:] = _resting(x, rel, model)
             return out, first
-        X = free_flight(x, rel, g, drag)
+        X = free_flight(x, rel, g, drag, coef if (start == 0 and t_off == 0.0) else None)
         below = np.flatnonzero(X[:, 2] < plane - _EPS_Z)
         if below.size == 0:
             out[start:] = X
@@ -184,7 +221,7 @@ def projectile_states(x0: np.ndarray, tau: np.ndarray,
         a = float(rel[i - 1]) if i > 0 else 0.0
         tc = contact_time(x, a, float(rel[i]), model)
         out[start:start + i] = X[:i]
-        xc = free_flight(x, np.array([tc]), g, drag)[0]
+        xc = free_flight_one(x, tc, g, model.drag_per_s)
         x = _reflect(xc, model, backward)
         if first is None:
             first = t_off + tc
@@ -196,6 +233,113 @@ def projectile_states(x0: np.ndarray, tau: np.ndarray,
     rel = tau[start:] - t_off
     out[start:] = _resting(x, rel, model)
     return out, first
+
+
+def projectile_positions(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
+                         coef: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                         ) -> tuple[np.ndarray, float | None, float]:
+    """Forward projectile positions (n, 3) at ascending ``tau >= 0`` with floor bounces.
+
+    The positions-only twin of ``projectile_states`` for the horizon. Returns the
+    positions, the offset of the first bounce (None if none) and the normal speed at it.
+    """
+    tau = np.asarray(tau, dtype=float)
+    n = tau.shape[0]
+    out = np.empty((n, 3))
+    g, plane = model.gravity_m_s2, model.plane_z_m
+    drag = np.asarray(model.drag_per_s, dtype=float)
+    x = np.array(x0, dtype=float)
+    first: float | None = None
+    vz_first = 0.0
+    resting = False
+    if x[2] < plane:
+        x[2] = plane
+        if x[5] < 0.0:
+            first, vz_first = 0.0, -float(x[5])
+            x = _reflect(x, model, False)
+    if x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s:
+        resting = True
+    t_off = 0.0
+    start = 0
+    for _ in range(model.max_bounces + 1):
+        if start >= n:
+            break
+        _, phi, psi = (coef if coef is not None and start == 0 and t_off == 0.0
+                       else phi_psi(tau[start:] - t_off, drag))
+        seg = out[start:]
+        if resting:
+            seg[:] = x[:3] + phi * x[3:] * (1.0, 1.0, 0.0)
+            seg[:, 2] = plane
+            return out, first, vz_first
+        seg[:] = x[:3] + phi * x[3:]
+        seg[:, 2] -= g * psi[:, 2]
+        below = np.flatnonzero(seg[:, 2] < plane - _EPS_Z)
+        if below.size == 0:
+            return out, first, vz_first
+        i = int(below[0])
+        a = float(tau[start + i - 1] - t_off) if i > 0 else 0.0
+        tc = contact_time(x, a, float(tau[start + i] - t_off), model)
+        xc = free_flight_one(x, tc, g, model.drag_per_s)
+        if first is None:
+            first, vz_first = t_off + tc, abs(float(xc[5]))
+        x = _reflect(xc, model, False)
+        t_off += tc
+        start += i
+        if abs(x[5]) < model.rest_speed_m_s:
+            resting = True
+    if start < n:
+        _, phi, _ = phi_psi(tau[start:] - t_off, drag)
+        out[start:] = x[:3] + phi * x[3:] * (1.0, 1.0, 0.0)
+        out[start:, 2] = plane
+    return out, first, vz_first
+
+
+def projectile_one(x0: np.ndarray, dt: float, model: ProjectileModel) -> np.ndarray:
+    """Projectile state at one offset (fast path without floor contact)."""
+    plane = model.plane_z_m
+    if x0[2] >= plane:
+        x = free_flight_one(x0, dt, model.gravity_m_s2, model.drag_per_s)
+        if x[2] >= plane:
+            return x
+    return projectile_states(x0, np.array([dt]), model)[0][0]
+
+
+def projectile_at(x0: tuple[float, ...], taus: list[float],
+                  model: ProjectileModel) -> list[tuple[float, ...]] | None:
+    """Free-flight projectile states at a few offsets in plain floats (no arrays).
+
+    Returns None when the start or any state lies below the bounce plane (the caller then
+    uses ``projectile_states``, which handles the contact).
+    """
+    g = model.gravity_m_s2
+    plane = model.plane_z_m
+    px, py, pz, vx, vy, vz = x0
+    if pz < plane:
+        return None
+    bx, by, bz = model.drag_per_s
+    out = []
+    for t in taus:
+        if bx > 0.0:
+            ex = math.exp(-bx * t)
+            fx = (1.0 - ex) / bx
+        else:
+            ex, fx = 1.0, t
+        if by > 0.0:
+            ey = math.exp(-by * t)
+            fy = (1.0 - ey) / by
+        else:
+            ey, fy = 1.0, t
+        if bz > 0.0:
+            ez = math.exp(-bz * t)
+            fz = (1.0 - ez) / bz
+            sz = (t - fz) / bz
+        else:
+            ez, fz, sz = 1.0, t, 0.5 * t * t
+        z = pz + fz * vz - sz * g
+        if z < plane:
+            return None
+        out.append((px + fx * vx, py + fy * vy, z, ex * vx, ey * vy, ez * vz - fz * g))
+    return out
 
 
 def e_traj(pred: np.ndarray, hist: np.ndarray) -> float:
@@ -232,14 +376,14 @@ def drag_transition(dt: float, drag: np.ndarray, gravity_m_s2: float,
                     f_out: np.ndarray | None = None,
                     b_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Exact transition of the drag model: x' = F x + B u with u = [0, 0, -g]."""
-    decay, phi, psi = phi_psi(np.array([dt]), drag)
+    decay, phi, psi = phi_psi_scalar(dt, tuple(float(b) for b in drag))
     f = np.eye(6) if f_out is None else f_out
     bm = np.zeros((6, 3)) if b_out is None else b_out
     for i in range(3):
-        f[i, i + 3] = phi[0, i]
-        f[i + 3, i + 3] = decay[0, i]
-        bm[i, i] = psi[0, i]
-        bm[i + 3, i] = phi[0, i]
+        f[i, i + 3] = phi[i]
+        f[i + 3, i + 3] = decay[i]
+        bm[i, i] = psi[i]
+        bm[i + 3, i] = phi[i]
     return f, bm
 
 

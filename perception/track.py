@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -26,7 +27,10 @@ from perception.classes import (
     cv_transition,
     drag_transition,
     horizon_covariance_terms,
-    linear_states,
+    phi_psi,
+    projectile_at,
+    projectile_one,
+    projectile_positions,
     projectile_states,
     white_noise_q,
 )
@@ -57,20 +61,41 @@ class ModelCache:
         phi, q = horizon_covariance_terms(f_b, white_noise_q(cfg.ts_s, self.var_bal), n)
         self.phi_b_pos, self.q_b_pos = phi[:, :3, :].copy(), q[:, :3, :3].copy()
         self.u_gravity = np.array([0.0, 0.0, -cfg.gravity_m_s2])
+        self.coef_h = phi_psi(self.tau_h, self.drag)
 
 
-def _new_filter(pos: np.ndarray, cache: ModelCache, vel_std: float) -> KalmanFilter:
-    kf = KalmanFilter(dim_x=6, dim_z=3)
-    kf.x = np.zeros(6)
-    kf.x[:3] = pos
-    kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
-    kf.R = cache.R.copy()
-    kf.P = np.diag([cache.cfg.meas_noise_m**2] * 3 + [vel_std**2] * 3)
-    return kf
+def inv3(a: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 matrix by cofactors (filterpy's ``inv`` hook; S is tiny)."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
+    c00 = a11 * a22 - a12 * a21
+    c01 = a12 * a20 - a10 * a22
+    c02 = a10 * a21 - a11 * a20
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if det == 0.0 or not math.isfinite(det):
+        return np.linalg.inv(a)
+    r = 1.0 / det
+    return np.array([
+        [c00 * r, (a02 * a21 - a01 * a22) * r, (a01 * a12 - a02 * a11) * r],
+        [c01 * r, (a00 * a22 - a02 * a20) * r, (a02 * a10 - a00 * a12) * r],
+        [c02 * r, (a01 * a20 - a00 * a21) * r, (a00 * a11 - a01 * a10) * r],
+    ])
+
+
+def inv_blocks(a: np.ndarray) -> np.ndarray:
+    """Inverse of the block-diagonal 6x6 innovation covariance (filterpy's ``inv`` hook)."""
+    out = np.zeros((6, 6))
+    out[:3, :3] = inv3(a[:3, :3])
+    out[3:, 3:] = inv3(a[3:, 3:])
+    return out
 
 
 class Track:
-    """State of one obstacle id; ``update`` with one sample, ``predict`` at a time."""
+    """State of one obstacle id; ``update`` with one sample, ``predict`` at a time.
+
+    The two hypothesis filters run as one filterpy ``KalmanFilter`` with the states
+    stacked, ``x = [x_cv (6), x_projectile (6)]``, block-diagonal F, Q, H, R and P (the
+    same as two independent filters fed the same sample, at half the call overhead).
+    """
 
     def __init__(self, obstacle_id: int, t_s: float, pos_m: np.ndarray,
                  cache: ModelCache) -> None:
@@ -85,21 +110,26 @@ class Track:
         )
         self._j_bounce = np.diag([1.0, 1.0, -1.0, cfg.restitution_tangential,
                                   cfg.restitution_tangential, -cfg.restitution])
-        self.kf_cv = _new_filter(pos_m, cache, cfg.init_vel_std_m_s)
-        self.kf_bal = _new_filter(pos_m, cache, cfg.init_vel_std_m_s)
-        m1 = cfg.window_m + 1
-        self._t_hist = np.zeros(m1)
-        self._z_hist = np.zeros((m1, 3))
-        self._vc_hist = np.zeros((m1, 3))
-        self._vb_hist = np.zeros((m1, 3))
-        self._wv_hist = np.ones(m1)
-        self._n = 0
+        kf = KalmanFilter(dim_x=12, dim_z=6)
+        kf.H = np.zeros((6, 12))
+        kf.H[:3, :3] = kf.H[3:, 6:9] = np.eye(3)
+        kf.R = np.kron(np.eye(2), cache.R)
+        kf.inv = inv_blocks
+        self.kf = kf
+        self._set_state(pos_m, np.zeros(3), cfg.init_vel_std_m_s)
+        # classification window: (t_s, z, v_cv, v_projectile, velocity weight), oldest first
+        self._hist: deque[tuple] = deque(maxlen=cfg.window_m + 1)
         # scratch buffers (no per-call allocation of matrices)
-        self._f_cv = np.eye(6)
-        self._q = np.zeros((6, 6))
-        self._f_b = np.eye(6)
-        self._b_b = np.zeros((6, 3))
-        self._save = [np.zeros(6), np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6))]
+        self._f = np.eye(12)
+        self._b = np.zeros((12, 3))
+        self._q = np.zeros((12, 12))
+        self._z2 = np.zeros(6)
+        self._fcv6 = np.eye(6)
+        self._fb6 = np.eye(6)
+        self._q6 = np.zeros((6, 6))
+        self._b6 = np.zeros((6, 3))
+        self._save_x = np.zeros(12)
+        self._save_p = np.zeros((12, 12))
         self.t_last_s = t_s
         self.motion_class = MotionClass.STATIC
         self.class_errors: dict[str, float] = {}
@@ -111,64 +141,87 @@ class Track:
         self.class_changes = 0
         self._push(t_s, pos_m, 1.0)
 
+    # ------------------------------------------------------------------ filter views
+
+    @property
+    def x_cv(self) -> np.ndarray:
+        """Constant-velocity filter state [p, v]."""
+        return self.kf.x[:6]
+
+    @property
+    def x_proj(self) -> np.ndarray:
+        """Projectile filter state [p, v]."""
+        return self.kf.x[6:]
+
+    @property
+    def p_cv(self) -> np.ndarray:
+        return self.kf.P[:6, :6]
+
+    @property
+    def p_proj(self) -> np.ndarray:
+        return self.kf.P[6:, 6:]
+
+    def _set_state(self, pos: np.ndarray, vel: np.ndarray, vel_std: float) -> None:
+        x = np.empty(12)
+        x[0:3] = x[6:9] = pos
+        x[3:6] = x[9:12] = vel
+        self.kf.x = x
+        var = [self.cache.cfg.meas_noise_m**2] * 3 + [vel_std**2] * 3
+        self.kf.P = np.diag(var * 2)
+
     # ------------------------------------------------------------------ filtering
 
-    def _predict_cv(self, dt: float) -> None:
-        f = cv_transition(dt, self._f_cv)
-        self.kf_cv.predict(F=f, Q=white_noise_q(dt, self.cache.var_cv, self._q))
-
-    def _predict_bal(self, dt: float, x_prev: np.ndarray) -> None:
+    def _predict(self, dt: float, x_prev: np.ndarray) -> None:
         c = self.cache
-        f, bm = drag_transition(dt, c.drag, c.cfg.gravity_m_s2, self._f_b, self._b_b)
-        kf = self.kf_bal
-        kf.predict(u=c.u_gravity, B=bm, F=f, Q=white_noise_q(dt, c.var_bal, self._q))
+        f, b, q = self._f, self._b, self._q
+        f[:6, :6] = cv_transition(dt, self._fcv6)
+        f[6:, 6:], b[6:] = drag_transition(dt, c.drag, c.cfg.gravity_m_s2, self._fb6, self._b6)
+        q[:6, :6] = white_noise_q(dt, c.var_cv, self._q6)
+        q[6:, 6:] = white_noise_q(dt, c.var_bal, self._q6)
+        kf = self.kf
+        kf.predict(u=c.u_gravity, B=b, F=f, Q=q)
         plane = self.model.plane_z_m
-        if kf.x[2] < plane or x_prev[2] < plane:
-            states, t_bounce = projectile_states(x_prev, np.array([dt]), self.model)
-            kf.x = states[0]
+        if kf.x[8] < plane or x_prev[8] < plane:
+            states, t_bounce = projectile_states(x_prev[6:], np.array([dt]), self.model)
+            kf.x[6:] = states[0]
             if t_bounce is not None:
                 j = self._j_bounce
-                kf.P = j @ kf.P @ j.T
-                kf.P[5, 5] += (c.cfg.restitution_std * x_prev[5]) ** 2
+                kf.P[6:, 6:] = j @ kf.P[6:, 6:] @ j.T
+                kf.P[11, 11] += (c.cfg.restitution_std * x_prev[11]) ** 2
 
-    def _save_state(self) -> None:
-        s = self._save
-        np.copyto(s[0], self.kf_cv.x)
-        np.copyto(s[1], self.kf_cv.P)
-        np.copyto(s[2], self.kf_bal.x)
-        np.copyto(s[3], self.kf_bal.P)
-
-    def _restore(self, cv: bool, bal: bool) -> None:
-        s = self._save
-        if cv:
-            self.kf_cv.x = s[0].copy()
-            self.kf_cv.P = s[1].copy()
-        if bal:
-            self.kf_bal.x = s[2].copy()
-            self.kf_bal.P = s[3].copy()
-
-    def _innovation(self, kf: KalmanFilter, z: np.ndarray, dt: float) -> tuple[bool, float]:
-        """(outside the gate, squared Mahalanobis distance) of z against kf's prior."""
+    def _innovation(self, k: int, z: np.ndarray, dt: float) -> tuple[bool, float]:
+        """(outside the gate, squared Mahalanobis distance) of z against a prior block."""
         cfg = self.cache.cfg
-        y = z - kf.x[:3]
-        s = kf.P[:3, :3] + self.cache.R
+        kf = self.kf
+        y0, y1, y2 = (z - kf.x[k:k + 3]).tolist()
+        (s00, s01, s02), (s10, s11, s12), (s20, s21, s22) = (
+            kf.P[k:k + 3, k:k + 3] + self.cache.R).tolist()
         allow = min(cfg.gate_speed_m_s * dt, cfg.gate_max_m) + cfg.gate_sigma * math.sqrt(
-            max(s[0, 0], s[1, 1], s[2, 2]))
-        dist = math.sqrt(float(y @ y))
-        return dist > allow, float(y @ np.linalg.solve(s, y))
+            max(s00, s11, s22))
+        dist = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+        c00 = s11 * s22 - s12 * s21
+        c01 = s12 * s20 - s10 * s22
+        c02 = s10 * s21 - s11 * s20
+        det = s00 * c00 + s01 * c01 + s02 * c02
+        # y^T adj(S) y / det(S)
+        q = (y0 * (c00 * y0 + (s02 * s21 - s01 * s22) * y1 + (s01 * s12 - s02 * s11) * y2)
+             + y1 * (c01 * y0 + (s00 * s22 - s02 * s20) * y1 + (s02 * s10 - s00 * s12) * y2)
+             + y2 * (c02 * y0 + (s01 * s20 - s00 * s21) * y1 + (s00 * s11 - s01 * s10) * y2))
+        return dist > allow, q / det if det > 0.0 else math.inf
 
     def update(self, t_s: float, z: np.ndarray) -> tuple[bool, str | None, str | None]:
         """Fuse one sample (t_s > t_last_s). Returns (accepted, reason, event)."""
         cfg = self.cache.cfg
+        kf = self.kf
         dt = t_s - self.t_last_s
-        self._save_state()
-        x_prev_b = self._save[2]
-        self._predict_cv(dt)
-        self._predict_bal(dt, x_prev_b)
-        out_c, d2_c = self._innovation(self.kf_cv, z, dt)
-        out_b, d2_b = self._innovation(self.kf_bal, z, dt)
+        np.copyto(self._save_x, kf.x)
+        np.copyto(self._save_p, kf.P)
+        self._predict(dt, self._save_x)
+        out_c, d2_c = self._innovation(0, z, dt)
+        out_b, d2_b = self._innovation(6, z, dt)
         if out_c and out_b:
-            self._restore(True, True)
+            kf.x = self._save_x.copy()
+            kf.P = self._save_p.copy()
             self.gated_run += 1
             self._gated_t.append(t_s)
             self._gated_z.append(z.copy())
@@ -177,22 +230,27 @@ class Track:
                 return True, None, "reinitialised"
             logger.debug("track %d: gated sample at %.3f s", self.obstacle_id, t_s)
             return False, "gated", None
-        self.gated_run = 0
-        self._gated_t.clear()
-        self._gated_z.clear()
+        if self.gated_run:
+            self.gated_run = 0
+            self._gated_t.clear()
+            self._gated_z.clear()
         man_c = d2_c > cfg.maneuver_d2
         man_b = d2_b > cfg.maneuver_d2
         if man_c or man_b:
-            self._restore(man_c, man_b)
+            # manoeuvre: that filter forgets its velocity before this step
+            kf.x = self._save_x.copy()
+            kf.P = self._save_p.copy()
             vinf = cfg.onset_vel_std_m_s**2
-            if man_c:
-                self.kf_cv.P[3:, 3:] += np.eye(3) * vinf
-                self._predict_cv(dt)
-            if man_b:
-                self.kf_bal.P[3:, 3:] += np.eye(3) * vinf
-                self._predict_bal(dt, self._save[2])
-        self.kf_cv.update(z)
-        self.kf_bal.update(z)
+            for k, hit in ((3, man_c), (9, man_b)):
+                if hit:
+                    kf.P[k, k] += vinf
+                    kf.P[k + 1, k + 1] += vinf
+                    kf.P[k + 2, k + 2] += vinf
+            self._predict(dt, self._save_x)
+        z2 = self._z2
+        z2[:3] = z
+        z2[3:] = z
+        kf.update(z2)
         self.t_last_s = t_s
         self.samples += 1
         event = None
@@ -200,15 +258,15 @@ class Track:
         if man_c and (man_b or self.motion_class is not MotionClass.PROJECTILE):
             # motion onset: the window restarts here; this sample's velocity straddles the
             # onset, so only its position counts in e_traj
-            self._n = 0
+            self._hist.clear()
             event = "motion_onset"
             wv = 0.0
         self._push(t_s, z, wv)
         if self.motion_class is MotionClass.STATIC:
             # an object at rest is not in free flight: the projectile filter restarts from
             # the constant-velocity one, so a release starts from an unbiased state
-            self.kf_bal.x = self.kf_cv.x.copy()
-            self.kf_bal.P = self.kf_cv.P.copy()
+            kf.x[6:] = kf.x[:6]
+            kf.P[6:, 6:] = kf.P[:6, :6]
         return True, None, event
 
     def _reinit(self, t_s: float, z: np.ndarray) -> None:
@@ -219,9 +277,7 @@ class Track:
             speed = float(np.linalg.norm(vel))
             if speed > cfg.gate_speed_m_s:
                 vel *= cfg.gate_speed_m_s / speed
-        for kf in (self.kf_cv, self.kf_bal):
-            kf.x = np.concatenate([z, vel])
-            kf.P = np.diag([cfg.meas_noise_m**2] * 3 + [cfg.onset_vel_std_m_s**2] * 3)
+        self._set_state(z, vel, cfg.onset_vel_std_m_s)
         logger.info("track %d: re-initialised after %d gated samples", self.obstacle_id,
                     self.gated_run)
         self.gated_run = 0
@@ -229,63 +285,58 @@ class Track:
         self._gated_z.clear()
         self.t_last_s = t_s
         self.samples += 1
-        self._n = 0
+        self._hist.clear()
         self._push(t_s, z, 0.0)
 
     # ------------------------------------------------------------------ classification
 
     def _push(self, t_s: float, z: np.ndarray, wv: float) -> None:
-        m1 = self._t_hist.shape[0]
-        if self._n == m1:
-            for a in (self._t_hist, self._z_hist, self._vc_hist, self._vb_hist, self._wv_hist):
-                a[:-1] = a[1:]
-            self._n -= 1
-        k = self._n
-        self._t_hist[k] = t_s
-        self._z_hist[k] = z
-        self._vc_hist[k] = self.kf_cv.x[3:]
-        self._vb_hist[k] = self.kf_bal.x[3:]
-        self._wv_hist[k] = wv
-        self._n += 1
+        x = self.kf.x.tolist()
+        self._hist.append((t_s, tuple(z.tolist()), x[3:6], x[9:12], wv))
         self._classify()
 
     def window_errors(self) -> dict[str, float]:
         """e_traj (eq. 12) of each class over the current window (empty if < 2 samples).
 
         Each hypothesis is back-propagated from the current state of its filter to the real
-        times of the past samples; the position term compares with the measured positions
-        (common to all classes), the velocity term with that filter's past velocities.
+        times of the past samples (no resampling); the position term compares with the
+        measured positions (common to all classes), the velocity term with that filter's
+        past velocities. Plain floats: the window is a handful of samples.
         """
-        n = self._n
+        h = self._hist
+        n = len(h)
         if n < 2:
             return {}
-        taus = self._t_hist[n - 2::-1] - self._t_hist[n - 1]
-        z = self._z_hist[n - 2::-1]
-        w = self._wv_hist[n - 2::-1]
-        xc = self.kf_cv.x
-        vc = self._vc_hist[n - 2::-1]
-        vb = self._vb_hist[n - 2::-1]
-
-        def err(p: np.ndarray, v_pred: np.ndarray, v_hist: np.ndarray) -> float:
-            dp = z - p
-            dv = v_hist - v_pred
-            return float(np.sqrt((dp * dp).sum(1)).sum()
-                         + (w * np.sqrt((dv * dv).sum(1))).sum())
-
-        e_s = err(xc[:3], 0.0, vc)
-        e_l = err(xc[:3] + np.multiply.outer(taus, xc[3:]), xc[3:], vc)
-        xp, _ = projectile_states(self.kf_bal.x, taus, self.model)
-        e_p = err(xp[:, :3], xp[:, 3:], vb)
+        x = self.kf.x.tolist()
+        pcx, pcy, pcz, vcx, vcy, vcz = x[:6]
+        t_now = h[-1][0]
+        past = [h[i] for i in range(n - 2, -1, -1)]  # newest first
+        taus = [r[0] - t_now for r in past]
+        proj = projectile_at(tuple(x[6:]), taus, self.model)
+        if proj is None:
+            proj = projectile_states(self.kf.x[6:], np.array(taus), self.model)[0].tolist()
+        sq = math.sqrt
+        e_s = e_l = e_p = 0.0
+        for (_, (zx, zy, zz), (ax, ay, az), (bx, by, bz), w), tau, xp in zip(
+                past, taus, proj, strict=True):
+            e_s += sq((zx - pcx) ** 2 + (zy - pcy) ** 2 + (zz - pcz) ** 2)
+            e_l += sq((zx - pcx - vcx * tau) ** 2 + (zy - pcy - vcy * tau) ** 2
+                      + (zz - pcz - vcz * tau) ** 2)
+            e_p += sq((zx - xp[0]) ** 2 + (zy - xp[1]) ** 2 + (zz - xp[2]) ** 2)
+            if w > 0.0:
+                e_s += w * sq(ax * ax + ay * ay + az * az)
+                e_l += w * sq((ax - vcx) ** 2 + (ay - vcy) ** 2 + (az - vcz) ** 2)
+                e_p += w * sq((bx - xp[3]) ** 2 + (by - xp[4]) ** 2 + (bz - xp[5]) ** 2)
         return {"static": e_s, "linear": e_l, "projectile": e_p}
 
     def _classify(self) -> None:
         cfg = self.cache.cfg
-        n = self._n
+        n = len(self._hist)
         prev = self.motion_class
         errs = self.window_errors()
         self.class_errors = errs
         if not errs:
-            xc = self.kf_cv.x
+            xc = self.kf.x[:6]
             speed = math.sqrt(float(xc[3:] @ xc[3:]))
             new = prev
             if self.samples > 1 and speed > cfg.static_speed_m_s and prev is MotionClass.STATIC:
@@ -327,38 +378,34 @@ class Track:
         dt_a = t_s - self.t_last_s
         cls = self.motion_class
         if cls is MotionClass.PROJECTILE:
-            kf = self.kf_bal
-            x_a = projectile_states(kf.x, np.array([dt_a]), self.model)[0][0]
-            pos_states, t_b = projectile_states(x_a, c.tau_h, self.model)
-            pos = pos_states[:, :3]
+            x0 = self.kf.x[6:]
+            x_a = projectile_one(x0, dt_a, self.model) if dt_a != 0.0 else x0.copy()
+            pos, t_b, vz_in = projectile_positions(x_a, c.tau_h, self.model, c.coef_h)
             vel = x_a[3:].copy()
-            p_a = kf.P
+            p_a = self.kf.P[6:, 6:]
             if dt_a > 0.0:
-                f, _ = drag_transition(dt_a, c.drag, cfg.gravity_m_s2, self._f_b, self._b_b)
-                p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_bal, self._q)
+                f, _ = drag_transition(dt_a, c.drag, cfg.gravity_m_s2, self._fb6, self._b6)
+                p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_bal, self._q6)
             cov = c.phi_b_pos @ p_a @ c.phi_b_pos.transpose(0, 2, 1) + c.q_b_pos
             if t_b is not None:
                 after = c.tau_h >= t_b
                 cov[after, 0:2, 2] *= -1.0
                 cov[after, 2, 0:2] *= -1.0
-                k = int(np.argmax(after))
-                vz_in = abs(pos_states[k, 5]) / max(cfg.restitution, 1e-3)
                 cov[after, 2, 2] += (cfg.restitution_std * vz_in * (c.tau_h[after] - t_b)) ** 2
         elif cls is MotionClass.LINEAR:
-            kf = self.kf_cv
-            x_a = linear_states(kf.x, np.array([dt_a]))[0]
+            x_a = self.kf.x[:6].copy()
+            x_a[:3] += dt_a * x_a[3:]
             pos = x_a[:3] + np.multiply.outer(c.tau_h, x_a[3:])
             vel = x_a[3:].copy()
-            p_a = kf.P
+            p_a = self.kf.P[:6, :6]
             if dt_a > 0.0:
-                f = cv_transition(dt_a, self._f_cv)
-                p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_cv, self._q)
+                f = cv_transition(dt_a, self._fcv6)
+                p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_cv, self._q6)
             cov = c.phi_cv_pos @ p_a @ c.phi_cv_pos.transpose(0, 2, 1) + c.q_cv_pos
         else:
-            kf = self.kf_cv
-            pos = np.repeat(kf.x[None, :3], c.tau_h.shape[0], axis=0)
+            pos = np.repeat(self.kf.x[None, :3], c.tau_h.shape[0], axis=0)
             vel = np.zeros(3)
-            cov = np.repeat(kf.P[None, :3, :3], c.tau_h.shape[0], axis=0)
+            cov = np.repeat(self.kf.P[None, :3, :3], c.tau_h.shape[0], axis=0)
         radius = self.radius_m()
         clearance = radius + c.r_s
         if cfg.cov_inflation_k_sigma > 0.0:
