@@ -1,0 +1,102 @@
+"""Command line: ``sim-bridge`` / ``python -m sim_bridge``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from sim_bridge.link import FaultConfig, parse_hostport
+from sim_bridge.scenario import load_scenario
+from sim_bridge.server import ServerConfig, SimServer
+from sim_bridge.vehicle import VehicleParams
+
+logger = logging.getLogger(__name__)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sim-bridge",
+        description="Crazyflie-like quadrotor simulator that speaks MAVLink like PX4.")
+    p.add_argument("--scenario", default="projectile",
+                   help="hover|static|projectile|pedestrian|bounce|multiple or a TOML file")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance one control period per SET_ATTITUDE_TARGET")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--latency-ms", type=float, default=0.0, help="link delay, both directions")
+    p.add_argument("--jitter-ms", type=float, default=0.0,
+                   help="extra uniform random delay 0..X ms, both directions")
+    p.add_argument("--loss", type=float, default=0.0, help="packet loss probability, both ways")
+    p.add_argument("--duration", type=float, default=None,
+                   help="sim seconds after OFFBOARD engagement (default: scenario's)")
+    p.add_argument("--summary-json", type=Path, default=None)
+    p.add_argument("--bind", default="14580", help="PORT or HOST:PORT to listen on")
+    p.add_argument("--target", default="127.0.0.1:14540", help="HOST:PORT to send to")
+    p.add_argument("--tracks-target", default=None,
+                   help="HOST:PORT for obstacle tracks (default: on the autopilot link)")
+    p.add_argument("--vehicle", type=Path, default=None, help="vehicle parameters (TOML)")
+    p.add_argument("--telemetry-cut-s", type=float, default=None,
+                   help="stop telemetry this many sim seconds after OFFBOARD")
+    p.add_argument("--lockstep-timeout-s", type=float, default=5.0)
+    p.add_argument("--telemetry-rate-hz", type=float, default=50.0,
+                   help="vehicle telemetry rate in real-time mode")
+    p.add_argument("--max-wall-s", type=float, default=300.0,
+                   help="give up (and write the summary) after this much wall time")
+    p.add_argument("--log", type=Path, default=None, help="true states as .csv or .npz")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        scenario = load_scenario(args.scenario)
+        params = VehicleParams.from_toml(args.vehicle)
+        faults = FaultConfig(loss=args.loss, latency_ms=args.latency_ms,
+                             jitter_ms=args.jitter_ms)
+        config = ServerConfig(
+            bind=parse_hostport(args.bind, default_host="0.0.0.0"),
+            target=parse_hostport(args.target),
+            tracks_target=parse_hostport(args.tracks_target) if args.tracks_target else None,
+            lockstep=args.lockstep, seed=args.seed, duration_s=args.duration,
+            telemetry_rate_hz=args.telemetry_rate_hz,
+            lockstep_timeout_s=args.lockstep_timeout_s, telemetry_cut_s=args.telemetry_cut_s,
+            max_wall_s=args.max_wall_s, out_faults=faults, in_faults=faults)
+    except (ValueError, OSError) as exc:
+        print(f"sim-bridge: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        server = SimServer(scenario, params, config)
+    except OSError as exc:
+        print(f"sim-bridge: error: cannot bind {args.bind}: {exc}", file=sys.stderr)
+        return 2
+
+    def _stop(signum, _frame) -> None:
+        logger.warning("signal %d: stopping", signum)
+        server.stop()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    print(f"sim-bridge: listening on UDP port {server.port}, sending to "
+          f"{config.target[0]}:{config.target[1]}", file=sys.stderr, flush=True)
+    try:
+        summary = server.run()
+    finally:
+        server.close()
+    if args.log is not None:
+        server.core.log.write(args.log, [o.id for o in scenario.obstacles])
+    text = json.dumps(summary)
+    if args.summary_json is not None:
+        args.summary_json.write_text(text + "\n")
+    print(text, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

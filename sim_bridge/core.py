@@ -1,0 +1,124 @@
+"""The simulation proper: vehicle, autopilot, obstacles and ground truth, no I/O."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from sim_bridge.autopilot import Autopilot
+from sim_bridge.scenario import GroundTruth, ObstacleState, Scenario, TruthLog, step_obstacle
+from sim_bridge.vehicle import VehicleParams, VehicleState, step_vehicle
+
+logger = logging.getLogger(__name__)
+
+
+class SimCore:
+    """Advances the world in fixed physics sub-steps on an integer microsecond clock."""
+
+    def __init__(self, scenario: Scenario, params: VehicleParams, seed: int = 0,
+                 *, log_every_substeps: int = 2) -> None:
+        self.scenario = scenario
+        self.params = params
+        self.seed = int(seed)
+        self.dt_us = params.physics_dt_us
+        self.t_us = 0
+        pos = np.array(scenario.vehicle_pos_ned_m, dtype=float)
+        self.state = VehicleState(pos_ned_m=pos.copy(), yaw_rad=scenario.vehicle_yaw_rad,
+                                  thrust_m_s2=params.gravity_m_s2, on_ground=pos[2] >= 0.0)
+        self.autopilot = Autopilot(params, pos, scenario.vehicle_yaw_rad, armed=True)
+        self.obstacles = [ObstacleState.initial(spec) for spec in scenario.obstacles]
+        self.truth = [GroundTruth(spec.r_obs_m, spec.body_radius_m + scenario.vehicle_radius_m)
+                      for spec in scenario.obstacles]
+        self._sensor_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 1]))
+        self._mocap_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 2]))
+        self.log = TruthLog()
+        self._log_every = max(1, int(log_every_substeps))
+        self._substeps = 0
+
+    # ------------------------------------------------------------------ clock
+    @property
+    def t_s(self) -> float:
+        return self.t_us * 1e-6
+
+    @property
+    def time_boot_ms(self) -> int:
+        return self.t_us // 1000
+
+    @property
+    def scenario_time_s(self) -> float | None:
+        """Seconds since OFFBOARD engagement, None before it."""
+        engaged = self.autopilot.offboard_engaged_s
+        return None if engaged is None else self.t_s - engaged
+
+    def done(self, duration_s: float) -> bool:
+        st = self.scenario_time_s
+        return st is not None and st >= duration_s - 1e-9
+
+    # ------------------------------------------------------------------- step
+    def substep(self) -> None:
+        """One physics step of ``params.physics_dt_us``."""
+        dt = self.dt_us * 1e-6
+        t = self.t_s
+        scen_t = self.scenario_time_s
+        cmd = self.autopilot.update(t, dt, self.state)
+        self.state = step_vehicle(self.state, cmd, self.params, dt, motors_on=self.autopilot.armed)
+        for obs in self.obstacles:
+            step_obstacle(obs, scen_t, dt, self.params.gravity_m_s2)
+        self.t_us += self.dt_us
+        self._substeps += 1
+        t_new = self.t_s
+        pos = self.state.pos_ned_m
+        for obs, truth in zip(self.obstacles, self.truth, strict=True):
+            d = obs.pos_ned_m - pos
+            truth.update(t_new, math.sqrt(float(d @ d)))
+        if self._substeps % self._log_every == 0:
+            self._log()
+
+    def step(self, dt_s: float) -> None:
+        """Advance by ``dt_s`` (rounded to whole sub-steps)."""
+        if not (math.isfinite(dt_s) and dt_s >= 0):
+            raise ValueError(f"dt_s must be finite and >= 0, got {dt_s!r}")
+        for _ in range(round(dt_s * 1e6 / self.dt_us)):
+            self.substep()
+
+    def _log(self) -> None:
+        s = self.state
+        self.log.t_s.append(self.t_s)
+        self.log.vehicle.append([*s.pos_ned_m, *s.vel_ned_m_s, s.roll_rad, s.pitch_rad,
+                                 s.yaw_rad, s.thrust_m_s2])
+        self.log.obstacles.append([float(v) for o in self.obstacles for v in o.pos_ned_m])
+        self.log.mode.append(self.autopilot.mode_name)
+
+    # ---------------------------------------------------------------- sensors
+    def measured_vehicle(self) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float],
+                                        tuple[float, float, float]]:
+        """Position, velocity, Euler angles and body rates with seeded sensor noise."""
+        p = self.params
+        s = self.state
+        n = self._sensor_rng.standard_normal(9)
+        pos = s.pos_ned_m + p.pos_noise_m * n[0:3]
+        vel = s.vel_ned_m_s + p.vel_noise_m_s * n[3:6]
+        rpy = (s.roll_rad + p.att_noise_rad * n[6], s.pitch_rad + p.att_noise_rad * n[7],
+               s.yaw_rad + p.att_noise_rad * n[8])
+        rates = tuple(float(r) for r in s.rates_rad_s)
+        return pos, vel, rpy, rates  # type: ignore[return-value]
+
+    def measured_obstacle(self, index: int) -> np.ndarray:
+        noise = self.scenario.mocap_noise_m * self._mocap_rng.standard_normal(3)
+        return self.obstacles[index].pos_ned_m + noise
+
+    # ---------------------------------------------------------------- summary
+    def obstacle_records(self) -> list[dict]:
+        out = []
+        for spec, truth in zip(self.scenario.obstacles, self.truth, strict=True):
+            md = truth.min_distance_m
+            out.append({
+                "id": spec.id,
+                "r_obs_m": spec.r_obs_m,
+                "min_distance_m": round(md, 4) if math.isfinite(md) else None,
+                "radius_violations": truth.radius_violations,
+                "collisions": truth.collisions,
+            })
+        return out

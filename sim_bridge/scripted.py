@@ -1,0 +1,162 @@
+"""A small scripted MAVLink client: hover controller for benchmarks and tests.
+
+It plays the companion's part of the lockstep handshake over its own UDP
+socket: stream setpoints, switch to OFFBOARD, answer each new vehicle stamp
+with a SET_ATTITUDE_TARGET stamped with it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import socket
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sim_bridge.rotation import quat_from_euler, tilt_from_specific_force
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class ClientLog:
+    stamps_ms: list[int] = field(default_factory=list)
+    pos_ned_m: list[tuple[float, float, float]] = field(default_factory=list)
+    acks: list[tuple[int, int]] = field(default_factory=list)
+    modes: list[int] = field(default_factory=list)
+    obstacle_samples: int = 0
+
+
+class ScriptedClient:
+    """Hover-at-a-point attitude controller speaking MAVLink to the simulator."""
+
+    def __init__(self, sim_addr: tuple[str, int] | None = None, *, bind_port: int = 0,
+                 hold_ned_m=(0.0, 0.0, -1.0), hover_throttle: float = 0.5,
+                 gravity_m_s2: float = 9.81) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", bind_port))
+        self.sim_addr = sim_addr
+        self.mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+        self.parser = mavlink2.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.hold = np.asarray(hold_ned_m, dtype=float)
+        self.hover_throttle = hover_throttle
+        self.g = gravity_m_s2
+        self.log = ClientLog()
+        self.last_stamp_ms = -1
+        self.pos = np.zeros(3)
+        self.vel = np.zeros(3)
+        self.custom_mode = 0
+        self._acks: dict[int, int] = {}
+
+    @property
+    def port(self) -> int:
+        return int(self.sock.getsockname()[1])
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, msg: mavlink2.MAVLink_message) -> None:
+        if self.sim_addr is None:
+            return  # not heard from the simulator yet
+        self.sock.sendto(bytes(msg.pack(self.mav)), self.sim_addr)
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def poll(self, timeout_s: float) -> bool:
+        """Read what is there; True when a new vehicle position stamp arrived."""
+        new = False
+        ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
+        while ready:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except BlockingIOError:
+                break
+            if self.sim_addr is None:
+                self.sim_addr = addr
+            for m in self.parser.parse_buffer(data) or []:
+                new |= self._on(m)
+            ready, _, _ = select.select([self.sock], [], [], 0.0)
+        return new
+
+    def _on(self, m) -> bool:
+        mid = m.get_msgId()
+        if mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            if m.get_srcSystem() != 1:
+                self.log.obstacle_samples += 1
+                return False
+            if m.time_boot_ms > self.last_stamp_ms:
+                self.last_stamp_ms = m.time_boot_ms
+                self.pos = np.array([m.x, m.y, m.z])
+                self.vel = np.array([m.vx, m.vy, m.vz])
+                self.log.stamps_ms.append(m.time_boot_ms)
+                self.log.pos_ned_m.append((m.x, m.y, m.z))
+                return True
+        elif mid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT and m.get_srcSystem() == 1:
+            self.custom_mode = m.custom_mode
+            self.log.modes.append(m.custom_mode)
+        elif mid == mavlink2.MAVLINK_MSG_ID_COMMAND_ACK:
+            self._acks[m.command] = m.result
+            self.log.acks.append((m.command, m.result))
+        return False
+
+    def setpoint(self) -> tuple[tuple[float, ...], float]:
+        """PD hover controller -> (q, throttle)."""
+        acc = 2.0 * (self.hold - self.pos) - 2.2 * self.vel
+        force = acc + np.array([0.1, 0.1, 0.2]) * self.vel
+        force[2] -= self.g
+        roll, pitch, thrust = tilt_from_specific_force(force, 0.0)
+        roll = max(-0.35, min(0.35, roll))
+        pitch = max(-0.35, min(0.35, pitch))
+        throttle = min(1.0, self.hover_throttle * math.sqrt(max(thrust, 0.0) / self.g))
+        return quat_from_euler(roll, pitch, 0.0), throttle
+
+    def send_setpoint(self, stamp_ms: int, q=None, throttle: float | None = None) -> None:
+        if q is None or throttle is None:
+            q, throttle = self.setpoint()
+        self.send(self.mav.set_attitude_target_encode(
+            stamp_ms, 1, 1, 7, list(q), 0.0, 0.0, 0.0, float(throttle)))
+
+    def command(self, command: int, *params: float, timeout_s: float = 2.0) -> int | None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self._acks.pop(command, None)
+        self.send(self.mav.command_long_encode(1, 1, command, 0, *p))
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.poll(0.01)
+            if command in self._acks:
+                return self._acks[command]
+        return None
+
+    def heartbeat(self) -> None:
+        self.send(self.mav.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+                                            mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 4))
+
+    def fly_lockstep(self, *, offboard_after_steps: int = 25, stop_after_ms: int | None = None,
+                     max_wall_s: float = 60.0, idle_timeout_s: float = 2.0) -> None:
+        """Answer each new stamp; engage OFFBOARD after some steps; stop at ``stop_after_ms``."""
+        steps = 0
+        offboard = False
+        answered_ms = -1
+        t_end = time.monotonic() + max_wall_s
+        last_new = time.monotonic()
+        while time.monotonic() < t_end:
+            if self.last_stamp_ms <= answered_ms and not self.poll(0.05):
+                if time.monotonic() - last_new > idle_timeout_s:
+                    return  # the simulator has finished
+                continue
+            last_new = time.monotonic()
+            answered_ms = self.last_stamp_ms
+            if stop_after_ms is not None and self.last_stamp_ms >= stop_after_ms:
+                continue
+            if not offboard and steps >= offboard_after_steps:
+                # Commands go before the step's setpoint: the simulator is waiting for
+                # that setpoint, so the mode switch lands on a deterministic step.
+                offboard = self.command(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0) == 0
+            self.send_setpoint(self.last_stamp_ms)
+            steps += 1
+            if steps % 20 == 0:
+                self.heartbeat()

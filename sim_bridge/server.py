@@ -1,0 +1,492 @@
+"""MAVLink server around the simulation: real-time and lockstep loops."""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+import select
+import time
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sim_bridge.autopilot import MAV_RESULT_ACCEPTED, MAV_RESULT_UNSUPPORTED
+from sim_bridge.core import SimCore
+from sim_bridge.link import (
+    Address,
+    FaultConfig,
+    InboundFaults,
+    LinkStats,
+    MavlinkDecoder,
+    OutboundQueue,
+    make_socket,
+    send_datagram,
+)
+from sim_bridge.scenario import Scenario
+from sim_bridge.telemetry import AutopilotEncoder, ObstacleEncoder
+from sim_bridge.vehicle import VehicleParams
+
+logger = logging.getLogger(__name__)
+
+MSG_HEARTBEAT = 0
+MSG_SYS_STATUS = 1
+MSG_ATTITUDE = 30
+MSG_ATTITUDE_QUATERNION = 31
+MSG_LOCAL_POSITION_NED = 32
+MSG_GLOBAL_POSITION_INT = 33
+MSG_ATTITUDE_TARGET = 83
+MSG_AUTOPILOT_VERSION = 148
+MSG_HOME_POSITION = 242
+MSG_EXTENDED_SYS_STATE = 245
+VEHICLE_STREAMS = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_LOCAL_POSITION_NED,
+                   MSG_ATTITUDE_TARGET)
+MAX_PEERS = 8
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Transport, timing and fault settings of one run."""
+
+    bind: Address = ("0.0.0.0", 14580)
+    target: Address = ("127.0.0.1", 14540)
+    tracks_target: Address | None = None
+    lockstep: bool = False
+    seed: int = 0
+    duration_s: float | None = None
+    control_period_s: float = 0.05
+    telemetry_rate_hz: float = 50.0
+    lockstep_timeout_s: float = 5.0
+    repeat_period_s: float = 0.2
+    telemetry_cut_s: float | None = None
+    max_wall_s: float = 300.0
+    out_faults: FaultConfig = field(default_factory=FaultConfig)
+    in_faults: FaultConfig = field(default_factory=FaultConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("control_period_s", "telemetry_rate_hz", "lockstep_timeout_s",
+                     "repeat_period_s", "max_wall_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s)
+                                                and self.duration_s > 0):
+            raise ValueError(f"duration_s must be > 0, got {self.duration_s!r}")
+
+
+class SimServer:
+    """Speaks MAVLink like PX4 for one :class:`SimCore`."""
+
+    def __init__(self, scenario: Scenario, params: VehicleParams, config: ServerConfig) -> None:
+        self.config = config
+        self.core = SimCore(scenario, params, config.seed)
+        self.duration_s = config.duration_s or scenario.duration_s
+        self.stats = LinkStats()
+        self.sock = make_socket(config.bind)
+        self.tracks_sock = make_socket(("0.0.0.0", 0)) if config.tracks_target else None
+        self._socks = [self.sock] + ([self.tracks_sock] if self.tracks_sock else [])
+        self.out = OutboundQueue(config.out_faults, config.seed, self.stats)
+        self.in_faults = InboundFaults(config.in_faults, config.seed)
+        self._reply_rng_queue = OutboundQueue(
+            FaultConfig(loss=config.out_faults.loss), config.seed + 7919, self.stats)
+        self.decoder = MavlinkDecoder(self.stats)
+        self.enc = AutopilotEncoder()
+        self.obs_enc = [ObstacleEncoder(o.id) for o in scenario.obstacles]
+        self.peers: list[Address] = [config.target]
+        self._inbound: list[tuple[int, int, object, Address]] = []
+        self._in_seq = 0
+        dt_us = self.core.dt_us
+        ts_us = round(1e6 / config.telemetry_rate_hz)
+        mocap_us = round(1e6 / scenario.mocap_rate_hz)
+        self.periods_us: dict[object, int] = {
+            MSG_HEARTBEAT: 1_000_000, MSG_SYS_STATUS: 1_000_000,
+            MSG_EXTENDED_SYS_STATE: 200_000, MSG_GLOBAL_POSITION_INT: 100_000,
+            MSG_HOME_POSITION: 5_000_000, "obstacle_heartbeat": 1_000_000, "mocap": mocap_us,
+        }
+        if not config.lockstep:
+            self.periods_us[MSG_ATTITUDE_QUATERNION] = ts_us  # the whole vehicle group
+        self._next_due: dict[object, int] = dict.fromkeys(self.periods_us, 0)
+        self._answer_stamp_ms: int | None = None
+        self._answered = False
+        self._last_vehicle_batch: list[bytes] = []
+        self._delivered_stamp_ms = -1
+        self._awaited_stamp_ms = -1
+        self.lockstep_timeouts = 0
+        self.free_run_steps = 0
+        self.stopped = False
+        self._sent_out_this_flush: list[bytes] = []
+        self.wall_start = time.monotonic()
+        self.wall_s = 0.0
+        if dt_us <= 0:
+            raise ValueError("physics_rate_hz too high")
+        logger.info("sim_bridge bound to %s:%d, target %s", *self.sock.getsockname(),
+                    config.target)
+
+    # ------------------------------------------------------------------ info
+    @property
+    def port(self) -> int:
+        return int(self.sock.getsockname()[1])
+
+    def close(self) -> None:
+        for s in self._socks:
+            s.close()
+
+    def _telemetry_cut(self) -> bool:
+        cut = self.config.telemetry_cut_s
+        st = self.core.scenario_time_s
+        return cut is not None and st is not None and st >= cut
+
+    # ---------------------------------------------------------------- output
+    def _enqueue(self, data: bytes, *, tracks: bool = False) -> None:
+        if tracks and self.tracks_sock is not None:
+            assert self.config.tracks_target is not None
+            self.out.push(self.core.t_us, self.tracks_sock, data, (self.config.tracks_target,))
+        else:
+            self.out.push(self.core.t_us, self.sock, data, tuple(self.peers))
+
+    def _flush(self) -> None:
+        for sock, data, addrs in self.out.pop_due(self.core.t_us):
+            send_datagram(sock, data, addrs, self.stats)
+            if sock is not self.sock or len(data) < 10 or data[5] != 1 or data[8] or data[9]:
+                continue
+            if data[7] == MSG_LOCAL_POSITION_NED:
+                stamp = int.from_bytes(data[10:14], "little")
+                self._delivered_stamp_ms = max(self._delivered_stamp_ms, stamp)
+            if data[7] in VEHICLE_STREAMS:
+                self._last_vehicle_batch.append(data)
+        if len(self._last_vehicle_batch) > 8:
+            del self._last_vehicle_batch[:-8]
+
+    def _reply(self, data: bytes, addr: Address) -> None:
+        """Command answers: sent at once (lockstep) or after the link delay (real time)."""
+        if self.config.lockstep:
+            if self.config.out_faults.loss > 0.0:
+                self._reply_rng_queue.push(0, self.sock, data, (addr,))
+                for sock, d, addrs in self._reply_rng_queue.pop_due(0):
+                    send_datagram(sock, d, addrs, self.stats)
+            else:
+                send_datagram(self.sock, data, (addr,), self.stats)
+        else:
+            self.out.push(self.core.t_us, self.sock, data, (addr,))
+
+    def _emit_vehicle(self) -> None:
+        if self._telemetry_cut():
+            return
+        core = self.core
+        t_ms = core.time_boot_ms
+        pos, vel, rpy, rates = core.measured_vehicle()
+        self._enqueue(self.enc.attitude_quaternion(t_ms, rpy, rates))
+        self._enqueue(self.enc.attitude(t_ms, rpy, rates))
+        self._enqueue(self.enc.local_position(t_ms, pos, vel))
+        self._enqueue(self.enc.attitude_target(t_ms, core.autopilot))
+
+    def _emit_periodic(self) -> None:
+        t_us = self.core.t_us
+        due = self._next_due
+        for key, period in self.periods_us.items():
+            if period <= 0 or due[key] > t_us:
+                continue
+            due[key] = t_us + period if due[key] + period <= t_us else due[key] + period
+            self._emit_stream(key)
+
+    def _emit_stream(self, key: object) -> None:
+        core = self.core
+        ap = core.autopilot
+        if key == MSG_HEARTBEAT:
+            self._enqueue(self.enc.heartbeat(ap))
+        elif key == MSG_SYS_STATUS:
+            self._enqueue(self.enc.sys_status(0))
+        elif key == MSG_EXTENDED_SYS_STATE:
+            self._enqueue(self.enc.extended_sys_state(ap, core.state))
+        elif key == MSG_HOME_POSITION:
+            self._enqueue(self.enc.home_position())
+        elif key == MSG_GLOBAL_POSITION_INT:
+            if not self._telemetry_cut():
+                s = core.state
+                self._enqueue(self.enc.global_position(core.time_boot_ms, s.pos_ned_m,
+                                                       s.vel_ned_m_s, s.yaw_rad))
+        elif key == "obstacle_heartbeat":
+            for enc in self.obs_enc:
+                self._enqueue(enc.heartbeat(), tracks=True)
+        elif key == "mocap":
+            if self._telemetry_cut():
+                return
+            t_ms = core.time_boot_ms
+            for i, enc in enumerate(self.obs_enc):
+                self._enqueue(enc.local_position(t_ms, core.measured_obstacle(i)), tracks=True)
+        elif key == MSG_ATTITUDE_QUATERNION:
+            self._emit_vehicle()  # one sample for the whole vehicle group
+
+    def _substep(self) -> None:
+        self.core.substep()
+        self._emit_periodic()
+
+    # ----------------------------------------------------------------- input
+    def _receive(self) -> None:
+        for sock in self._socks:
+            while True:
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as exc:  # ICMP port unreachable surfaces here on Linux
+                    logger.debug("recv error: %s", exc)
+                    break
+                for msg in self.decoder.decode(data):
+                    self._accept(msg, addr)
+
+    def _accept(self, msg, addr: Address) -> None:
+        if addr not in self.peers and len(self.peers) < MAX_PEERS:
+            self.peers.append(addr)
+            logger.info("new peer %s (sys %d comp %d)", addr, msg.get_srcSystem(),
+                        msg.get_srcComponent())
+        is_answer = (msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+                     and msg.target_system in (0, 1)
+                     and msg.time_boot_ms >= self._awaited_stamp_ms)
+        delay = self.in_faults.delay_us(msg)
+        if is_answer:
+            self._answered = True
+        if delay is None:
+            self.stats.in_dropped += 1
+            return
+        if delay == 0:
+            self._handle(msg, addr)
+        else:
+            self._in_seq += 1
+            heapq.heappush(self._inbound, (self.core.t_us + delay, self._in_seq, msg, addr))
+
+    def _process_inbound_due(self) -> None:
+        while self._inbound and self._inbound[0][0] <= self.core.t_us:
+            _, _, msg, addr = heapq.heappop(self._inbound)
+            self._handle(msg, addr)
+
+    def _handle(self, msg, addr: Address) -> None:
+        mid = msg.get_msgId()
+        core = self.core
+        ap = core.autopilot
+        if mid == mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+            if msg.target_system not in (0, 1):
+                self.stats.reject("setpoint_wrong_target")
+                return
+            ap.handle_setpoint(core.t_s, msg.type_mask, msg.q,
+                               (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
+                               msg.thrust)
+        elif mid == mavlink2.MAVLINK_MSG_ID_COMMAND_LONG:
+            if msg.target_system not in (0, 1):
+                return
+            result, extra = self._command(msg)
+            self._reply(self.enc.command_ack(msg.command, result, msg.get_srcSystem(),
+                                             msg.get_srcComponent()), addr)
+            for data in extra:
+                self._reply(data, addr)
+        elif mid == mavlink2.MAVLINK_MSG_ID_COMMAND_INT:
+            if msg.target_system in (0, 1):
+                self._reply(self.enc.command_ack(msg.command, MAV_RESULT_UNSUPPORTED,
+                                                 msg.get_srcSystem(), msg.get_srcComponent()),
+                            addr)
+        elif mid == mavlink2.MAVLINK_MSG_ID_TIMESYNC and msg.tc1 == 0:
+            self._reply(self.enc.timesync(core.t_us * 1000 + 1, msg.ts1), addr)
+
+    def _message_bytes(self, msg_id: int) -> bytes | None:
+        core = self.core
+        ap = core.autopilot
+        if msg_id == MSG_AUTOPILOT_VERSION:
+            return self.enc.autopilot_version()
+        if msg_id == MSG_HOME_POSITION:
+            return self.enc.home_position()
+        if msg_id == MSG_EXTENDED_SYS_STATE:
+            return self.enc.extended_sys_state(ap, core.state)
+        if msg_id == MSG_SYS_STATUS:
+            return self.enc.sys_status(0)
+        if msg_id == MSG_HEARTBEAT:
+            return self.enc.heartbeat(ap)
+        return None
+
+    def _command(self, msg) -> tuple[int, list[bytes]]:
+        core = self.core
+        ap = core.autopilot
+        t = core.t_s
+        cmd = msg.command
+        if cmd == mavlink2.MAV_CMD_DO_SET_MODE:
+            return ap.set_mode_command(t, core.state, msg.param1, msg.param2, msg.param3), []
+        if cmd == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            return ap.arm_command(t, core.state, msg.param1, msg.param2), []
+        if cmd == mavlink2.MAV_CMD_NAV_LAND:
+            return ap.land_command(t, core.state), []
+        if cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            mid = int(msg.param1) if math.isfinite(msg.param1) else -1
+            data = self._message_bytes(mid)
+            return (MAV_RESULT_ACCEPTED, [data]) if data else (MAV_RESULT_UNSUPPORTED, [])
+        if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return MAV_RESULT_ACCEPTED, [self.enc.autopilot_version()]
+        if cmd == mavlink2.MAV_CMD_GET_HOME_POSITION:
+            return MAV_RESULT_ACCEPTED, [self.enc.home_position()]
+        if cmd == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._set_interval(msg.param1, msg.param2), []
+        return MAV_RESULT_UNSUPPORTED, []
+
+    def _set_interval(self, msg_id_f: float, interval_us_f: float) -> int:
+        if not (math.isfinite(msg_id_f) and math.isfinite(interval_us_f)):
+            return MAV_RESULT_UNSUPPORTED
+        mid = int(msg_id_f)
+        key: object = MSG_ATTITUDE_QUATERNION if mid in VEHICLE_STREAMS else mid
+        known = {MSG_HEARTBEAT, MSG_SYS_STATUS, MSG_EXTENDED_SYS_STATE, MSG_GLOBAL_POSITION_INT,
+                 MSG_HOME_POSITION, MSG_ATTITUDE_QUATERNION}
+        if key not in known:
+            return MAV_RESULT_UNSUPPORTED
+        if self.config.lockstep and key == MSG_ATTITUDE_QUATERNION:
+            return MAV_RESULT_ACCEPTED  # lockstep publishes once per control step
+        interval = int(interval_us_f)
+        if interval == 0:
+            return MAV_RESULT_ACCEPTED  # keep the default
+        if interval < 0:
+            self.periods_us[key] = 0
+        else:
+            self.periods_us[key] = max(interval, self.core.dt_us)
+            self._next_due[key] = self.core.t_us
+        return MAV_RESULT_ACCEPTED
+
+    # ------------------------------------------------------------------ loops
+    def _wall_exceeded(self) -> bool:
+        return time.monotonic() - self.wall_start > self.config.max_wall_s
+
+    def stop(self) -> None:
+        self.stopped = True
+
+    def run(self) -> dict:
+        """Run until ``duration_s`` after OFFBOARD engagement (or the wall limit)."""
+        self.wall_start = time.monotonic()
+        try:
+            if self.config.lockstep:
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        finally:
+            self.wall_s = time.monotonic() - self.wall_start
+        return self.summary()
+
+    def _run_realtime(self) -> None:
+        core = self.core
+        wall0 = time.monotonic()
+        sim0_us = core.t_us
+        dt_us = core.dt_us
+        while not self.stopped and not core.done(self.duration_s) and not self._wall_exceeded():
+            target_us = sim0_us + (time.monotonic() - wall0) * 1e6
+            behind = 0
+            while core.t_us + dt_us <= target_us and behind < 50:
+                self._process_inbound_due()
+                self._substep()
+                self._flush()
+                behind += 1
+            if core.t_us + dt_us <= target_us - 200_000:
+                logger.warning("real-time loop fell behind; resynchronising the clock")
+                wall0, sim0_us = time.monotonic(), core.t_us
+            timeout = wall0 + (core.t_us + dt_us - sim0_us) * 1e-6 - time.monotonic()
+            select.select(self._socks, [], [], max(0.0, timeout))
+            self._receive()
+            self._process_inbound_due()
+
+    def _repeat_last(self) -> None:
+        """Re-send the heartbeat and the newest vehicle telemetry (no faults applied)."""
+        send_datagram(self.sock, self.enc.heartbeat(self.core.autopilot), tuple(self.peers),
+                      self.stats)
+        for data in self._last_vehicle_batch[-4:]:
+            send_datagram(self.sock, data, tuple(self.peers), self.stats)
+
+    def _wait_answer(self, wait_s: float, *, repeat: bool) -> bool:
+        now = time.monotonic()
+        deadline = now + wait_s
+        next_repeat = now + self.config.repeat_period_s
+        while not self._answered and not self.stopped:
+            now = time.monotonic()
+            if now >= deadline:
+                return False
+            if repeat and now >= next_repeat:
+                self._repeat_last()
+                next_repeat = now + self.config.repeat_period_s
+            wake = min(deadline, next_repeat) if repeat else deadline
+            readable, _, _ = select.select(self._socks, [], [], max(0.0, wake - now))
+            if readable:
+                self._receive()
+        return self._answered
+
+    def _run_lockstep(self) -> None:
+        core = self.core
+        cfg = self.config
+        n_sub = max(1, round(cfg.control_period_s * 1e6 / core.dt_us))
+        step_wall = n_sub * core.dt_us * 1e-6
+        self._emit_periodic()
+        self._emit_vehicle()
+        self._flush()
+        free_run = False
+        last_step_wall = time.monotonic()
+        while not self.stopped and not core.done(self.duration_s) and not self._wall_exceeded():
+            new_state = self._delivered_stamp_ms > self._awaited_stamp_ms
+            if new_state:
+                self._awaited_stamp_ms = self._delivered_stamp_ms
+                self._answered = False
+                self._receive()  # an answer already queued counts
+                if free_run:
+                    if not self._wait_answer(max(0.0, step_wall - (time.monotonic()
+                                                                   - last_step_wall)),
+                                             repeat=False):
+                        self.free_run_steps += 1
+                    else:
+                        free_run = False
+                elif not self._wait_answer(cfg.lockstep_timeout_s, repeat=True):
+                    self.lockstep_timeouts += 1
+                    free_run = True
+                    logger.warning("lockstep: no command for %.1f s at t=%.3f; free-running",
+                                   cfg.lockstep_timeout_s, core.t_s)
+            elif self._telemetry_cut():
+                self._receive()
+                remaining = step_wall - (time.monotonic() - last_step_wall)
+                if remaining > 0:
+                    select.select(self._socks, [], [], remaining)
+                self._receive()
+            else:
+                self._receive()
+            last_step_wall = time.monotonic()
+            self._process_inbound_due()
+            for _ in range(n_sub):
+                self._substep()
+                self._process_inbound_due()
+            self._emit_vehicle()
+            self._last_vehicle_batch = []
+            self._flush()
+
+    # ---------------------------------------------------------------- summary
+    def summary(self) -> dict:
+        core = self.core
+        ap = core.autopilot
+        obstacles = core.obstacle_records()
+        st = core.scenario_time_s
+        return {
+            "scenario": core.scenario.name,
+            "seed": self.config.seed,
+            "duration_s": round(min(st, self.duration_s), 3) if st is not None else 0.0,
+            "lockstep": self.config.lockstep,
+            "collisions": sum(o["collisions"] for o in obstacles),
+            "radius_violations": sum(o["radius_violations"] for o in obstacles),
+            "obstacles": obstacles,
+            "frames": {
+                "received": self.stats.received,
+                "rejected": self.stats.rejected,
+                "setpoints_applied": ap.setpoints_applied,
+                "setpoints_rejected": ap.setpoints_rejected,
+                "rejected_reasons": dict(self.stats.rejected_reasons),
+                "setpoint_reject_reasons": dict(ap.reject_reasons),
+            },
+            "final_mode": ap.mode_name,
+            "armed": ap.armed,
+            "landed": ap.landed(core.state),
+            "offboard_engaged": ap.offboard_engaged_s is not None,
+            "offboard_time_s": round(ap.offboard_time_s, 3),
+            "sim_time_s": round(core.t_s, 3),
+            "wall_time_s": round(self.wall_s, 3),
+            "final_pos_ned_m": [round(float(v), 4) for v in core.state.pos_ned_m],
+            "link": {"out_sent": self.stats.out_sent, "out_dropped": self.stats.out_dropped,
+                     "in_dropped": self.stats.in_dropped},
+            "lockstep_timeouts": self.lockstep_timeouts,
+            "events": [f"{t:.3f} {e}" for t, e in ap.events],
+        }
