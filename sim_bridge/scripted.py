@@ -52,6 +52,8 @@ class ScriptedClient:
         self.vel = np.zeros(3)
         self.custom_mode = 0
         self._acks: dict[int, int] = {}
+        self.trace: list[tuple[int, int, int, int]] = []  # (sysid, compid, msgid, stamp_ms)
+        self.keep_trace = False
 
     @property
     def port(self) -> int:
@@ -84,6 +86,9 @@ class ScriptedClient:
 
     def _on(self, m) -> bool:
         mid = m.get_msgId()
+        if self.keep_trace:
+            self.trace.append((m.get_srcSystem(), m.get_srcComponent(), mid,
+                               int(getattr(m, "time_boot_ms", -1))))
         if mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             if m.get_srcSystem() != 1:
                 self.log.obstacle_samples += 1
@@ -160,3 +165,37 @@ class ScriptedClient:
             steps += 1
             if steps % 20 == 0:
                 self.heartbeat()
+
+
+def fly_in_process(scenario: str = "projectile", *, seed: int = 0,
+                   client_kwargs: dict | None = None, faults=None, params=None,
+                   **config_kwargs) -> tuple[dict, ScriptedClient]:
+    """Lockstep run with the server in a thread of this process and the scripted client.
+
+    Returns the server's summary and the client (with its log).
+    """
+    import threading
+
+    from sim_bridge.link import FaultConfig
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.server import ServerConfig, SimServer
+    from sim_bridge.vehicle import VehicleParams
+
+    client = ScriptedClient()
+    faults = faults or FaultConfig()
+    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port),
+                       lockstep=True, seed=seed, out_faults=faults, in_faults=faults,
+                       **config_kwargs)
+    server = SimServer(load_scenario(scenario), params or VehicleParams.from_toml(), cfg)
+    out: dict = {}
+    thread = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
+    thread.start()
+    try:
+        client.fly_lockstep(**(client_kwargs or {}))
+        thread.join(timeout=60)
+    finally:
+        server.stop()
+        thread.join(timeout=5)
+        server.close()
+        client.close()
+    return out, client
