@@ -125,15 +125,17 @@ class ScriptedClient:
         self.send(self.mav.set_attitude_target_encode(
             stamp_ms, 1, 1, 7, list(q), 0.0, 0.0, 0.0, float(throttle)))
 
-    def command(self, command: int, *params: float, timeout_s: float = 2.0) -> int | None:
+    def command(self, command: int, *params: float, timeout_s: float = 0.5,
+                retries: int = 3) -> int | None:
         p = list(params) + [0.0] * (7 - len(params))
         self._acks.pop(command, None)
-        self.send(self.mav.command_long_encode(1, 1, command, 0, *p))
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            self.poll(0.01)
-            if command in self._acks:
-                return self._acks[command]
+        for attempt in range(retries):
+            self.send(self.mav.command_long_encode(1, 1, command, attempt, *p))
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                self.poll(0.01)
+                if command in self._acks:
+                    return self._acks[command]
         return None
 
     def heartbeat(self) -> None:
@@ -141,15 +143,16 @@ class ScriptedClient:
                                             mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 4))
 
     def fly_lockstep(self, *, offboard_after_steps: int = 25, stop_after_ms: int | None = None,
-                     max_wall_s: float = 60.0, idle_timeout_s: float = 2.0) -> None:
+                     max_wall_s: float = 60.0, idle_timeout_s: float = 2.0,
+                     until=None) -> None:
         """Answer each new stamp; engage OFFBOARD after some steps; stop at ``stop_after_ms``."""
         steps = 0
         offboard = False
         answered_ms = -1
         t_end = time.monotonic() + max_wall_s
         last_new = time.monotonic()
-        while time.monotonic() < t_end:
-            if self.last_stamp_ms <= answered_ms and not self.poll(0.05):
+        while time.monotonic() < t_end and not (until is not None and until()):
+            if self.last_stamp_ms <= answered_ms and not self.poll(0.02):
                 if time.monotonic() - last_new > idle_timeout_s:
                     return  # the simulator has finished
                 continue
@@ -169,7 +172,7 @@ class ScriptedClient:
 
 def fly_in_process(scenario: str = "projectile", *, seed: int = 0,
                    client_kwargs: dict | None = None, faults=None, params=None,
-                   **config_kwargs) -> tuple[dict, ScriptedClient]:
+                   trace: bool = False, **config_kwargs) -> tuple[dict, ScriptedClient]:
     """Lockstep run with the server in a thread of this process and the scripted client.
 
     Returns the server's summary and the client (with its log).
@@ -182,6 +185,7 @@ def fly_in_process(scenario: str = "projectile", *, seed: int = 0,
     from sim_bridge.vehicle import VehicleParams
 
     client = ScriptedClient()
+    client.keep_trace = trace
     faults = faults or FaultConfig()
     cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port),
                        lockstep=True, seed=seed, out_faults=faults, in_faults=faults,
@@ -191,8 +195,9 @@ def fly_in_process(scenario: str = "projectile", *, seed: int = 0,
     thread = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
     thread.start()
     try:
-        client.fly_lockstep(**(client_kwargs or {}))
+        client.fly_lockstep(**(client_kwargs or {}), until=lambda: not thread.is_alive())
         thread.join(timeout=60)
+        client.poll(0.05)  # what the simulator sent last
     finally:
         server.stop()
         thread.join(timeout=5)

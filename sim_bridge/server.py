@@ -244,6 +244,9 @@ class SimServer:
                      and msg.target_system in (0, 1)
                      and msg.time_boot_ms >= self._awaited_stamp_ms)
         delay = self.in_faults.delay_us(msg)
+        if delay and self.config.lockstep \
+                and msg.get_msgId() != mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+            delay = 0  # lockstep answers commands at once; delay only shifts setpoints
         if is_answer:
             self._answered = True
         if delay is None:

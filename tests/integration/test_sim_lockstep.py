@@ -1,0 +1,252 @@
+"""Simulator and a scripted pymavlink client over real loopback UDP, in lockstep."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sim_bridge.link import FaultConfig
+from sim_bridge.scripted import ScriptedClient, fly_in_process
+
+ROOT = Path(__file__).resolve().parents[2]
+VOLATILE = {"wall_time_s", "link"}  # out_sent counts the wall-clock repeats
+
+
+def stable(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k not in VOLATILE}
+
+
+def test_lockstep_is_deterministic_for_a_seed():
+    a, ca = fly_in_process("projectile", seed=7)
+    b, cb = fly_in_process("projectile", seed=7)
+    _, cc = fly_in_process("projectile", seed=8)
+    assert a["offboard_engaged"] and a["duration_s"] == 4.0
+    assert a["lockstep_timeouts"] == 0
+    assert stable(a) == stable(b)
+    assert ca.log.pos_ned_m == cb.log.pos_ned_m and ca.log.stamps_ms == cb.log.stamps_ms
+    assert ca.log.pos_ned_m != cc.log.pos_ned_m  # sensor noise follows the seed
+    # Steps are exactly one control period apart.
+    assert set(np.diff(ca.log.stamps_ms)) == {50}
+    # The hover client does not dodge: the default throw hits it.
+    (obs,) = a["obstacles"]
+    assert obs["id"] == 100 and obs["r_obs_m"] == 0.4
+    assert obs["min_distance_m"] < 0.2 and obs["collisions"] == 1
+    assert a["frames"]["rejected"] == 0 and a["frames"]["setpoints_rejected"] == 0
+
+
+def test_step_order_obstacles_then_attitude_then_position():
+    summary, c = fly_in_process("multiple", seed=2, duration_s=1.0, trace=True,
+                                client_kwargs={"offboard_after_steps": 5})
+    assert summary["offboard_engaged"]
+    lpn = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    att_q = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+    vehicle_idx = [i for i, (s, _, m, _) in enumerate(c.trace) if s == 1 and m == lpn]
+    assert len(vehicle_idx) > 20
+    obstacle = [(i, t) for i, (s, comp, m, t) in enumerate(c.trace)
+                if s in (100, 101) and m == lpn]
+    assert all(comp == 25 for s, comp, m, _ in c.trace if s in (100, 101))
+    for i in vehicle_idx[1:]:
+        stamp = c.trace[i][3]
+        # Every obstacle sample stamped <= t_k arrived before the vehicle state t_k ...
+        assert all(j < i for j, t in obstacle if t <= stamp and t > stamp - 50)
+        # ... and none stamped later than t_k did.
+        assert all(t <= stamp for j, t in obstacle if j < i)
+        # ATTITUDE_QUATERNION of the same stamp comes right before.
+        before = [(m, t) for (s, _, m, t) in c.trace[max(0, i - 3):i] if s == 1]
+        assert (att_q, stamp) in before
+    # Mocap rate: 100 Hz per obstacle -> 5 samples per 50 ms step.
+    per_obstacle = sum(1 for s, _, m, _ in c.trace if s == 100 and m == lpn)
+    assert per_obstacle >= 5 * (len(vehicle_idx) - 2)
+
+
+def test_failsafe_on_setpoint_loss_in_lockstep():
+    # The client stops answering 1 s after OFFBOARD; the simulator waits 0.2 s of wall time,
+    # then runs on by itself, so the failsafe plays out.
+    summary, client = fly_in_process(
+        "hover", seed=3, duration_s=5.0, lockstep_timeout_s=0.2,
+        client_kwargs={"offboard_after_steps": 20, "stop_after_ms": 2000,
+                       "idle_timeout_s": 1.0})
+    events = summary["events"]
+    assert any("OFFBOARD -> AUTO.LOITER (failsafe" in e for e in events), events
+    assert any("AUTO.LOITER -> AUTO.LAND (failsafe" in e for e in events), events
+    assert summary["final_mode"] == "AUTO.LAND"
+    assert summary["lockstep_timeouts"] == 1
+    t_loss = float(next(e for e in events if "setpoints lost" in e).split()[0])
+    t_last = 1.95  # the client's last stamp was 1950 ms... plus 1 s timeout
+    assert math.isclose(t_loss, t_last + 1.0, abs_tol=0.06)
+    assert client.custom_mode in (4 << 16 | 6 << 24, 4 << 16 | 3 << 24)
+
+
+def test_bad_input_on_the_wire_is_counted_and_the_run_goes_on():
+    import threading
+
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.server import ServerConfig, SimServer
+    from sim_bridge.vehicle import VehicleParams
+
+    client = ScriptedClient()
+    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port), lockstep=True,
+                       duration_s=2.0, seed=4)
+    server = SimServer(load_scenario("projectile"), VehicleParams.from_toml(), cfg)
+    out: dict = {}
+    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
+    th.start()
+    rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    addr = ("127.0.0.1", server.port)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        rogue.sendto(rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes(),
+                     addr)
+    good = bytes(mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5).pack(mav))
+    rogue.sendto(good[:12], addr)  # truncated
+    bad_crc = bytearray(good)
+    bad_crc[-1] ^= 0x55
+    rogue.sendto(bytes(bad_crc), addr)
+    nan_q = mav.set_attitude_target_encode(0, 1, 1, 7, [math.nan, 0, 0, 0], 0, 0, 0, 0.5)
+    rogue.sendto(bytes(nan_q.pack(mav)), addr)
+    big = mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 1.7)
+    rogue.sendto(bytes(big.pack(mav)), addr)
+    client.fly_lockstep(offboard_after_steps=10, until=lambda: not th.is_alive())
+    th.join(timeout=30)
+    server.close()
+    client.close()
+    rogue.close()
+    frames = out["frames"]
+    assert out["offboard_engaged"] and out["duration_s"] == 2.0
+    assert frames["rejected"] >= 3  # garbage, truncated, CRC
+    assert frames["setpoint_reject_reasons"] == {"q_not_finite": 1, "thrust_out_of_range": 1}
+    assert frames["setpoints_rejected"] == 2
+    assert abs(out["final_pos_ned_m"][2] + 1.0) < 0.1  # the 1.7 thrust was never applied
+
+
+def test_link_faults_are_seeded_and_counted_in_sim_time():
+    faults = FaultConfig(loss=0.05, latency_ms=20.0, jitter_ms=10.0)
+    a, ca = fly_in_process("projectile", seed=11, faults=faults, duration_s=2.0)
+    b, cb = fly_in_process("projectile", seed=11, faults=faults, duration_s=2.0)
+    assert a["link"]["out_dropped"] > 0 and a["link"]["in_dropped"] >= 0
+    assert stable(a) == stable(b)
+    assert ca.log.stamps_ms == cb.log.stamps_ms
+    assert a["offboard_engaged"] and a["lockstep_timeouts"] == 0
+    # Delay means some steps deliver no new state: gaps of more than one period appear.
+    assert max(np.diff(ca.log.stamps_ms)) > 50
+
+
+def _free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_cli_lockstep_summary_and_separate_tracks_link(tmp_path):
+    tracks = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tracks.bind(("127.0.0.1", 0))
+    tracks.settimeout(0.0)
+    client = ScriptedClient()
+    summary_path = tmp_path / "summary.json"
+    log_path = tmp_path / "truth.csv"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge", "--lockstep", "--scenario", "bounce",
+         "--bind", "127.0.0.1:0", "--target", f"127.0.0.1:{client.port}",
+         "--tracks-target", f"127.0.0.1:{tracks.getsockname()[1]}", "--seed", "5",
+         "--duration", "2.0", "--summary-json", str(summary_path), "--log", str(log_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    try:
+        client.fly_lockstep(offboard_after_steps=10, until=lambda: proc.poll() is not None)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        client.close()
+    assert proc.returncode == 0, err
+    lines = [line for line in out.splitlines() if line.strip()]
+    assert len(lines) == 1
+    printed = json.loads(lines[0])
+    assert printed == json.loads(summary_path.read_text())
+    for key in ("scenario", "seed", "duration_s", "lockstep", "collisions", "radius_violations",
+                "obstacles", "frames", "final_mode", "offboard_time_s"):
+        assert key in printed
+    assert set(printed["frames"]) >= {"received", "rejected", "setpoints_applied",
+                                      "setpoints_rejected"}
+    assert set(printed["obstacles"][0]) == {"id", "r_obs_m", "min_distance_m",
+                                            "radius_violations", "collisions"}
+    assert printed["scenario"] == "bounce" and printed["seed"] == 5 and printed["lockstep"]
+    assert client.log.obstacle_samples == 0  # obstacles went to the tracks link instead
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    kinds = set()
+    while True:
+        try:
+            data = tracks.recv(65535)
+        except BlockingIOError:
+            break
+        for m in parser.parse_buffer(data) or []:
+            kinds.add((m.get_srcSystem(), m.get_srcComponent(), m.get_type()))
+    tracks.close()
+    assert kinds == {(100, 25, "HEARTBEAT"), (100, 25, "LOCAL_POSITION_NED")}
+    header = log_path.read_text().splitlines()[0].split(",")
+    assert header[:4] == ["t_s", "x_ned_m", "y_ned_m", "z_ned_m"] and "obs100_x_ned_m" in header
+
+
+def test_cli_rejects_bad_arguments():
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, "-m", "sim_bridge", "--scenario", "nope"],
+                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=30)
+    assert proc.returncode == 2 and "scenario" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "sim_bridge", "--loss", "2"],
+                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=30)
+    assert proc.returncode == 2 and "loss" in proc.stderr
+
+
+def test_cli_exits_with_a_summary_at_the_wall_limit_without_offboard():
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-m", "sim_bridge", "--bind", "127.0.0.1:0", "--target",
+         f"127.0.0.1:{port}", "--max-wall-s", "1.0", "--scenario", "static"],
+        capture_output=True, text=True, env=env, cwd=ROOT, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip())
+    assert not summary["offboard_engaged"] and summary["final_mode"] == "AUTO.LOITER"
+    assert summary["obstacles"][0]["min_distance_m"] > 0.9
+    assert time.monotonic() - t0 < 10
+
+
+def test_a_late_client_gets_the_repeated_telemetry_and_takes_over():
+    import threading
+
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.server import ServerConfig, SimServer
+    from sim_bridge.vehicle import VehicleParams
+
+    port = _free_port()
+    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", port), lockstep=True,
+                       duration_s=1.0)
+    server = SimServer(load_scenario("hover"), VehicleParams.from_toml(), cfg)
+    out: dict = {}
+    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
+    th.start()
+    time.sleep(0.7)  # nobody listening yet: the first step's telemetry is lost
+    client = ScriptedClient(bind_port=port)
+    t0 = time.monotonic()
+    assert client.poll(0.5)
+    assert time.monotonic() - t0 < 0.45  # repeated every 0.2 s of wall time
+    assert client.last_stamp_ms == 0 and client.custom_mode == 4 << 16 | 3 << 24
+    client.fly_lockstep(offboard_after_steps=5, until=lambda: not th.is_alive())
+    th.join(timeout=10)
+    server.close()
+    client.close()
+    assert out["offboard_engaged"] and out["lockstep_timeouts"] == 0
