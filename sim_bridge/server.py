@@ -278,6 +278,8 @@ class SimServer:
             if msg.target_system not in (0, 1):
                 return
             result, extra = self._command(msg)
+            logger.debug("COMMAND_LONG %d (%s) from %s -> result %d", msg.command,
+                         [msg.param1, msg.param2, msg.param3], addr, result)
             self._reply(self.enc.command_ack(msg.command, result, msg.get_srcSystem(),
                                              msg.get_srcComponent()), addr)
             for data in extra:
