@@ -18,6 +18,7 @@ from mavlink_io.records import VehicleState
 logger = logging.getLogger(__name__)
 
 _DUE_TOLERANCE_S = 0.006
+_OFFBOARD_CONFIRM_S = 3.0  # heartbeats come at 1 Hz
 
 
 class LinkError(RuntimeError):
@@ -51,6 +52,7 @@ class Runner:
         self._stream_start_s: float | None = None
         self._offboard_since_s: float | None = None
         self._offboard_attempts = 0
+        self._offboard_seen = False
         self._hold_after_s: float | None = None
 
     # -- helpers ---------------------------------------------------------------------------
@@ -102,6 +104,19 @@ class Runner:
         self._offboard_since_s = t
         self.safety.to(FlightState.OFFBOARD, "OFFBOARD accepted", state.time_boot_ms)
 
+    def _preempted(self, state: VehicleState) -> str | None:
+        """Why the autopilot is no longer in our OFFBOARD, judged on heartbeats after the ACK."""
+        if self.safety.state != FlightState.OFFBOARD or self._offboard_since_s is None:
+            return None
+        if state.mode == "OFFBOARD":
+            self._offboard_seen = True
+            return None
+        if self._offboard_seen:
+            return f"autopilot left OFFBOARD (now {state.mode})"
+        if state.time_boot_ms / 1000.0 - self._offboard_since_s > _OFFBOARD_CONFIRM_S:
+            return f"autopilot accepted OFFBOARD but still reports {state.mode}"
+        return None
+
     # -- the loop --------------------------------------------------------------------------
 
     def run(self, stop: threading.Event | None = None, *, hold_on_stop: bool = True,
@@ -146,11 +161,10 @@ class Runner:
             next_due_s = t + self.ctl.pcfg.ts_s if next_due_s is None or \
                 t - next_due_s > self.ctl.pcfg.ts_s else next_due_s + self.ctl.pcfg.ts_s
             rec = self.ctl.step(state, meas)
-            if self.safety.state == FlightState.OFFBOARD and state.mode != "OFFBOARD" and \
-                    self._offboard_since_s is not None and t - self._offboard_since_s > 0.5:
-                self.safety.to(FlightState.PREEMPTED, f"autopilot left OFFBOARD (now {state.mode})",
-                               state.time_boot_ms)
-                reason = "preempted"
+            preempted = self._preempted(state)
+            if preempted is not None:
+                self.safety.to(FlightState.PREEMPTED, preempted, state.time_boot_ms)
+                reason = preempted
                 break
             self._send(rec, state)
             elapsed_ms = (time.monotonic() - state.recv_monotonic_s) * 1000.0
