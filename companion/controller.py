@@ -86,7 +86,9 @@ class Controller:
 
     def __init__(self, cfg: CompanionConfig, planner: Planner | None = None) -> None:
         self.cfg = cfg
-        self.pcfg = planner.config if planner is not None else planner_config(cfg)
+        if planner is not None:
+            planner.reset()  # a planner shared between flights starts cold
+        self.pcfg = planner.cfg if planner is not None else planner_config(cfg)
         self.planner = planner if planner is not None else Planner(self.pcfg)
         self.tracker = Tracker(_tracker_config(cfg, self.pcfg))
         g = self.pcfg.gravity_m_s2
