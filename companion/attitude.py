@@ -90,6 +90,25 @@ class HoverThrottleEstimator:
         self._min, self._max = minimum, maximum
         self._prev: tuple[float, float] | None = None  # (time_s, vz)
 
+    def observe_autopilot(self, time_s: float, throttle: float, vz_m_s: float,
+                          tilt_cos: float) -> float:
+        """Learn from the autopilot's own throttle while it hovers in its own mode.
+
+        Outside OFFBOARD, the autopilot's ATTITUDE_TARGET throttle at a steady,
+        level hover is the vehicle's hover throttle, measured before we fly it.
+        """
+        prev_t = self._prev[0] if self._prev is not None else None
+        self._prev = (time_s, vz_m_s)
+        if prev_t is None or abs(vz_m_s) > 0.15 or tilt_cos < 0.97 or not 0.0 < throttle < 1.0:
+            return self.hover_throttle
+        dt = time_s - prev_t
+        if not 1e-3 < dt < 0.5:
+            return self.hover_throttle
+        alpha = dt / (0.3 + dt)
+        est = self.hover_throttle + alpha * (throttle - self.hover_throttle)
+        self.hover_throttle = min(self._max, max(self._min, est))
+        return self.hover_throttle
+
     def update(self, time_s: float, vz_m_s: float, tilt_cos: float,
                commanded_thrust_m_s2: float | None) -> float:
         """Feed one vehicle state and the thrust in force since the previous one."""

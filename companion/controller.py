@@ -181,9 +181,14 @@ class Controller:
                                roll_ned_rad=roll, pitch_ned_rad=pitch, yaw_ned_rad=yaw,
                                hover=hover)
 
-    def step(self, state: VehicleState, measurements: Iterable[ObstacleMeasurement] = ()
-             ) -> CycleRecord:
-        """Run one cycle on a fresh vehicle state; never raises for numerical trouble."""
+    def step(self, state: VehicleState, measurements: Iterable[ObstacleMeasurement] = (), *,
+             in_control: bool = True) -> CycleRecord:
+        """Run one cycle on a fresh vehicle state; never raises for numerical trouble.
+
+        ``in_control`` is False while the autopilot still flies its own mode (before
+        OFFBOARD): the command is computed and streamed, but thrust learning then uses
+        the autopilot's own throttle instead of ours.
+        """
         time_s = state.time_boot_ms / 1000.0
         rejected = self.ingest(measurements)
         pos = np.asarray(state.pos_nwu_m, dtype=float)
@@ -192,8 +197,13 @@ class Controller:
         x = np.concatenate([pos, vel, [phi_w, theta_w]])
         dt = 0.0 if self._last_time_s is None else time_s - self._last_time_s
         self._last_time_s = time_s
-        self._hover.update(time_s, float(vel[2]), math.cos(phi_w) * math.cos(theta_w),
-                           float(self.u_prev[0]))
+        tilt_cos = math.cos(phi_w) * math.cos(theta_w)
+        if self.cfg.thrust.estimate_hover and not state.landed:
+            if in_control:
+                self._hover.update(time_s, float(vel[2]), tilt_cos, float(self.u_prev[0]))
+            elif state.autopilot_thrust_norm is not None:
+                self._hover.observe_autopilot(time_s, state.autopilot_thrust_norm,
+                                              float(vel[2]), tilt_cos)
         preds = self.tracker.predict(time_s)
         obs, clr, active, dist = self._obstacle_arrays(preds, pos)
         near = any(float(np.min(np.linalg.norm(p.pos_m - pos, axis=1) - p.clearance_m)) < 1.0

@@ -160,7 +160,8 @@ class Runner:
                 continue
             next_due_s = t + self.ctl.pcfg.ts_s if next_due_s is None or \
                 t - next_due_s > self.ctl.pcfg.ts_s else next_due_s + self.ctl.pcfg.ts_s
-            rec = self.ctl.step(state, meas)
+            rec = self.ctl.step(state, meas,
+                                in_control=self.safety.state == FlightState.OFFBOARD)
             preempted = self._preempted(state)
             if preempted is not None:
                 self.safety.to(FlightState.PREEMPTED, preempted, state.time_boot_ms)

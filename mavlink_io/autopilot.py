@@ -80,6 +80,7 @@ class AutopilotClient:
         self._mode = "UNKNOWN"
         self._armed = False
         self._landed = False
+        self._thrust_target: float | None = None
         self._heartbeat_monotonic_s: float | None = None
         self._att: tuple[float, float, float] | None = None
         self._att_ms: int | None = None
@@ -365,6 +366,13 @@ class AutopilotClient:
             self._on_attitude_quaternion(msg)
         elif mtype == "ATTITUDE":
             self._on_attitude(msg)
+        elif mtype == "ATTITUDE_TARGET":
+            thrust = float(msg.thrust)
+            if math.isfinite(thrust) and 0.0 <= thrust <= 1.0:
+                with self._cond:
+                    self._thrust_target = thrust
+            else:
+                self._count("ignored_messages")
         elif mtype == "EXTENDED_SYS_STATE":
             with self._cond:
                 self._landed = msg.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
@@ -440,7 +448,7 @@ class AutopilotClient:
                 vel_nwu_m_s=frames.ned_to_nwu(vel), roll_rad=roll, pitch_rad=pitch,
                 yaw_rad=yaw, armed=self._armed, mode=self._mode, landed=self._landed,
                 recv_monotonic_s=now, attitude_time_boot_ms=self._att_ms,
-                system_id=msg.get_srcSystem())
+                system_id=msg.get_srcSystem(), autopilot_thrust_norm=self._thrust_target)
             self._state = state
             self._counts["states"] += 1
             listeners = tuple(self._state_listeners)

@@ -25,6 +25,8 @@ class VehicleState:
     ``roll_rad``/``pitch_rad``/``yaw_rad`` follow the planner convention (pitch and yaw have
     the opposite sign of PX4's). ``attitude_time_boot_ms`` is the stamp of the attitude
     message used (None before any attitude arrived; the angles are then zero).
+    ``autopilot_thrust_norm`` is the throttle of the autopilot's latest ATTITUDE_TARGET
+    (what its own controller applies outside OFFBOARD; None if it sends none).
     """
 
     time_boot_ms: int
@@ -39,6 +41,7 @@ class VehicleState:
     recv_monotonic_s: float
     attitude_time_boot_ms: int | None = None
     system_id: int = 1
+    autopilot_thrust_norm: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pos_nwu_m", _frozen_vec3(self.pos_nwu_m, "pos_nwu_m"))

@@ -1,5 +1,7 @@
 """The paper's scenarios flown end to end: simulator process + companion over loopback UDP."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -40,3 +42,24 @@ def test_hover_holds_within_a_decimetre(tmp_path, shared_planner):
     pos = np.stack([log["pos_n_m"], log["pos_e_m"], log["pos_d_m"]], axis=1)[settled]
     err = np.linalg.norm(pos - np.asarray(sc.hold_ned_m), axis=1)
     assert err.max() < 0.1, err.max()
+
+
+MISMATCHED = str(Path(__file__).parent.parent / "data" / "mismatched_vehicle.toml")
+
+
+@pytest.mark.parametrize("name", ["hover", "projectile", "multiple"])
+def test_mismatched_vehicle_with_latency(name, tmp_path, shared_planner):
+    """Another plant than the planner's model: the hold and the avoidance still work."""
+    s = _fly(name, tmp_path, shared_planner, sim_args=("--vehicle", MISMATCHED))
+    assert s["collisions"] == 0, s
+    for o in s["obstacles"]:
+        assert o["min_distance_m"] >= 0.95 * o["r_obs_m"], o
+    log = flightlog.load(s["log"])
+    offboard = np.flatnonzero(log["safety_state"] == int(FlightState.OFFBOARD))
+    # the hover throttle was learnt before OFFBOARD from the autopilot's own throttle
+    assert log["hover_throttle"][offboard[0]] == pytest.approx(0.62, abs=0.03)
+    if name == "hover":
+        pos = np.stack([log["pos_n_m"], log["pos_e_m"], log["pos_d_m"]], axis=1)
+        err = np.linalg.norm(pos[offboard[20:]] - np.asarray(load_scenario(name).hold_ned_m),
+                             axis=1)
+        assert err.max() < 0.15, err.max()

@@ -483,3 +483,17 @@ def test_in_progress_extends_the_wait(rig):
     client.arm(timeout_s=0.3, attempts=1)  # accepted 0.4 s later, past one timeout
     assert time.monotonic() - t0 >= 0.35
     assert len(ap.messages("COMMAND_LONG")) == 1
+
+
+def test_autopilot_throttle_from_attitude_target(rig):
+    client, ap, _ = rig
+    ap.local_position(100, (0.0, 0.0, -1.0))
+    first = client.wait_state_after(0, 2.0)
+    assert first is not None and first.autopilot_thrust_norm is None
+    q = [1.0, 0.0, 0.0, 0.0]
+    ap.send(mavlink2.MAVLink_attitude_target_message(150, 7, q, 0.0, 0.0, 0.0, 0.61))
+    ap.send(mavlink2.MAVLink_attitude_target_message(160, 7, q, 0.0, 0.0, 0.0, float("nan")))
+    ap.local_position(200, (0.0, 0.0, -1.0))
+    state = client.wait_state_after(100, 2.0)
+    assert state is not None
+    assert state.autopilot_thrust_norm == pytest.approx(0.61, abs=1e-6)  # NaN one ignored

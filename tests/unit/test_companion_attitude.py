@@ -69,3 +69,16 @@ def test_hover_estimator_converges_to_the_true_hover_throttle():
         t += dt
         est.update(t, vz + rng.normal(0, 0.005), 1.0, T_cmd)
     assert est.hover_throttle == pytest.approx(true_h, abs=0.02)
+
+
+def test_hover_estimator_learns_from_the_autopilots_own_hover_throttle():
+    est = HoverThrottleEstimator(0.5, time_constant_s=1.0, gravity_m_s2=9.81, drag_z_per_s=0.2,
+                                 minimum=0.15, maximum=0.9)
+    for k in range(40):
+        est.observe_autopilot(0.05 * k, 0.62, 0.01, 1.0)
+    assert est.hover_throttle == pytest.approx(0.62, abs=0.005)
+    # climbing or tilted samples say nothing about hover
+    for k in range(40, 80):
+        est.observe_autopilot(0.05 * k, 0.9, 1.0, 1.0)
+        est.observe_autopilot(0.05 * k + 0.01, 0.9, 0.0, 0.9)
+    assert est.hover_throttle == pytest.approx(0.62, abs=0.005)
