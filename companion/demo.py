@@ -94,7 +94,7 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     t_wall = time.monotonic()
     radii = {**scenario.radii_m, **cfg.obstacles.radius_by_id}
     cfg = cfgmod.replace(cfg, obstacles={"radius_by_id": radii},
-                         mission={"hold_ned_m": scenario.hold_ned_m, "waypoints_ned_m": ()},
+                         mission={"hold_ned_m": scenario.hold_ned_m},
                          link={"connect": "udpin:127.0.0.1:0"})
     controller = Controller(cfg, planner=planner)
     client = AutopilotClient.connect(cfg.link.connect)

@@ -63,3 +63,19 @@ def test_mismatched_vehicle_with_latency(name, tmp_path, shared_planner):
         err = np.linalg.norm(pos[offboard[20:]] - np.asarray(load_scenario(name).hold_ned_m),
                              axis=1)
         assert err.max() < 0.15, err.max()
+
+
+def test_waypoint_mission_is_flown_in_order(tmp_path, shared_planner):
+    from companion import config as cfgmod
+
+    wps = ((0.0, 0.0, -1.0), (0.8, 0.0, -1.0), (0.8, -0.6, -1.3))
+    cfg = cfgmod.replace(CompanionConfig(), mission={"waypoints_ned_m": wps})
+    s = fly(load_scenario("hover"), cfg, out_dir=tmp_path, planner=shared_planner,
+            sim_args=("--duration", "8"))
+    log = flightlog.load(s["log"])
+    ref = np.stack([log["ref_n_m"], log["ref_e_m"], log["ref_d_m"]], axis=1)
+    pos = np.stack([log["pos_n_m"], log["pos_e_m"], log["pos_d_m"]], axis=1)
+    # references visit the waypoints in order (up to the bounded integrator offset)
+    order = [int(np.argmin(np.linalg.norm(np.asarray(wps) - r, axis=1))) for r in ref]
+    assert order == sorted(order) and order[-1] == 2
+    assert np.linalg.norm(pos[-1] - wps[-1]) < 0.1
