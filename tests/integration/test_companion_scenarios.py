@@ -79,3 +79,40 @@ def test_waypoint_mission_is_flown_in_order(tmp_path, shared_planner):
     order = [int(np.argmin(np.linalg.norm(np.asarray(wps) - r, axis=1))) for r in ref]
     assert order == sorted(order) and order[-1] == 2
     assert np.linalg.norm(pos[-1] - wps[-1]) < 0.1
+
+
+@pytest.mark.parametrize(("name", "yaw_ned_rad"), [("hover", 1.2), ("projectile", -1.57)])
+def test_flown_at_another_heading(name, yaw_ned_rad, tmp_path, shared_planner):
+    """The world-frame plan is rotated into the heading frame: a wrong sign would diverge."""
+    from companion import config as cfgmod
+
+    cfg = cfgmod.replace(CompanionConfig(), mission={"yaw_ned_rad": yaw_ned_rad})
+    s = fly(load_scenario(name), cfg, out_dir=tmp_path, planner=shared_planner)
+    assert s["collisions"] == 0
+    for o in s["obstacles"]:
+        assert o["min_distance_m"] >= 0.95 * o["r_obs_m"], o
+    log = flightlog.load(s["log"])
+    assert abs(log["yaw_rad"][-1] - yaw_ned_rad) < 0.05
+    if name == "hover":
+        pos = np.stack([log["pos_n_m"], log["pos_e_m"], log["pos_d_m"]], axis=1)
+        assert np.linalg.norm(pos[-20:] - np.asarray(load_scenario(name).hold_ned_m),
+                              axis=1).max() < 0.1
+
+
+def test_demo_json_summary_and_plots(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "companion", "demo", "static", "--json",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    s = json.loads(out.stdout.strip().splitlines()[-1])
+    for key in ("scenario", "collisions", "radius_violations", "obstacles", "solve_ms",
+                "sim_time_s", "wall_time_s"):
+        assert key in s
+    assert set(s["solve_ms"]) >= {"median", "p99", "max"}
+    assert {"id", "r_obs_m", "min_distance_m"} <= set(s["obstacles"][0])
+    assert s["scenario"] == "static" and s["collisions"] == 0
+    for png in ("paths.png", "distances.png", "solve_time.png", "e_traj.png"):
+        assert (tmp_path / png).stat().st_size > 10_000

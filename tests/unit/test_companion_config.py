@@ -115,3 +115,14 @@ def test_shipped_default_config_is_valid_and_holds_the_paper_defaults():
     cfg = cfgmod.load(str(files("companion") / "default.toml"))
     assert cfg == CompanionConfig(planner=cfg.planner)
     assert cfg.planner["horizon_steps"] == 40 and cfg.planner["dphi_max_rad"] == 0.08
+
+
+def test_plot_of_a_missing_or_empty_log_exits_2(tmp_path, capsys):
+    assert "file not found" in _usage_error(capsys, "plot", str(tmp_path / "none.csv"))
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,solve_ms\n")
+    assert "not a flight log" in _usage_error(capsys, "plot", str(bad))
+
+
+def test_unknown_demo_scenario_exits_2(capsys):
+    assert "unknown scenario" in _usage_error(capsys, "demo", "volcano")
