@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--telemetry-rate-hz", type=float, default=50.0,
                    help="vehicle telemetry rate in real-time mode")
     p.add_argument("--max-wall-s", type=float, default=300.0,
-                   help="give up (and write the summary) after this much wall time")
+                   help="give up (and write the summary) after this much wall time; 0: never")
     p.add_argument("--log", type=Path, default=None, help="true states as .csv or .npz")
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p

@@ -69,20 +69,22 @@ class ScriptedClient:
         self.mav.seq = (self.mav.seq + 1) % 256
 
     def poll(self, timeout_s: float) -> bool:
-        """Read what is there; True when a new vehicle position stamp arrived."""
+        """Read until a new vehicle position stamp arrived (True) or ``timeout_s`` passed."""
         new = False
-        ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
-        while ready:
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            wait = 0.0 if new else max(0.0, deadline - time.monotonic())
+            ready, _, _ = select.select([self.sock], [], [], wait)
+            if not ready:
+                return new
             try:
                 data, addr = self.sock.recvfrom(65535)
             except BlockingIOError:
-                break
+                continue
             if self.sim_addr is None:
                 self.sim_addr = addr
             for m in self.parser.parse_buffer(data) or []:
                 new |= self._on(m)
-            ready, _, _ = select.select([self.sock], [], [], 0.0)
-        return new
 
     def _on(self, m) -> bool:
         mid = m.get_msgId()
@@ -144,7 +146,8 @@ class ScriptedClient:
 
     def fly_lockstep(self, *, offboard_after_steps: int = 25, stop_after_ms: int | None = None,
                      max_wall_s: float = 60.0, idle_timeout_s: float = 2.0,
-                     until=None) -> None:
+                     until=None, pause_at_ms: int | None = None,
+                     pause_s: float = 0.0) -> None:
         """Answer each new stamp; engage OFFBOARD after some steps; stop at ``stop_after_ms``."""
         steps = 0
         offboard = False
@@ -160,6 +163,11 @@ class ScriptedClient:
             answered_ms = self.last_stamp_ms
             if stop_after_ms is not None and self.last_stamp_ms >= stop_after_ms:
                 continue
+            if pause_at_ms is not None and self.last_stamp_ms >= pause_at_ms:
+                pause_at_ms = None
+                time.sleep(pause_s)  # a stalled companion
+                self.poll(0.0)
+                answered_ms = self.last_stamp_ms
             if not offboard and steps >= offboard_after_steps:
                 # Commands go before the step's setpoint: the simulator is waiting for
                 # that setpoint, so the mode switch lands on a deterministic step.

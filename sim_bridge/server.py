@@ -64,8 +64,10 @@ class ServerConfig:
     in_faults: FaultConfig = field(default_factory=FaultConfig)
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_wall_s) and self.max_wall_s >= 0):
+            raise ValueError(f"max_wall_s must be >= 0 (0: no limit), got {self.max_wall_s!r}")
         for name in ("control_period_s", "telemetry_rate_hz", "lockstep_timeout_s",
-                     "repeat_period_s", "max_wall_s"):
+                     "repeat_period_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {value!r}")
@@ -108,6 +110,7 @@ class SimServer:
         self._next_due: dict[object, int] = dict.fromkeys(self.periods_us, 0)
         self._answer_stamp_ms: int | None = None
         self._answered = False
+        self._setpoint_seen = False
         self._last_vehicle_batch: list[bytes] = []
         self._delivered_stamp_ms = -1
         self._awaited_stamp_ms = -1
@@ -240,9 +243,11 @@ class SimServer:
             self.peers.append(addr)
             logger.info("new peer %s (sys %d comp %d)", addr, msg.get_srcSystem(),
                         msg.get_srcComponent())
-        is_answer = (msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
-                     and msg.target_system in (0, 1)
-                     and msg.time_boot_ms >= self._awaited_stamp_ms)
+        is_setpoint = (msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+                       and msg.target_system in (0, 1))
+        if is_setpoint:
+            self._setpoint_seen = True
+        is_answer = is_setpoint and msg.time_boot_ms >= self._awaited_stamp_ms
         delay = self.in_faults.delay_us(msg)
         if delay and self.config.lockstep \
                 and msg.get_msgId() != mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
@@ -353,7 +358,8 @@ class SimServer:
 
     # ------------------------------------------------------------------ loops
     def _wall_exceeded(self) -> bool:
-        return time.monotonic() - self.wall_start > self.config.max_wall_s
+        limit = self.config.max_wall_s
+        return limit > 0 and time.monotonic() - self.wall_start > limit
 
     def stop(self) -> None:
         self.stopped = True
@@ -398,11 +404,15 @@ class SimServer:
         for data in self._last_vehicle_batch[-4:]:
             send_datagram(self.sock, data, tuple(self.peers), self.stats)
 
-    def _wait_answer(self, wait_s: float, *, repeat: bool) -> bool:
+    def _wait_answer(self, wait_s: float, *, repeat: bool, any_setpoint: bool = False) -> bool:
+        """Wait for the step's answer (or, with ``any_setpoint``, any setpoint at all)."""
         now = time.monotonic()
         deadline = now + wait_s
         next_repeat = now + self.config.repeat_period_s
-        while not self._answered and not self.stopped:
+        if any_setpoint:
+            self._setpoint_seen = False
+        while not (self._answered or (any_setpoint and self._setpoint_seen)) \
+                and not self.stopped:
             now = time.monotonic()
             if now >= deadline:
                 return False
@@ -413,7 +423,7 @@ class SimServer:
             readable, _, _ = select.select(self._socks, [], [], max(0.0, wake - now))
             if readable:
                 self._receive()
-        return self._answered
+        return self._answered or (any_setpoint and self._setpoint_seen)
 
     def _run_lockstep(self) -> None:
         core = self.core
@@ -432,12 +442,14 @@ class SimServer:
                 self._answered = False
                 self._receive()  # an answer already queued counts
                 if free_run:
-                    if not self._wait_answer(max(0.0, step_wall - (time.monotonic()
-                                                                   - last_step_wall)),
-                                             repeat=False):
-                        self.free_run_steps += 1
-                    else:
+                    # Paced at real time; any setpoint shows the peer is back: lockstep again.
+                    if self._wait_answer(max(0.0, step_wall - (time.monotonic()
+                                                               - last_step_wall)),
+                                         repeat=False, any_setpoint=True):
                         free_run = False
+                        logger.info("lockstep: commands are back at t=%.3f", core.t_s)
+                    else:
+                        self.free_run_steps += 1
                 elif not self._wait_answer(cfg.lockstep_timeout_s, repeat=True):
                     self.lockstep_timeouts += 1
                     free_run = True
@@ -493,5 +505,6 @@ class SimServer:
             "link": {"out_sent": self.stats.out_sent, "out_dropped": self.stats.out_dropped,
                      "in_dropped": self.stats.in_dropped},
             "lockstep_timeouts": self.lockstep_timeouts,
+            "free_run_steps": self.free_run_steps,
             "events": [f"{t:.3f} {e}" for t, e in ap.events],
         }

@@ -250,3 +250,129 @@ def test_a_late_client_gets_the_repeated_telemetry_and_takes_over():
     server.close()
     client.close()
     assert out["offboard_engaged"] and out["lockstep_timeouts"] == 0
+
+
+def test_a_stalled_client_is_waited_for_then_lockstep_resumes():
+    summary, client = fly_in_process(
+        "hover", seed=1, duration_s=1.0, lockstep_timeout_s=0.3,
+        client_kwargs={"offboard_after_steps": 5, "pause_at_ms": 400, "pause_s": 0.5})
+    assert summary["lockstep_timeouts"] == 1
+    assert 1 <= summary["free_run_steps"] <= 8  # ~0.2 s of real-time pacing, then back
+    stamps = client.log.stamps_ms
+    after = [s for s in stamps if s > 750]
+    assert len(after) >= 8 and set(np.diff(after)) == {50}
+    assert summary["offboard_engaged"]
+
+
+def test_commands_are_answered_like_px4_in_lockstep():
+    import threading
+
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.server import ServerConfig, SimServer
+    from sim_bridge.vehicle import VehicleParams
+
+    client = ScriptedClient()
+    client.keep_trace = True
+    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port), lockstep=True,
+                       duration_s=0.5, max_wall_s=20)
+    server = SimServer(load_scenario("hover"), VehicleParams.from_toml(), cfg)
+    out: dict = {}
+    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
+    th.start()
+    try:
+        assert client.poll(1.0)
+        nan = math.nan
+        cmd = client.command
+        # OFFBOARD without a setpoint stream is refused.
+        assert cmd(mavlink2.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mavlink2.MAV_RESULT_DENIED
+        # MAVSDK's requests, with NaN in the unused parameters.
+        assert cmd(mavlink2.MAV_CMD_REQUEST_MESSAGE, 148, nan, nan, nan, nan, nan, nan) == 0
+        assert cmd(mavlink2.MAV_CMD_REQUEST_MESSAGE, 242, nan, nan, nan, nan, nan, nan) == 0
+        assert cmd(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 245, 1e6, nan) == 0
+        assert cmd(mavlink2.MAV_CMD_REQUEST_MESSAGE, 999, nan) == mavlink2.MAV_RESULT_UNSUPPORTED
+        assert cmd(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, 2.0) == \
+            mavlink2.MAV_RESULT_UNSUPPORTED
+        assert cmd(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        assert cmd(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mavlink2.MAV_RESULT_DENIED
+        client.send(client.mav.command_int_encode(1, 1, 0, 31000, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+        client.send(client.mav.timesync_encode(0, 12345))
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and 31000 not in dict(client.log.acks):
+            client.poll(0.02)
+        client.poll(0.05)
+        assert dict(client.log.acks)[31000] == mavlink2.MAV_RESULT_UNSUPPORTED
+        kinds = {(s, comp, m) for s, comp, m, _ in client.trace}
+        assert (1, 1, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION) in kinds
+        assert (1, 1, mavlink2.MAVLINK_MSG_ID_HOME_POSITION) in kinds
+        assert (1, 1, mavlink2.MAVLINK_MSG_ID_TIMESYNC) in kinds
+        # None of that advanced the simulated clock: only setpoints do.
+        assert client.last_stamp_ms == 0
+        client.fly_lockstep(offboard_after_steps=3, until=lambda: not th.is_alive())
+    finally:
+        server.stop()
+        th.join(timeout=10)
+        server.close()
+        client.close()
+    assert out["offboard_engaged"]
+
+
+def test_real_time_mode_streams_at_px4_like_rates():
+    import threading
+
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.server import ServerConfig, SimServer
+    from sim_bridge.vehicle import VehicleParams
+
+    client = ScriptedClient()
+    client.keep_trace = True
+    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port),
+                       lockstep=False, max_wall_s=1.5)
+    server = SimServer(load_scenario("static"), VehicleParams.from_toml(), cfg)
+    out: dict = {}
+    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
+    th.start()
+    while th.is_alive():
+        client.poll(0.05)
+    client.poll(0.05)
+    server.close()
+    client.close()
+    counts: dict[tuple[int, str], int] = {}
+    for s, _, m, _ in client.trace:
+        name = mavlink2.mavlink_map[m].msgname
+        counts[(s, name)] = counts.get((s, name), 0) + 1
+    wall = out["wall_time_s"]
+    assert abs(out["sim_time_s"] - wall) < 0.1  # real time
+    assert counts[(1, "LOCAL_POSITION_NED")] / wall > 40
+    assert counts[(1, "ATTITUDE_QUATERNION")] / wall > 40
+    assert counts[(1, "ATTITUDE_TARGET")] / wall > 40
+    assert counts[(100, "LOCAL_POSITION_NED")] / wall > 80  # mocap rate
+    assert 1 <= counts[(1, "HEARTBEAT")] <= 3 and counts[(100, "HEARTBEAT")] >= 1
+    assert counts[(1, "SYS_STATUS")] >= 1 and counts[(1, "EXTENDED_SYS_STATE")] >= 5
+    assert not out["offboard_engaged"] and out["final_mode"] == "AUTO.LOITER"
+
+
+def test_cli_telemetry_cut_and_mismatched_vehicle(tmp_path):
+    vehicle = tmp_path / "heavy.toml"
+    vehicle.write_text("[dynamics]\nhover_throttle = 0.55\n")  # the client assumes 0.5
+    client = ScriptedClient()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge", "--lockstep", "--scenario", "hover",
+         "--bind", "127.0.0.1:0", "--target", f"127.0.0.1:{client.port}", "--duration", "1.5",
+         "--telemetry-cut-s", "1.0", "--vehicle", str(vehicle), "--log", str(tmp_path / "t.npz")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    try:
+        client.fly_lockstep(offboard_after_steps=5, until=lambda: proc.poll() is not None)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        client.close()
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip())
+    engaged_ms = 5 * 50 - 50  # OFFBOARD went in on the 5th answered step
+    assert max(client.log.stamps_ms) <= engaged_ms + 1000 + 50
+    assert summary["duration_s"] == 1.5 and summary["lockstep_timeouts"] == 0
+    assert summary["final_pos_ned_m"][2] > -0.99  # the heavier plant sagged below the point
+    log = np.load(tmp_path / "t.npz")
+    assert log["vehicle"].shape[1] == 10 and len(log["t_s"]) == len(log["mode"])
