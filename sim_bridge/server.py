@@ -11,7 +11,20 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim_bridge.autopilot import MAV_RESULT_ACCEPTED, MAV_RESULT_UNSUPPORTED
+from sim_bridge.autopilot import MAV_RESULT_UNSUPPORTED
+from sim_bridge.commands import (
+    MOCAP,
+    MSG_EXTENDED_SYS_STATE,
+    MSG_GLOBAL_POSITION_INT,
+    MSG_HEARTBEAT,
+    MSG_HOME_POSITION,
+    MSG_LOCAL_POSITION_NED,
+    MSG_SYS_STATUS,
+    OBSTACLE_HEARTBEAT,
+    VEHICLE_STREAMS,
+    StreamSchedule,
+    handle_command,
+)
 from sim_bridge.core import SimCore
 from sim_bridge.link import (
     Address,
@@ -29,18 +42,6 @@ from sim_bridge.vehicle import VehicleParams
 
 logger = logging.getLogger(__name__)
 
-MSG_HEARTBEAT = 0
-MSG_SYS_STATUS = 1
-MSG_ATTITUDE = 30
-MSG_ATTITUDE_QUATERNION = 31
-MSG_LOCAL_POSITION_NED = 32
-MSG_GLOBAL_POSITION_INT = 33
-MSG_ATTITUDE_TARGET = 83
-MSG_AUTOPILOT_VERSION = 148
-MSG_HOME_POSITION = 242
-MSG_EXTENDED_SYS_STATE = 245
-VEHICLE_STREAMS = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_LOCAL_POSITION_NED,
-                   MSG_ATTITUDE_TARGET)
 MAX_PEERS = 8
 
 
@@ -98,17 +99,9 @@ class SimServer:
         self._inbound: list[tuple[int, int, object, Address]] = []
         self._in_seq = 0
         dt_us = self.core.dt_us
-        ts_us = round(1e6 / config.telemetry_rate_hz)
-        mocap_us = round(1e6 / scenario.mocap_rate_hz)
-        self.periods_us: dict[object, int] = {
-            MSG_HEARTBEAT: 1_000_000, MSG_SYS_STATUS: 1_000_000,
-            MSG_EXTENDED_SYS_STATE: 200_000, MSG_GLOBAL_POSITION_INT: 100_000,
-            MSG_HOME_POSITION: 5_000_000, "obstacle_heartbeat": 1_000_000, "mocap": mocap_us,
-        }
-        if not config.lockstep:
-            self.periods_us[MSG_ATTITUDE_QUATERNION] = ts_us  # the whole vehicle group
-        self._next_due: dict[object, int] = dict.fromkeys(self.periods_us, 0)
-        self._answer_stamp_ms: int | None = None
+        self.schedule = StreamSchedule(telemetry_rate_hz=config.telemetry_rate_hz,
+                                       mocap_rate_hz=scenario.mocap_rate_hz,
+                                       lockstep=config.lockstep, min_period_us=dt_us)
         self._answered = False
         self._setpoint_seen = False
         self._last_vehicle_batch: list[bytes] = []
@@ -117,7 +110,6 @@ class SimServer:
         self.lockstep_timeouts = 0
         self.free_run_steps = 0
         self.stopped = False
-        self._sent_out_this_flush: list[bytes] = []
         self.wall_start = time.monotonic()
         self.wall_s = 0.0
         if dt_us <= 0:
@@ -184,12 +176,7 @@ class SimServer:
         self._enqueue(self.enc.attitude_target(t_ms, core.autopilot))
 
     def _emit_periodic(self) -> None:
-        t_us = self.core.t_us
-        due = self._next_due
-        for key, period in self.periods_us.items():
-            if period <= 0 or due[key] > t_us:
-                continue
-            due[key] = t_us + period if due[key] + period <= t_us else due[key] + period
+        for key in self.schedule.due(self.core.t_us):
             self._emit_stream(key)
 
     def _emit_stream(self, key: object) -> None:
@@ -208,16 +195,16 @@ class SimServer:
                 s = core.state
                 self._enqueue(self.enc.global_position(core.time_boot_ms, s.pos_ned_m,
                                                        s.vel_ned_m_s, s.yaw_rad))
-        elif key == "obstacle_heartbeat":
+        elif key == OBSTACLE_HEARTBEAT:
             for enc in self.obs_enc:
                 self._enqueue(enc.heartbeat(), tracks=True)
-        elif key == "mocap":
+        elif key == MOCAP:
             if self._telemetry_cut():
                 return
             t_ms = core.time_boot_ms
             for i, enc in enumerate(self.obs_enc):
                 self._enqueue(enc.local_position(t_ms, core.measured_obstacle(i)), tracks=True)
-        elif key == MSG_ATTITUDE_QUATERNION:
+        elif key in VEHICLE_STREAMS:
             self._emit_vehicle()  # one sample for the whole vehicle group
 
     def _substep(self) -> None:
@@ -282,7 +269,7 @@ class SimServer:
         elif mid == mavlink2.MAVLINK_MSG_ID_COMMAND_LONG:
             if msg.target_system not in (0, 1):
                 return
-            result, extra = self._command(msg)
+            result, extra = handle_command(msg, core, self.enc, self.schedule)
             logger.debug("COMMAND_LONG %d (%s) from %s -> result %d", msg.command,
                          [msg.param1, msg.param2, msg.param3], addr, result)
             self._reply(self.enc.command_ack(msg.command, result, msg.get_srcSystem(),
@@ -296,65 +283,6 @@ class SimServer:
                             addr)
         elif mid == mavlink2.MAVLINK_MSG_ID_TIMESYNC and msg.tc1 == 0:
             self._reply(self.enc.timesync(core.t_us * 1000 + 1, msg.ts1), addr)
-
-    def _message_bytes(self, msg_id: int) -> bytes | None:
-        core = self.core
-        ap = core.autopilot
-        if msg_id == MSG_AUTOPILOT_VERSION:
-            return self.enc.autopilot_version()
-        if msg_id == MSG_HOME_POSITION:
-            return self.enc.home_position()
-        if msg_id == MSG_EXTENDED_SYS_STATE:
-            return self.enc.extended_sys_state(ap, core.state)
-        if msg_id == MSG_SYS_STATUS:
-            return self.enc.sys_status(0)
-        if msg_id == MSG_HEARTBEAT:
-            return self.enc.heartbeat(ap)
-        return None
-
-    def _command(self, msg) -> tuple[int, list[bytes]]:
-        core = self.core
-        ap = core.autopilot
-        t = core.t_s
-        cmd = msg.command
-        if cmd == mavlink2.MAV_CMD_DO_SET_MODE:
-            return ap.set_mode_command(t, core.state, msg.param1, msg.param2, msg.param3), []
-        if cmd == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
-            return ap.arm_command(t, core.state, msg.param1, msg.param2), []
-        if cmd == mavlink2.MAV_CMD_NAV_LAND:
-            return ap.land_command(t, core.state), []
-        if cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE:
-            mid = int(msg.param1) if math.isfinite(msg.param1) else -1
-            data = self._message_bytes(mid)
-            return (MAV_RESULT_ACCEPTED, [data]) if data else (MAV_RESULT_UNSUPPORTED, [])
-        if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            return MAV_RESULT_ACCEPTED, [self.enc.autopilot_version()]
-        if cmd == mavlink2.MAV_CMD_GET_HOME_POSITION:
-            return MAV_RESULT_ACCEPTED, [self.enc.home_position()]
-        if cmd == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
-            return self._set_interval(msg.param1, msg.param2), []
-        return MAV_RESULT_UNSUPPORTED, []
-
-    def _set_interval(self, msg_id_f: float, interval_us_f: float) -> int:
-        if not (math.isfinite(msg_id_f) and math.isfinite(interval_us_f)):
-            return MAV_RESULT_UNSUPPORTED
-        mid = int(msg_id_f)
-        key: object = MSG_ATTITUDE_QUATERNION if mid in VEHICLE_STREAMS else mid
-        known = {MSG_HEARTBEAT, MSG_SYS_STATUS, MSG_EXTENDED_SYS_STATE, MSG_GLOBAL_POSITION_INT,
-                 MSG_HOME_POSITION, MSG_ATTITUDE_QUATERNION}
-        if key not in known:
-            return MAV_RESULT_UNSUPPORTED
-        if self.config.lockstep and key == MSG_ATTITUDE_QUATERNION:
-            return MAV_RESULT_ACCEPTED  # lockstep publishes once per control step
-        interval = int(interval_us_f)
-        if interval == 0:
-            return MAV_RESULT_ACCEPTED  # keep the default
-        if interval < 0:
-            self.periods_us[key] = 0
-        else:
-            self.periods_us[key] = max(interval, self.core.dt_us)
-            self._next_due[key] = self.core.t_us
-        return MAV_RESULT_ACCEPTED
 
     # ------------------------------------------------------------------ loops
     def _wall_exceeded(self) -> bool:
