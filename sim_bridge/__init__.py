@@ -1,1 +1,17 @@
-"""Built-in Crazyflie-like quadrotor simulator that speaks MAVLink like PX4."""
+"""Built-in Crazyflie-like quadrotor simulator that speaks MAVLink like PX4.
+
+Run it with ``python -m sim_bridge`` (console script ``sim-bridge``). It binds
+UDP 14580 and sends to 127.0.0.1:14540 like PX4 SITL, starts armed and
+hovering in AUTO.LOITER at the scenario's hold point, and plays the scenario's
+obstacles (each its own MAVLink system, component 25) from OFFBOARD engagement.
+
+With ``--lockstep`` the clock advances one control period (50 ms) per
+SET_ATTITUDE_TARGET stamped with the newest vehicle ``time_boot_ms``: each step
+sends the obstacle samples stamped <= t_k, then ATTITUDE_QUATERNION, ATTITUDE
+and LOCAL_POSITION_NED stamped t_k (then ATTITUDE_TARGET). Commands are
+answered at once; send them before the step's setpoint so they land on a
+deterministic step.
+
+This package imports nothing from the rest of the project: it is an
+independent plant with its own NED/FRD math.
+"""

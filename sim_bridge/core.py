@@ -69,10 +69,9 @@ class SimCore:
         self.t_us += self.dt_us
         self._substeps += 1
         t_new = self.t_s
-        pos = self.state.pos_ned_m
+        pos = self.state.pos_ned_m.tolist()
         for obs, truth in zip(self.obstacles, self.truth, strict=True):
-            d = obs.pos_ned_m - pos
-            truth.update(t_new, math.sqrt(float(d @ d)))
+            truth.update(t_new, math.dist(obs.pos_ned_m.tolist(), pos))
         if self._substeps % self._log_every == 0:
             self._log()
 
@@ -86,9 +85,9 @@ class SimCore:
     def _log(self) -> None:
         s = self.state
         self.log.t_s.append(self.t_s)
-        self.log.vehicle.append([*s.pos_ned_m, *s.vel_ned_m_s, s.roll_rad, s.pitch_rad,
-                                 s.yaw_rad, s.thrust_m_s2])
-        self.log.obstacles.append([float(v) for o in self.obstacles for v in o.pos_ned_m])
+        self.log.vehicle.append([*s.pos_ned_m.tolist(), *s.vel_ned_m_s.tolist(), s.roll_rad,
+                                 s.pitch_rad, s.yaw_rad, s.thrust_m_s2])
+        self.log.obstacles.append([v for o in self.obstacles for v in o.pos_ned_m.tolist()])
         self.log.mode.append(self.autopilot.mode_name)
 
     # ---------------------------------------------------------------- sensors

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_bridge.rotation import body_down_axis_ned, wrap_pi
+from sim_bridge.rotation import wrap_pi
 
 logger = logging.getLogger(__name__)
 
@@ -154,21 +154,30 @@ def step_vehicle(
     pitch = state.pitch_rad + dt_s * pitch_rate
     yaw = wrap_pi(state.yaw_rad + dt_s * yaw_rate)
 
-    drag = np.asarray(params.drag_per_s)
-    acc = -thrust * body_down_axis_ned(roll, pitch, yaw) - drag * state.vel_ned_m_s
-    acc[2] += g
-    vel = state.vel_ned_m_s + dt_s * acc
-    pos = state.pos_ned_m + dt_s * vel
+    # Thrust acceleration along -body z, in NED (scalar math: this is the hot loop).
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    dx, dy, dz = params.drag_per_s
+    vx, vy, vz = state.vel_ned_m_s.tolist()
+    ax = -thrust * (cy * sp * cr + sy * sr) - dx * vx
+    ay = -thrust * (sy * sp * cr - cy * sr) - dy * vy
+    az = -thrust * (cp * cr) - dz * vz + g
+    vx, vy, vz = vx + dt_s * ax, vy + dt_s * ay, vz + dt_s * az
+    px, py, pz = state.pos_ned_m.tolist()
+    px, py, pz = px + dt_s * vx, py + dt_s * vy, pz + dt_s * vz
 
     on_ground = False
-    if pos[2] >= 0.0 and vel[2] >= 0.0:
+    if pz >= 0.0 and vz >= 0.0:
         # Resting on (or hitting) the floor at z_ned = 0: the floor takes the load.
-        pos[2] = 0.0
-        vel[:] = 0.0
-        acc[:] = 0.0
+        pz = 0.0
+        vx = vy = vz = ax = ay = az = 0.0
         on_ground = True
         roll = pitch = 0.0
         roll_rate = pitch_rate = 0.0
+    pos = np.array((px, py, pz))
+    vel = np.array((vx, vy, vz))
+    acc = np.array((ax, ay, az))
     return VehicleState(
         pos, vel, roll, pitch, yaw, thrust, on_ground,
         np.array([roll_rate, pitch_rate, yaw_rate]), acc,
