@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -31,6 +32,7 @@ def run_once(scenario: str, seed: int, duration_s: float | None) -> dict:
         if duration_s is not None:
             cmd += ["--duration", str(duration_s)]
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 env=env)
         try:
@@ -40,12 +42,15 @@ def run_once(scenario: str, seed: int, duration_s: float | None) -> dict:
             if proc.poll() is None:
                 proc.kill()
             client.close()
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
         summary = json.loads(summary_path.read_text())
+    sim_cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     gaps = [b - a for a, b in zip(client.log.stamps_ms, client.log.stamps_ms[1:], strict=False)]
     return {
         "sim_s": summary["sim_time_s"],
         "wall_s": summary["wall_time_s"],
         "speedup": summary["sim_time_s"] / max(summary["wall_time_s"], 1e-9),
+        "sim_process_cpu_s": sim_cpu_s,  # includes interpreter start-up (~0.2 s)
         "steps": len(client.log.stamps_ms),
         "obstacle_samples": client.log.obstacle_samples,
         "stamp_gap_ms_max": max(gaps) if gaps else None,
@@ -73,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
         "sim_s_per_wall_s_max": round(max(speed), 2),
         "steps_per_wall_s_median": round(statistics.median(
             r["steps"] / max(r["wall_s"], 1e-9) for r in runs), 1),
+        "sim_process_cpu_s_median": round(statistics.median(
+            r["sim_process_cpu_s"] for r in runs), 3),
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "target_speedup": 20.0,
         "meets_target": min(speed) >= 20.0,
         "lockstep_timeouts": sum(r["lockstep_timeouts"] for r in runs),

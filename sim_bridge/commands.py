@@ -46,9 +46,12 @@ class StreamSchedule:
         self.min_period_us = min_period_us
         self.periods_us = dict(self.defaults_us)
         self._next_due = dict.fromkeys(self.periods_us, 0)
+        self._earliest_us = 0
 
     def due(self, t_us: int) -> list[object]:
         """Streams due at ``t_us``, in a fixed order; advances their schedule."""
+        if t_us < self._earliest_us:
+            return []
         out = []
         for key, period in self.periods_us.items():
             if period <= 0 or self._next_due[key] > t_us:
@@ -56,7 +59,12 @@ class StreamSchedule:
             nxt = self._next_due[key] + period
             self._next_due[key] = nxt if nxt > t_us else t_us + period
             out.append(key)
+        self._update_earliest()
         return out
+
+    def _update_earliest(self) -> None:
+        active = [self._next_due[k] for k, p in self.periods_us.items() if p > 0]
+        self._earliest_us = min(active) if active else 2**62
 
     def set_interval(self, msg_id_f: float, interval_us_f: float, t_us: int) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL: -1 disables, 0 restores the default."""
@@ -76,6 +84,7 @@ class StreamSchedule:
         else:
             self.periods_us[key] = max(interval, self.min_period_us)
         self._next_due[key] = t_us
+        self._update_earliest()
         return MAV_RESULT_ACCEPTED
 
 

@@ -14,6 +14,24 @@ from sim_bridge.vehicle import VehicleParams, VehicleState, step_vehicle
 logger = logging.getLogger(__name__)
 
 
+class NoiseStream:
+    """Standard normal draws from a seeded generator, produced in blocks."""
+
+    def __init__(self, seed: np.random.SeedSequence, block: int = 4096) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._block = block
+        self._buf: list[float] = []
+        self._i = 0
+
+    def take(self, n: int) -> list[float]:
+        if self._i + n > len(self._buf):
+            self._buf = self._rng.standard_normal(self._block).tolist()
+            self._i = 0
+        out = self._buf[self._i:self._i + n]
+        self._i += n
+        return out
+
+
 class SimCore:
     """Advances the world in fixed physics sub-steps on an integer microsecond clock."""
 
@@ -31,8 +49,8 @@ class SimCore:
         self.obstacles = [ObstacleState.initial(spec) for spec in scenario.obstacles]
         self.truth = [GroundTruth(spec.r_obs_m, spec.body_radius_m + scenario.vehicle_radius_m)
                       for spec in scenario.obstacles]
-        self._sensor_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 1]))
-        self._mocap_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 2]))
+        self._sensor_noise = NoiseStream(np.random.SeedSequence([self.seed, 1]))
+        self._mocap_noise = NoiseStream(np.random.SeedSequence([self.seed, 2]))
         self.log = TruthLog()
         self._log_every = max(1, int(log_every_substeps))
         self._substeps = 0
@@ -91,22 +109,25 @@ class SimCore:
         self.log.mode.append(self.autopilot.mode_name)
 
     # ---------------------------------------------------------------- sensors
-    def measured_vehicle(self) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float],
+    def measured_vehicle(self) -> tuple[list[float], list[float], tuple[float, float, float],
                                         tuple[float, float, float]]:
         """Position, velocity, Euler angles and body rates with seeded sensor noise."""
         p = self.params
         s = self.state
-        n = self._sensor_rng.standard_normal(9)
-        pos = s.pos_ned_m + p.pos_noise_m * n[0:3]
-        vel = s.vel_ned_m_s + p.vel_noise_m_s * n[3:6]
-        rpy = (s.roll_rad + p.att_noise_rad * n[6], s.pitch_rad + p.att_noise_rad * n[7],
-               s.yaw_rad + p.att_noise_rad * n[8])
-        rates = tuple(float(r) for r in s.rates_rad_s)
+        n = self._sensor_noise.take(9)
+        pn, vn, an = p.pos_noise_m, p.vel_noise_m_s, p.att_noise_rad
+        pos = [x + pn * e for x, e in zip(s.pos_ned_m.tolist(), n[0:3], strict=True)]
+        vel = [x + vn * e for x, e in zip(s.vel_ned_m_s.tolist(), n[3:6], strict=True)]
+        rpy = (s.roll_rad + an * n[6], s.pitch_rad + an * n[7], s.yaw_rad + an * n[8])
+        rates = tuple(s.rates_rad_s.tolist())
         return pos, vel, rpy, rates  # type: ignore[return-value]
 
-    def measured_obstacle(self, index: int) -> np.ndarray:
-        noise = self.scenario.mocap_noise_m * self._mocap_rng.standard_normal(3)
-        return self.obstacles[index].pos_ned_m + noise
+    def measured_obstacle(self, index: int) -> list[float]:
+        """An obstacle's position as a motion-capture system reports it (seeded noise)."""
+        sigma = self.scenario.mocap_noise_m
+        n = self._mocap_noise.take(3)
+        return [x + sigma * e for x, e in zip(self.obstacles[index].pos_ned_m.tolist(), n,
+                                              strict=True)]
 
     # ---------------------------------------------------------------- summary
     def obstacle_records(self) -> list[dict]:

@@ -169,21 +169,21 @@ def step_obstacle(obs: ObstacleState, scenario_t_s: float | None, dt_s: float,
         obs.pos_ned_m = obs.pos_ned_m + dt_s * v
         obs.pos_ned_m[2] = floor_z
         return
-    acc = -spec.drag_per_m * float(np.linalg.norm(v)) * v
-    acc[2] += gravity_m_s2
-    v = v + dt_s * acc
-    pos = obs.pos_ned_m + dt_s * v
-    if pos[2] > floor_z and v[2] > 0.0:
-        pos[2] = floor_z - spec.restitution * (pos[2] - floor_z)
-        v = np.array([v[0] * spec.ground_friction, v[1] * spec.ground_friction,
-                      -spec.restitution * v[2]])
+    vx, vy, vz = v.tolist()
+    k = spec.drag_per_m * math.sqrt(vx * vx + vy * vy + vz * vz)
+    vx, vy, vz = vx - dt_s * k * vx, vy - dt_s * k * vy, vz + dt_s * (gravity_m_s2 - k * vz)
+    px, py, pz = obs.pos_ned_m.tolist()
+    px, py, pz = px + dt_s * vx, py + dt_s * vy, pz + dt_s * vz
+    if pz > floor_z and vz > 0.0:
+        pz = floor_z - spec.restitution * (pz - floor_z)
+        vx, vy, vz = vx * spec.ground_friction, vy * spec.ground_friction, -spec.restitution * vz
         obs.bounces += 1
-        if abs(v[2]) < spec.rest_speed_m_s:
-            v[2] = 0.0
-            pos[2] = floor_z
+        if abs(vz) < spec.rest_speed_m_s:
+            vz = 0.0
+            pz = floor_z
             obs.rolling = True
-    obs.pos_ned_m = pos
-    obs.vel_ned_m_s = v
+    obs.pos_ned_m = np.array((px, py, pz))
+    obs.vel_ned_m_s = np.array((vx, vy, vz))
 
 
 @dataclass

@@ -22,6 +22,11 @@ from sim_bridge.rotation import quat_from_euler, tilt_from_specific_force
 logger = logging.getLogger(__name__)
 
 
+_UNUSED_MSG_IDS = frozenset((
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT))
+
+
 @dataclass
 class ClientLog:
     stamps_ms: list[int] = field(default_factory=list)
@@ -83,6 +88,13 @@ class ScriptedClient:
                 continue
             if self.sim_addr is None:
                 self.sim_addr = addr
+            if not self.keep_trace and len(data) > 10 and data[0] == 0xFD and not data[8]:
+                # A hover controller needs only the vehicle's position: skip the rest unparsed.
+                if data[5] != 1 and data[7] == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                    self.log.obstacle_samples += 1
+                    continue
+                if data[7] in _UNUSED_MSG_IDS:
+                    continue
             for m in self.parser.parse_buffer(data) or []:
                 new |= self._on(m)
 

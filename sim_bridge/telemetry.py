@@ -7,6 +7,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim_bridge import fastpack
 from sim_bridge.autopilot import Autopilot, Mode
 from sim_bridge.rotation import quat_from_euler
 from sim_bridge.vehicle import VehicleState
@@ -59,20 +60,24 @@ class AutopilotEncoder:
             mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, base,
             ap.mode.custom_mode, status, 3))
 
+    def _fast(self, spec, *values) -> bytes:
+        mav = self.mav
+        data = fastpack.frame(spec, mav.seq, mav.srcSystem, mav.srcComponent, *values)
+        mav.seq = (mav.seq + 1) % 256
+        return data
+
     def attitude_quaternion(self, t_ms: int, rpy: tuple[float, float, float],
                             rates: tuple[float, float, float]) -> bytes:
         q = quat_from_euler(*rpy)
-        return self._pack(self.mav.attitude_quaternion_encode(
-            t_ms, q[0], q[1], q[2], q[3], rates[0], rates[1], rates[2], (0.0, 0.0, 0.0, 0.0)))
+        return self._fast(fastpack.ATTITUDE_QUATERNION, t_ms, *q, *rates, 0.0, 0.0, 0.0, 0.0)
 
     def attitude(self, t_ms: int, rpy: tuple[float, float, float],
                  rates: tuple[float, float, float]) -> bytes:
-        return self._pack(self.mav.attitude_encode(t_ms, *rpy, *rates))
+        return self._fast(fastpack.ATTITUDE, t_ms, *rpy, *rates)
 
     def local_position(self, t_ms: int, pos, vel) -> bytes:
-        return self._pack(self.mav.local_position_ned_encode(
-            t_ms, float(pos[0]), float(pos[1]), float(pos[2]),
-            float(vel[0]), float(vel[1]), float(vel[2])))
+        return self._fast(fastpack.LOCAL_POSITION_NED, t_ms, *(float(v) for v in pos),
+                          *(float(v) for v in vel))
 
     def global_position(self, t_ms: int, pos, vel, yaw_rad: float) -> bytes:
         lat = HOME_LAT_DEG + math.degrees(float(pos[0]) / EARTH_RADIUS_M)
@@ -86,8 +91,7 @@ class AutopilotEncoder:
 
     def attitude_target(self, t_ms: int, ap: Autopilot) -> bytes:
         q, throttle = ap.target_quaternion_and_throttle()
-        return self._pack(self.mav.attitude_target_encode(
-            t_ms, 7, q, 0.0, 0.0, 0.0, float(throttle)))
+        return self._fast(fastpack.ATTITUDE_TARGET, t_ms, *q, 0.0, 0.0, 0.0, float(throttle), 7)
 
     def extended_sys_state(self, ap: Autopilot, state: VehicleState) -> bytes:
         if ap.landed(state):
@@ -139,5 +143,8 @@ class ObstacleEncoder:
             mavlink2.MAV_STATE_ACTIVE, 3))
 
     def local_position(self, t_ms: int, pos) -> bytes:
-        return self._pack(self.mav.local_position_ned_encode(
-            t_ms, float(pos[0]), float(pos[1]), float(pos[2]), 0.0, 0.0, 0.0))
+        mav = self.mav
+        data = fastpack.frame(fastpack.LOCAL_POSITION_NED, mav.seq, mav.srcSystem,
+                              mav.srcComponent, t_ms, *(float(v) for v in pos), 0.0, 0.0, 0.0)
+        mav.seq = (mav.seq + 1) % 256
+        return data
