@@ -8,17 +8,50 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.link import FaultConfig
+from sim_bridge.scenario import SCENARIO_NAMES, load_scenario
 from sim_bridge.scripted import ScriptedClient, fly_in_process
+from sim_bridge.server import ServerConfig, SimServer
+from sim_bridge.vehicle import VehicleParams
 
 ROOT = Path(__file__).resolve().parents[2]
 VOLATILE = {"wall_time_s", "link"}  # out_sent counts the wall-clock repeats
+
+
+class ServerThread:
+    """A simulator serving in a thread of the test process."""
+
+    def __init__(self, scenario: str, target_port: int, **config) -> None:
+        config.setdefault("lockstep", True)
+        cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", target_port), **config)
+        self.server = SimServer(load_scenario(scenario), VehicleParams.from_toml(), cfg)
+        self.summary: dict = {}
+        self._thread = threading.Thread(target=lambda: self.summary.update(self.server.run()),
+                                        daemon=True)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def __enter__(self) -> ServerThread:
+        self._thread.start()
+        return self
+
+    def join(self, timeout_s: float = 30.0) -> None:
+        self._thread.join(timeout=timeout_s)
+
+    def __exit__(self, *exc) -> None:
+        self.server.stop()
+        self._thread.join(timeout=10)
+        self.server.close()
 
 
 def stable(summary: dict) -> dict:
@@ -87,40 +120,30 @@ def test_failsafe_on_setpoint_loss_in_lockstep():
 
 
 def test_bad_input_on_the_wire_is_counted_and_the_run_goes_on():
-    import threading
-
-    from sim_bridge.scenario import load_scenario
-    from sim_bridge.server import ServerConfig, SimServer
-    from sim_bridge.vehicle import VehicleParams
-
     client = ScriptedClient()
-    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port), lockstep=True,
-                       duration_s=2.0, seed=4)
-    server = SimServer(load_scenario("projectile"), VehicleParams.from_toml(), cfg)
-    out: dict = {}
-    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
-    th.start()
     rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
-    addr = ("127.0.0.1", server.port)
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        rogue.sendto(rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes(),
-                     addr)
-    good = bytes(mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5).pack(mav))
-    rogue.sendto(good[:12], addr)  # truncated
-    bad_crc = bytearray(good)
-    bad_crc[-1] ^= 0x55
-    rogue.sendto(bytes(bad_crc), addr)
-    nan_q = mav.set_attitude_target_encode(0, 1, 1, 7, [math.nan, 0, 0, 0], 0, 0, 0, 0.5)
-    rogue.sendto(bytes(nan_q.pack(mav)), addr)
-    big = mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 1.7)
-    rogue.sendto(bytes(big.pack(mav)), addr)
-    client.fly_lockstep(offboard_after_steps=10, until=lambda: not th.is_alive())
-    th.join(timeout=30)
-    server.close()
+    with ServerThread("projectile", client.port, duration_s=2.0, seed=4) as sim:
+        addr = ("127.0.0.1", sim.server.port)
+        rng = np.random.default_rng(0)
+        for _ in range(20):
+            size = int(rng.integers(1, 120))
+            rogue.sendto(rng.integers(0, 256, size, dtype=np.uint8).tobytes(), addr)
+        good = mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5)
+        good = bytes(good.pack(mav))
+        rogue.sendto(good[:12], addr)  # truncated
+        bad_crc = bytearray(good)
+        bad_crc[-1] ^= 0x55
+        rogue.sendto(bytes(bad_crc), addr)
+        nan_q = mav.set_attitude_target_encode(0, 1, 1, 7, [math.nan, 0, 0, 0], 0, 0, 0, 0.5)
+        rogue.sendto(bytes(nan_q.pack(mav)), addr)
+        big = mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 1.7)
+        rogue.sendto(bytes(big.pack(mav)), addr)
+        client.fly_lockstep(offboard_after_steps=10, until=lambda: not sim.alive)
+        sim.join()
     client.close()
     rogue.close()
+    out = sim.summary
     frames = out["frames"]
     assert out["offboard_engaged"] and out["duration_s"] == 2.0
     assert frames["rejected"] >= 3  # garbage, truncated, CRC
@@ -226,29 +249,18 @@ def test_cli_exits_with_a_summary_at_the_wall_limit_without_offboard():
 
 
 def test_a_late_client_gets_the_repeated_telemetry_and_takes_over():
-    import threading
-
-    from sim_bridge.scenario import load_scenario
-    from sim_bridge.server import ServerConfig, SimServer
-    from sim_bridge.vehicle import VehicleParams
-
     port = _free_port()
-    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", port), lockstep=True,
-                       duration_s=1.0)
-    server = SimServer(load_scenario("hover"), VehicleParams.from_toml(), cfg)
-    out: dict = {}
-    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
-    th.start()
-    time.sleep(0.7)  # nobody listening yet: the first step's telemetry is lost
-    client = ScriptedClient(bind_port=port)
-    t0 = time.monotonic()
-    assert client.poll(0.5)
-    assert time.monotonic() - t0 < 0.45  # repeated every 0.2 s of wall time
-    assert client.last_stamp_ms == 0 and client.custom_mode == 4 << 16 | 3 << 24
-    client.fly_lockstep(offboard_after_steps=5, until=lambda: not th.is_alive())
-    th.join(timeout=10)
-    server.close()
+    with ServerThread("hover", port, duration_s=1.0) as sim:
+        time.sleep(0.7)  # nobody listening yet: the first step's telemetry is lost
+        client = ScriptedClient(bind_port=port)
+        t0 = time.monotonic()
+        assert client.poll(0.5)
+        assert time.monotonic() - t0 < 0.45  # repeated every 0.2 s of wall time
+        assert client.last_stamp_ms == 0 and client.custom_mode == 4 << 16 | 3 << 24
+        client.fly_lockstep(offboard_after_steps=5, until=lambda: not sim.alive)
+        sim.join()
     client.close()
+    out = sim.summary
     assert out["offboard_engaged"] and out["lockstep_timeouts"] == 0
 
 
@@ -265,21 +277,9 @@ def test_a_stalled_client_is_waited_for_then_lockstep_resumes():
 
 
 def test_commands_are_answered_like_px4_in_lockstep():
-    import threading
-
-    from sim_bridge.scenario import load_scenario
-    from sim_bridge.server import ServerConfig, SimServer
-    from sim_bridge.vehicle import VehicleParams
-
     client = ScriptedClient()
     client.keep_trace = True
-    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port), lockstep=True,
-                       duration_s=0.5, max_wall_s=20)
-    server = SimServer(load_scenario("hover"), VehicleParams.from_toml(), cfg)
-    out: dict = {}
-    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
-    th.start()
-    try:
+    with ServerThread("hover", client.port, duration_s=0.5, max_wall_s=20) as sim:
         assert client.poll(1.0)
         nan = math.nan
         cmd = client.command
@@ -307,35 +307,21 @@ def test_commands_are_answered_like_px4_in_lockstep():
         assert (1, 1, mavlink2.MAVLINK_MSG_ID_TIMESYNC) in kinds
         # None of that advanced the simulated clock: only setpoints do.
         assert client.last_stamp_ms == 0
-        client.fly_lockstep(offboard_after_steps=3, until=lambda: not th.is_alive())
-    finally:
-        server.stop()
-        th.join(timeout=10)
-        server.close()
-        client.close()
-    assert out["offboard_engaged"]
+        client.fly_lockstep(offboard_after_steps=3, until=lambda: not sim.alive)
+        sim.join()
+    client.close()
+    assert sim.summary["offboard_engaged"]
 
 
 def test_real_time_mode_streams_at_px4_like_rates():
-    import threading
-
-    from sim_bridge.scenario import load_scenario
-    from sim_bridge.server import ServerConfig, SimServer
-    from sim_bridge.vehicle import VehicleParams
-
     client = ScriptedClient()
     client.keep_trace = True
-    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port),
-                       lockstep=False, max_wall_s=1.5)
-    server = SimServer(load_scenario("static"), VehicleParams.from_toml(), cfg)
-    out: dict = {}
-    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
-    th.start()
-    while th.is_alive():
+    with ServerThread("static", client.port, lockstep=False, max_wall_s=1.5) as sim:
+        while sim.alive:
+            client.poll(0.05)
         client.poll(0.05)
-    client.poll(0.05)
-    server.close()
     client.close()
+    out = sim.summary
     counts: dict[tuple[int, str], int] = {}
     for s, _, m, _ in client.trace:
         name = mavlink2.mavlink_map[m].msgname
@@ -376,3 +362,21 @@ def test_cli_telemetry_cut_and_mismatched_vehicle(tmp_path):
     assert summary["final_pos_ned_m"][2] > -0.99  # the heavier plant sagged below the point
     log = np.load(tmp_path / "t.npz")
     assert log["vehicle"].shape[1] == 10 and len(log["t_s"]) == len(log["mode"])
+
+
+def test_every_scenario_plays_back_and_the_paper_ones_threaten_a_hovering_vehicle():
+    for name in SCENARIO_NAMES:
+        scenario = load_scenario(name)
+        summary, _ = fly_in_process(name, seed=0, client_kwargs={"offboard_after_steps": 3})
+        assert summary["scenario"] == name
+        assert summary["duration_s"] == pytest.approx(scenario.duration_s)
+        assert [(o["id"], o["r_obs_m"]) for o in summary["obstacles"]] == \
+            [(o.id, o.r_obs_m) for o in scenario.obstacles]
+        if name in ("projectile", "pedestrian", "bounce", "multiple"):
+            for o in summary["obstacles"]:
+                assert o["min_distance_m"] < o["r_obs_m"], (name, o)
+                assert o["radius_violations"] >= 1
+        elif name == "static":
+            assert summary["obstacles"][0]["min_distance_m"] == pytest.approx(1.0, abs=0.05)
+            assert summary["radius_violations"] == 0
+        assert summary["final_mode"] == "OFFBOARD" and summary["lockstep_timeouts"] == 0
