@@ -277,6 +277,7 @@ class Autopilot:
             return AttitudeCommand(0.0, 0.0, state.yaw_rad, 0.0)
         err = self.hold_pos_ned_m - state.pos_ned_m
         acc = p.hold_kp_per_s2 * err - p.hold_kd_per_s * state.vel_ned_m_s
+        acc[2] = p.hold_kp_z_per_s2 * err[2] - p.hold_kd_z_per_s * state.vel_ned_m_s[2]
         if land:
             acc[2] = 2.0 * (p.land_speed_m_s - state.vel_ned_m_s[2])
         lim = g * math.tan(p.hold_max_tilt_rad)

@@ -39,8 +39,10 @@ class VehicleParams:
     command_latency_ms: float = 0.0
     setpoint_timeout_s: float = 1.0
     failsafe_hold_s: float = 3.0
-    hold_kp_per_s2: float = 2.0
-    hold_kd_per_s: float = 2.2
+    hold_kp_per_s2: float = 0.6
+    hold_kd_per_s: float = 1.2
+    hold_kp_z_per_s2: float = 2.0
+    hold_kd_z_per_s: float = 2.2
     hold_max_tilt_rad: float = 0.35
     land_speed_m_s: float = 0.5
     auto_disarm_s: float = 2.0
