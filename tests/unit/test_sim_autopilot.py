@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sim_bridge.autopilot import (
     MAV_RESULT_ACCEPTED,
@@ -216,3 +218,25 @@ def test_command_latency_delays_application():
     assert ap.last_command.roll_rad == 0.0
     core.step(0.1)
     assert ap.last_command.roll_rad == pytest.approx(0.3)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    q=st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=4,
+               max_size=4),
+    thrust=st.floats(allow_nan=True, allow_infinity=True, width=32),
+    mask=st.integers(0, 255),
+)
+def test_any_setpoint_is_either_applied_valid_or_rejected_and_counted(q, thrust, mask):
+    ap = Autopilot(P, [0.0, 0.0, -1.0])
+    ok = ap.handle_setpoint(0.0, mask, q, (0.0, 0.0, 0.0), thrust)
+    assert ap.setpoints_applied + ap.setpoints_rejected == 1
+    if ok and not mask & 64:
+        assert 0.0 <= thrust <= 1.0
+    if ok and not mask & 128:
+        assert all(math.isfinite(c) for c in q)
+    state = VehicleState(pos_ned_m=np.array([0.0, 0.0, -1.0]))
+    ap.mode = Mode.OFFBOARD
+    cmd = ap.update(0.0, 0.005, state)
+    assert all(math.isfinite(v) for v in (cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad,
+                                          cmd.thrust_m_s2))
