@@ -9,8 +9,8 @@ With ``--lockstep`` the clock advances one control period (50 ms) per
 SET_ATTITUDE_TARGET stamped with the newest vehicle ``time_boot_ms``: each step
 sends the obstacle samples stamped <= t_k, then ATTITUDE_QUATERNION, ATTITUDE
 and LOCAL_POSITION_NED stamped t_k (then ATTITUDE_TARGET). Commands are
-answered at once; send them before the step's setpoint so they land on a
-deterministic step.
+answered at once: one sent before the step's setpoint is handled at t_k, one
+sent after it at t_k+1, either way deterministically.
 
 This package imports nothing from the rest of the project: it is an
 independent plant with its own NED/FRD math.

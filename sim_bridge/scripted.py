@@ -159,7 +159,7 @@ class ScriptedClient:
     def fly_lockstep(self, *, offboard_after_steps: int = 25, stop_after_ms: int | None = None,
                      max_wall_s: float = 60.0, idle_timeout_s: float = 2.0,
                      until=None, pause_at_ms: int | None = None,
-                     pause_s: float = 0.0) -> None:
+                     pause_s: float = 0.0, command_first: bool = True) -> None:
         """Answer each new stamp; engage OFFBOARD after some steps; stop at ``stop_after_ms``."""
         steps = 0
         offboard = False
@@ -180,11 +180,14 @@ class ScriptedClient:
                 time.sleep(pause_s)  # a stalled companion
                 self.poll(0.0)
                 answered_ms = self.last_stamp_ms
-            if not offboard and steps >= offboard_after_steps:
-                # Commands go before the step's setpoint: the simulator is waiting for
-                # that setpoint, so the mode switch lands on a deterministic step.
+            engage = not offboard and steps >= offboard_after_steps
+            if engage and command_first:
+                # Sent while the simulator waits for this step's setpoint: handled at t_k.
                 offboard = self.command(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0) == 0
             self.send_setpoint(self.last_stamp_ms)
+            if engage and not command_first:
+                # Sent after the answer: the simulator handles it on the next step.
+                offboard = self.command(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0) == 0
             steps += 1
             if steps % 20 == 0:
                 self.heartbeat()

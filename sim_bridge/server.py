@@ -212,7 +212,9 @@ class SimServer:
         self._emit_periodic()
 
     # ----------------------------------------------------------------- input
-    def _receive(self) -> None:
+    def _receive(self, *, until_answer: bool = False) -> None:
+        """Read what is waiting. ``until_answer`` stops right after the step's answer, so
+        whatever the peer sent after it is handled on the next step, not by chance now."""
         for sock in self._socks:
             while True:
                 try:
@@ -224,6 +226,8 @@ class SimServer:
                     break
                 for msg in self.decoder.decode(data):
                     self._accept(msg, addr)
+                if until_answer and self._answered:
+                    return
 
     def _accept(self, msg, addr: Address) -> None:
         if addr not in self.peers and len(self.peers) < MAX_PEERS:
@@ -350,7 +354,7 @@ class SimServer:
             wake = min(deadline, next_repeat) if repeat else deadline
             readable, _, _ = select.select(self._socks, [], [], max(0.0, wake - now))
             if readable:
-                self._receive()
+                self._receive(until_answer=True)
         return self._answered or (any_setpoint and self._setpoint_seen)
 
     def _run_lockstep(self) -> None:
@@ -368,7 +372,7 @@ class SimServer:
             if new_state:
                 self._awaited_stamp_ms = self._delivered_stamp_ms
                 self._answered = False
-                self._receive()  # an answer already queued counts
+                self._receive(until_answer=True)  # an answer already queued counts
                 if free_run:
                     # Paced at real time; any setpoint shows the peer is back: lockstep again.
                     if self._wait_answer(max(0.0, step_wall - (time.monotonic()

@@ -76,6 +76,17 @@ def test_lockstep_is_deterministic_for_a_seed():
     assert a["frames"]["rejected"] == 0 and a["frames"]["setpoints_rejected"] == 0
 
 
+def test_a_command_sent_after_the_setpoint_lands_on_the_next_step_every_time():
+    kwargs = {"offboard_after_steps": 10, "command_first": False}
+    runs = [fly_in_process("projectile", seed=9, duration_s=1.5, client_kwargs=kwargs)[0]
+            for _ in range(3)]
+    assert all(r["events"] == ["0.550 mode AUTO.LOITER -> OFFBOARD (commanded)"] for r in runs)
+    assert stable(runs[0]) == stable(runs[1]) == stable(runs[2])
+    first, _ = fly_in_process("projectile", seed=9, duration_s=1.5,
+                              client_kwargs={"offboard_after_steps": 10})
+    assert first["events"] == ["0.500 mode AUTO.LOITER -> OFFBOARD (commanded)"]
+
+
 def test_step_order_obstacles_then_attitude_then_position():
     summary, c = fly_in_process("multiple", seed=2, duration_s=1.0, trace=True,
                                 client_kwargs={"offboard_after_steps": 5})
