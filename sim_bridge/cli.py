@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import math
 import signal
 import sys
 from pathlib import Path
@@ -45,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="vehicle telemetry rate in real-time mode")
     p.add_argument("--max-wall-s", type=float, default=300.0,
                    help="give up (and write the summary) after this much wall time; 0: never")
+    p.add_argument("--mocap-rate-hz", type=float, default=None,
+                   help="obstacle track rate (default: the scenario's, 100 Hz)")
+    p.add_argument("--mocap-noise-m", type=float, default=None,
+                   help="obstacle track noise, 1 sigma (default: the scenario's)")
     p.add_argument("--log", type=Path, default=None, help="true states as .csv or .npz")
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
@@ -57,6 +63,15 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         scenario = load_scenario(args.scenario)
+        overrides = {}
+        if args.mocap_rate_hz is not None:
+            overrides["mocap_rate_hz"] = args.mocap_rate_hz
+        if args.mocap_noise_m is not None:
+            if not (math.isfinite(args.mocap_noise_m) and args.mocap_noise_m >= 0):
+                raise ValueError(f"mocap_noise_m must be >= 0, got {args.mocap_noise_m}")
+            overrides["mocap_noise_m"] = args.mocap_noise_m
+        if overrides:
+            scenario = dataclasses.replace(scenario, **overrides)
         params = VehicleParams.from_toml(args.vehicle)
         faults = FaultConfig(loss=args.loss, latency_ms=args.latency_ms,
                              jitter_ms=args.jitter_ms)

@@ -348,15 +348,16 @@ def test_real_time_mode_streams_at_px4_like_rates():
     assert not out["offboard_engaged"] and out["final_mode"] == "AUTO.LOITER"
 
 
-def test_cli_telemetry_cut_and_mismatched_vehicle(tmp_path):
+def test_cli_telemetry_cut_mismatched_vehicle_and_mocap_rate(tmp_path):
     vehicle = tmp_path / "heavy.toml"
     vehicle.write_text("[dynamics]\nhover_throttle = 0.55\n")  # the client assumes 0.5
     client = ScriptedClient()
     env = dict(os.environ, PYTHONPATH=str(ROOT), OPENBLAS_NUM_THREADS="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_bridge", "--lockstep", "--scenario", "hover",
+        [sys.executable, "-m", "sim_bridge", "--lockstep", "--scenario", "static",
          "--bind", "127.0.0.1:0", "--target", f"127.0.0.1:{client.port}", "--duration", "1.5",
-         "--telemetry-cut-s", "1.0", "--vehicle", str(vehicle), "--log", str(tmp_path / "t.npz")],
+         "--telemetry-cut-s", "1.0", "--vehicle", str(vehicle), "--log", str(tmp_path / "t.npz"),
+         "--mocap-rate-hz", "50"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
     try:
         client.fly_lockstep(offboard_after_steps=5, until=lambda: proc.poll() is not None)
@@ -371,6 +372,8 @@ def test_cli_telemetry_cut_and_mismatched_vehicle(tmp_path):
     assert max(client.log.stamps_ms) <= engaged_ms + 1000 + 50
     assert summary["duration_s"] == 1.5 and summary["lockstep_timeouts"] == 0
     assert summary["final_pos_ned_m"][2] > -0.99  # the heavier plant sagged below the point
+    steps = len(client.log.stamps_ms)
+    assert abs(client.log.obstacle_samples - 2.5 * steps) <= 3  # 50 Hz tracks, 20 Hz steps
     log = np.load(tmp_path / "t.npz")
     assert log["vehicle"].shape[1] == 10 and len(log["t_s"]) == len(log["mode"])
 
