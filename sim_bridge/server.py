@@ -341,8 +341,6 @@ class SimServer:
         now = time.monotonic()
         deadline = now + wait_s
         next_repeat = now + self.config.repeat_period_s
-        if any_setpoint:
-            self._setpoint_seen = False
         while not (self._answered or (any_setpoint and self._setpoint_seen)) \
                 and not self.stopped:
             now = time.monotonic()
@@ -372,6 +370,7 @@ class SimServer:
             if new_state:
                 self._awaited_stamp_ms = self._delivered_stamp_ms
                 self._answered = False
+                self._setpoint_seen = False
                 self._receive(until_answer=True)  # an answer already queued counts
                 if free_run:
                     # Paced at real time; any setpoint shows the peer is back: lockstep again.
