@@ -37,7 +37,7 @@ class StreamSchedule:
         self.defaults_us: dict[object, int] = {
             MSG_HEARTBEAT: 1_000_000, MSG_SYS_STATUS: 1_000_000,
             MSG_EXTENDED_SYS_STATE: 200_000, MSG_GLOBAL_POSITION_INT: 100_000,
-            MSG_HOME_POSITION: 5_000_000, OBSTACLE_HEARTBEAT: 1_000_000,
+            MSG_HOME_POSITION: 1_000_000, OBSTACLE_HEARTBEAT: 1_000_000,
             MOCAP: round(1e6 / mocap_rate_hz),
         }
         if not lockstep:  # in lockstep the vehicle group goes out once per control step

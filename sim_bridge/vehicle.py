@@ -123,7 +123,7 @@ class VehicleState:
     yaw_rad: float = 0.0
     thrust_m_s2: float = 0.0
     on_ground: bool = False
-    rates_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rates_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # body FRD
     acc_ned_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def copy(self) -> VehicleState:
@@ -180,7 +180,10 @@ def step_vehicle(
     pos = np.array((px, py, pz))
     vel = np.array((vx, vy, vz))
     acc = np.array((ax, ay, az))
-    return VehicleState(
-        pos, vel, roll, pitch, yaw, thrust, on_ground,
-        np.array([roll_rate, pitch_rate, yaw_rate]), acc,
-    )
+    # Body rates (FRD) from the Euler angle rates.
+    body_rates = np.array((
+        roll_rate - yaw_rate * sp,
+        pitch_rate * cr + yaw_rate * sr * cp,
+        -pitch_rate * sr + yaw_rate * cr * cp,
+    ))
+    return VehicleState(pos, vel, roll, pitch, yaw, thrust, on_ground, body_rates, acc)

@@ -13,10 +13,11 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from mavsdk.asyncio import Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync
-from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 from mavsdk.component_type import ComponentType
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -62,6 +63,11 @@ async def fly(port: int) -> dict:
         out["att0"] = (att.roll_deg, att.pitch_deg, att.yaw_deg)
         out["mode0"] = await first(tel.subscribe_flight_mode())
         out["armed0"] = await first(tel.subscribe_armed())
+        out["landed0"] = await first(tel.subscribe_landed_state())
+        home = await first(tel.subscribe_home(), 8.0)
+        pos = await first(tel.subscribe_position())
+        out["home"] = (home.latitude_deg, home.longitude_deg)
+        out["rel_alt0"] = pos.relative_altitude_m
 
         await action.arm()
         pitch_deg, yaw_deg = -8.0, 20.0
@@ -113,6 +119,9 @@ def test_mavsdk_connects_arms_flies_offboard_and_sees_the_failsafe(tmp_path):
     assert abs(n) < 0.05 and abs(e) < 0.05 and abs(d + 1.0) < 0.05
     assert all(abs(a) < 1.0 for a in out["att0"])
     assert out["mode0"] == FlightMode.HOLD and out["armed0"] is True
+    assert out["landed0"] == LandedState.IN_AIR
+    assert out["home"] == (pytest.approx(47.397742), pytest.approx(8.545594))
+    assert abs(out["rel_alt0"] - 1.0) < 0.05  # 1 m above home, from GLOBAL_POSITION_INT
 
     # Responded as commanded: the attitude, and the motion that follows from it in NED.
     roll, pitch, yaw = out["att1"]

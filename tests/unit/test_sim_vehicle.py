@@ -176,3 +176,14 @@ def test_params_validation_names_the_field(tmp_path):
     good.write_text("[dynamics]\ntau_roll_s = 0.3\ndrag_per_s = [0.0, 0.0, 0.0]\n")
     params = VehicleParams.from_toml(good)
     assert params.tau_roll_s == 0.3 and params.drag_per_s == (0.0, 0.0, 0.0)
+
+
+def test_published_rates_are_body_rates():
+    s = hover_state()
+    s = step_vehicle(s, AttitudeCommand(0.0, 0.0, 0.0, P.gravity_m_s2, yaw_rate_rad_s=0.5), P, DT)
+    np.testing.assert_allclose(s.rates_rad_s, [0.0, 0.0, 0.5], atol=1e-9)
+    s = hover_state(z=-100.0)
+    s.roll_rad = math.pi / 2 - 1e-9  # knife edge: yawing shows up on the body pitch axis
+    s = step_vehicle(s, AttitudeCommand(s.roll_rad, 0.0, 0.0, 0.0, yaw_rate_rad_s=0.5), P, DT)
+    assert s.rates_rad_s[1] == pytest.approx(0.5, abs=1e-3)
+    assert abs(s.rates_rad_s[2]) < 1e-3
