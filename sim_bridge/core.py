@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -12,6 +13,16 @@ from sim_bridge.scenario import GroundTruth, ObstacleState, Scenario, TruthLog, 
 from sim_bridge.vehicle import VehicleParams, VehicleState, step_vehicle
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AttitudeSetpoint:
+    """SET_ATTITUDE_TARGET content: q (w, x, y, z) NED->FRD, throttle 0..1."""
+
+    q_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    thrust_norm: float = 0.5
+    type_mask: int = 7
+    body_rates_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class NoiseStream:
@@ -93,12 +104,21 @@ class SimCore:
         if self._substeps % self._log_every == 0:
             self._log()
 
-    def step(self, dt_s: float) -> None:
-        """Advance by ``dt_s`` (rounded to whole sub-steps)."""
+    def step(self, dt_s: float, command: AttitudeSetpoint | None = None) -> bool | None:
+        """Apply ``command`` (as if it arrived now), then advance by ``dt_s``.
+
+        Returns whether the command was accepted (None without one).
+        """
         if not (math.isfinite(dt_s) and dt_s >= 0):
             raise ValueError(f"dt_s must be finite and >= 0, got {dt_s!r}")
+        accepted = None
+        if command is not None:
+            accepted = self.autopilot.handle_setpoint(
+                self.t_s, command.type_mask, command.q_wxyz, command.body_rates_rad_s,
+                command.thrust_norm)
         for _ in range(round(dt_s * 1e6 / self.dt_us)):
             self.substep()
+        return accepted
 
     def _log(self) -> None:
         s = self.state

@@ -14,7 +14,7 @@ from sim_bridge.autopilot import (
     Autopilot,
     Mode,
 )
-from sim_bridge.core import SimCore
+from sim_bridge.core import AttitudeSetpoint, SimCore
 from sim_bridge.rotation import euler_from_quat, quat_from_euler
 from sim_bridge.scenario import load_scenario
 from sim_bridge.vehicle import VehicleParams, VehicleState
@@ -31,8 +31,7 @@ def feed(core, seconds, q=LEVEL_Q, throttle=0.5, every_s=0.05):
     """Stream setpoints every ``every_s`` while stepping; returns the core."""
     steps = round(seconds / every_s)
     for _ in range(steps):
-        core.autopilot.handle_setpoint(core.t_s, 7, q, (0.0, 0.0, 0.0), throttle)
-        core.step(every_s)
+        assert core.step(every_s, AttitudeSetpoint(q, throttle)) is True
     return core
 
 
@@ -240,3 +239,11 @@ def test_any_setpoint_is_either_applied_valid_or_rejected_and_counted(q, thrust,
     cmd = ap.update(0.0, 0.005, state)
     assert all(math.isfinite(v) for v in (cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad,
                                           cmd.thrust_m_s2))
+
+
+def test_step_reports_a_rejected_command_and_validates_dt():
+    core = make_core()
+    assert core.step(0.05, AttitudeSetpoint(LEVEL_Q, 1.2)) is False
+    assert core.step(0.05) is None
+    with pytest.raises(ValueError, match="dt_s"):
+        core.step(-1.0)
