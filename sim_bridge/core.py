@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -12,6 +13,34 @@ from sim_bridge.scenario import GroundTruth, ObstacleState, Scenario, TruthLog, 
 from sim_bridge.vehicle import VehicleParams, VehicleState, step_vehicle
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AttitudeSetpoint:
+    """SET_ATTITUDE_TARGET content: q (w, x, y, z) NED->FRD, throttle 0..1."""
+
+    q_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    thrust_norm: float = 0.5
+    type_mask: int = 7
+    body_rates_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class NoiseStream:
+    """Standard normal draws from a seeded generator, produced in blocks."""
+
+    def __init__(self, seed: np.random.SeedSequence, block: int = 4096) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._block = block
+        self._buf: list[float] = []
+        self._i = 0
+
+    def take(self, n: int) -> list[float]:
+        if self._i + n > len(self._buf):
+            self._buf = self._rng.standard_normal(self._block).tolist()
+            self._i = 0
+        out = self._buf[self._i:self._i + n]
+        self._i += n
+        return out
 
 
 class SimCore:
@@ -31,8 +60,8 @@ class SimCore:
         self.obstacles = [ObstacleState.initial(spec) for spec in scenario.obstacles]
         self.truth = [GroundTruth(spec.r_obs_m, spec.body_radius_m + scenario.vehicle_radius_m)
                       for spec in scenario.obstacles]
-        self._sensor_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 1]))
-        self._mocap_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 2]))
+        self._sensor_noise = NoiseStream(np.random.SeedSequence([self.seed, 1]))
+        self._mocap_noise = NoiseStream(np.random.SeedSequence([self.seed, 2]))
         self.log = TruthLog()
         self._log_every = max(1, int(log_every_substeps))
         self._substeps = 0
@@ -69,45 +98,56 @@ class SimCore:
         self.t_us += self.dt_us
         self._substeps += 1
         t_new = self.t_s
-        pos = self.state.pos_ned_m
+        pos = self.state.pos_ned_m.tolist()
         for obs, truth in zip(self.obstacles, self.truth, strict=True):
-            d = obs.pos_ned_m - pos
-            truth.update(t_new, math.sqrt(float(d @ d)))
+            truth.update(t_new, math.dist(obs.pos_ned_m.tolist(), pos))
         if self._substeps % self._log_every == 0:
             self._log()
 
-    def step(self, dt_s: float) -> None:
-        """Advance by ``dt_s`` (rounded to whole sub-steps)."""
+    def step(self, dt_s: float, command: AttitudeSetpoint | None = None) -> bool | None:
+        """Apply ``command`` (as if it arrived now), then advance by ``dt_s``.
+
+        Returns whether the command was accepted (None without one).
+        """
         if not (math.isfinite(dt_s) and dt_s >= 0):
             raise ValueError(f"dt_s must be finite and >= 0, got {dt_s!r}")
+        accepted = None
+        if command is not None:
+            accepted = self.autopilot.handle_setpoint(
+                self.t_s, command.type_mask, command.q_wxyz, command.body_rates_rad_s,
+                command.thrust_norm)
         for _ in range(round(dt_s * 1e6 / self.dt_us)):
             self.substep()
+        return accepted
 
     def _log(self) -> None:
         s = self.state
         self.log.t_s.append(self.t_s)
-        self.log.vehicle.append([*s.pos_ned_m, *s.vel_ned_m_s, s.roll_rad, s.pitch_rad,
-                                 s.yaw_rad, s.thrust_m_s2])
-        self.log.obstacles.append([float(v) for o in self.obstacles for v in o.pos_ned_m])
+        self.log.vehicle.append([*s.pos_ned_m.tolist(), *s.vel_ned_m_s.tolist(), s.roll_rad,
+                                 s.pitch_rad, s.yaw_rad, s.thrust_m_s2])
+        self.log.obstacles.append([v for o in self.obstacles for v in o.pos_ned_m.tolist()])
         self.log.mode.append(self.autopilot.mode_name)
 
     # ---------------------------------------------------------------- sensors
-    def measured_vehicle(self) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float],
+    def measured_vehicle(self) -> tuple[list[float], list[float], tuple[float, float, float],
                                         tuple[float, float, float]]:
         """Position, velocity, Euler angles and body rates with seeded sensor noise."""
         p = self.params
         s = self.state
-        n = self._sensor_rng.standard_normal(9)
-        pos = s.pos_ned_m + p.pos_noise_m * n[0:3]
-        vel = s.vel_ned_m_s + p.vel_noise_m_s * n[3:6]
-        rpy = (s.roll_rad + p.att_noise_rad * n[6], s.pitch_rad + p.att_noise_rad * n[7],
-               s.yaw_rad + p.att_noise_rad * n[8])
-        rates = tuple(float(r) for r in s.rates_rad_s)
+        n = self._sensor_noise.take(9)
+        pn, vn, an = p.pos_noise_m, p.vel_noise_m_s, p.att_noise_rad
+        pos = [x + pn * e for x, e in zip(s.pos_ned_m.tolist(), n[0:3], strict=True)]
+        vel = [x + vn * e for x, e in zip(s.vel_ned_m_s.tolist(), n[3:6], strict=True)]
+        rpy = (s.roll_rad + an * n[6], s.pitch_rad + an * n[7], s.yaw_rad + an * n[8])
+        rates = tuple(s.rates_rad_s.tolist())
         return pos, vel, rpy, rates  # type: ignore[return-value]
 
-    def measured_obstacle(self, index: int) -> np.ndarray:
-        noise = self.scenario.mocap_noise_m * self._mocap_rng.standard_normal(3)
-        return self.obstacles[index].pos_ned_m + noise
+    def measured_obstacle(self, index: int) -> list[float]:
+        """An obstacle's position as a motion-capture system reports it (seeded noise)."""
+        sigma = self.scenario.mocap_noise_m
+        n = self._mocap_noise.take(3)
+        return [x + sigma * e for x, e in zip(self.obstacles[index].pos_ned_m.tolist(), n,
+                                              strict=True)]
 
     # ---------------------------------------------------------------- summary
     def obstacle_records(self) -> list[dict]:

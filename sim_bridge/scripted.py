@@ -22,6 +22,11 @@ from sim_bridge.rotation import quat_from_euler, tilt_from_specific_force
 logger = logging.getLogger(__name__)
 
 
+_UNUSED_MSG_IDS = frozenset((
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT))
+
+
 @dataclass
 class ClientLog:
     stamps_ms: list[int] = field(default_factory=list)
@@ -69,20 +74,29 @@ class ScriptedClient:
         self.mav.seq = (self.mav.seq + 1) % 256
 
     def poll(self, timeout_s: float) -> bool:
-        """Read what is there; True when a new vehicle position stamp arrived."""
+        """Read until a new vehicle position stamp arrived (True) or ``timeout_s`` passed."""
         new = False
-        ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
-        while ready:
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            wait = 0.0 if new else max(0.0, deadline - time.monotonic())
+            ready, _, _ = select.select([self.sock], [], [], wait)
+            if not ready:
+                return new
             try:
                 data, addr = self.sock.recvfrom(65535)
             except BlockingIOError:
-                break
+                continue
             if self.sim_addr is None:
                 self.sim_addr = addr
+            if not self.keep_trace and len(data) > 10 and data[0] == 0xFD and not data[8]:
+                # A hover controller needs only the vehicle's position: skip the rest unparsed.
+                if data[5] != 1 and data[7] == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                    self.log.obstacle_samples += 1
+                    continue
+                if data[7] in _UNUSED_MSG_IDS:
+                    continue
             for m in self.parser.parse_buffer(data) or []:
                 new |= self._on(m)
-            ready, _, _ = select.select([self.sock], [], [], 0.0)
-        return new
 
     def _on(self, m) -> bool:
         mid = m.get_msgId()
@@ -144,7 +158,8 @@ class ScriptedClient:
 
     def fly_lockstep(self, *, offboard_after_steps: int = 25, stop_after_ms: int | None = None,
                      max_wall_s: float = 60.0, idle_timeout_s: float = 2.0,
-                     until=None) -> None:
+                     until=None, pause_at_ms: int | None = None,
+                     pause_s: float = 0.0, command_first: bool = True) -> None:
         """Answer each new stamp; engage OFFBOARD after some steps; stop at ``stop_after_ms``."""
         steps = 0
         offboard = False
@@ -160,11 +175,19 @@ class ScriptedClient:
             answered_ms = self.last_stamp_ms
             if stop_after_ms is not None and self.last_stamp_ms >= stop_after_ms:
                 continue
-            if not offboard and steps >= offboard_after_steps:
-                # Commands go before the step's setpoint: the simulator is waiting for
-                # that setpoint, so the mode switch lands on a deterministic step.
+            if pause_at_ms is not None and self.last_stamp_ms >= pause_at_ms:
+                pause_at_ms = None
+                time.sleep(pause_s)  # a stalled companion
+                self.poll(0.0)
+                answered_ms = self.last_stamp_ms
+            engage = not offboard and steps >= offboard_after_steps
+            if engage and command_first:
+                # Sent while the simulator waits for this step's setpoint: handled at t_k.
                 offboard = self.command(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0) == 0
             self.send_setpoint(self.last_stamp_ms)
+            if engage and not command_first:
+                # Sent after the answer: the simulator handles it on the next step.
+                offboard = self.command(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0) == 0
             steps += 1
             if steps % 20 == 0:
                 self.heartbeat()

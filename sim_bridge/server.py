@@ -11,7 +11,20 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim_bridge.autopilot import MAV_RESULT_ACCEPTED, MAV_RESULT_UNSUPPORTED
+from sim_bridge.autopilot import MAV_RESULT_UNSUPPORTED
+from sim_bridge.commands import (
+    MOCAP,
+    MSG_EXTENDED_SYS_STATE,
+    MSG_GLOBAL_POSITION_INT,
+    MSG_HEARTBEAT,
+    MSG_HOME_POSITION,
+    MSG_LOCAL_POSITION_NED,
+    MSG_SYS_STATUS,
+    OBSTACLE_HEARTBEAT,
+    VEHICLE_STREAMS,
+    StreamSchedule,
+    handle_command,
+)
 from sim_bridge.core import SimCore
 from sim_bridge.link import (
     Address,
@@ -29,18 +42,6 @@ from sim_bridge.vehicle import VehicleParams
 
 logger = logging.getLogger(__name__)
 
-MSG_HEARTBEAT = 0
-MSG_SYS_STATUS = 1
-MSG_ATTITUDE = 30
-MSG_ATTITUDE_QUATERNION = 31
-MSG_LOCAL_POSITION_NED = 32
-MSG_GLOBAL_POSITION_INT = 33
-MSG_ATTITUDE_TARGET = 83
-MSG_AUTOPILOT_VERSION = 148
-MSG_HOME_POSITION = 242
-MSG_EXTENDED_SYS_STATE = 245
-VEHICLE_STREAMS = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_LOCAL_POSITION_NED,
-                   MSG_ATTITUDE_TARGET)
 MAX_PEERS = 8
 
 
@@ -64,8 +65,10 @@ class ServerConfig:
     in_faults: FaultConfig = field(default_factory=FaultConfig)
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_wall_s) and self.max_wall_s >= 0):
+            raise ValueError(f"max_wall_s must be >= 0 (0: no limit), got {self.max_wall_s!r}")
         for name in ("control_period_s", "telemetry_rate_hz", "lockstep_timeout_s",
-                     "repeat_period_s", "max_wall_s"):
+                     "repeat_period_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {value!r}")
@@ -96,25 +99,17 @@ class SimServer:
         self._inbound: list[tuple[int, int, object, Address]] = []
         self._in_seq = 0
         dt_us = self.core.dt_us
-        ts_us = round(1e6 / config.telemetry_rate_hz)
-        mocap_us = round(1e6 / scenario.mocap_rate_hz)
-        self.periods_us: dict[object, int] = {
-            MSG_HEARTBEAT: 1_000_000, MSG_SYS_STATUS: 1_000_000,
-            MSG_EXTENDED_SYS_STATE: 200_000, MSG_GLOBAL_POSITION_INT: 100_000,
-            MSG_HOME_POSITION: 5_000_000, "obstacle_heartbeat": 1_000_000, "mocap": mocap_us,
-        }
-        if not config.lockstep:
-            self.periods_us[MSG_ATTITUDE_QUATERNION] = ts_us  # the whole vehicle group
-        self._next_due: dict[object, int] = dict.fromkeys(self.periods_us, 0)
-        self._answer_stamp_ms: int | None = None
+        self.schedule = StreamSchedule(telemetry_rate_hz=config.telemetry_rate_hz,
+                                       mocap_rate_hz=scenario.mocap_rate_hz,
+                                       lockstep=config.lockstep, min_period_us=dt_us)
         self._answered = False
+        self._setpoint_seen = False
         self._last_vehicle_batch: list[bytes] = []
         self._delivered_stamp_ms = -1
         self._awaited_stamp_ms = -1
         self.lockstep_timeouts = 0
         self.free_run_steps = 0
         self.stopped = False
-        self._sent_out_this_flush: list[bytes] = []
         self.wall_start = time.monotonic()
         self.wall_s = 0.0
         if dt_us <= 0:
@@ -181,12 +176,7 @@ class SimServer:
         self._enqueue(self.enc.attitude_target(t_ms, core.autopilot))
 
     def _emit_periodic(self) -> None:
-        t_us = self.core.t_us
-        due = self._next_due
-        for key, period in self.periods_us.items():
-            if period <= 0 or due[key] > t_us:
-                continue
-            due[key] = t_us + period if due[key] + period <= t_us else due[key] + period
+        for key in self.schedule.due(self.core.t_us):
             self._emit_stream(key)
 
     def _emit_stream(self, key: object) -> None:
@@ -205,16 +195,16 @@ class SimServer:
                 s = core.state
                 self._enqueue(self.enc.global_position(core.time_boot_ms, s.pos_ned_m,
                                                        s.vel_ned_m_s, s.yaw_rad))
-        elif key == "obstacle_heartbeat":
+        elif key == OBSTACLE_HEARTBEAT:
             for enc in self.obs_enc:
                 self._enqueue(enc.heartbeat(), tracks=True)
-        elif key == "mocap":
+        elif key == MOCAP:
             if self._telemetry_cut():
                 return
             t_ms = core.time_boot_ms
             for i, enc in enumerate(self.obs_enc):
                 self._enqueue(enc.local_position(t_ms, core.measured_obstacle(i)), tracks=True)
-        elif key == MSG_ATTITUDE_QUATERNION:
+        elif key in VEHICLE_STREAMS:
             self._emit_vehicle()  # one sample for the whole vehicle group
 
     def _substep(self) -> None:
@@ -222,7 +212,9 @@ class SimServer:
         self._emit_periodic()
 
     # ----------------------------------------------------------------- input
-    def _receive(self) -> None:
+    def _receive(self, *, until_answer: bool = False) -> None:
+        """Read what is waiting. ``until_answer`` stops right after the step's answer, so
+        whatever the peer sent after it is handled on the next step, not by chance now."""
         for sock in self._socks:
             while True:
                 try:
@@ -234,15 +226,19 @@ class SimServer:
                     break
                 for msg in self.decoder.decode(data):
                     self._accept(msg, addr)
+                if until_answer and self._answered:
+                    return
 
     def _accept(self, msg, addr: Address) -> None:
         if addr not in self.peers and len(self.peers) < MAX_PEERS:
             self.peers.append(addr)
             logger.info("new peer %s (sys %d comp %d)", addr, msg.get_srcSystem(),
                         msg.get_srcComponent())
-        is_answer = (msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
-                     and msg.target_system in (0, 1)
-                     and msg.time_boot_ms >= self._awaited_stamp_ms)
+        is_setpoint = (msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+                       and msg.target_system in (0, 1))
+        if is_setpoint:
+            self._setpoint_seen = True
+        is_answer = is_setpoint and msg.time_boot_ms >= self._awaited_stamp_ms
         delay = self.in_faults.delay_us(msg)
         if delay and self.config.lockstep \
                 and msg.get_msgId() != mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
@@ -277,7 +273,7 @@ class SimServer:
         elif mid == mavlink2.MAVLINK_MSG_ID_COMMAND_LONG:
             if msg.target_system not in (0, 1):
                 return
-            result, extra = self._command(msg)
+            result, extra = handle_command(msg, core, self.enc, self.schedule)
             logger.debug("COMMAND_LONG %d (%s) from %s -> result %d", msg.command,
                          [msg.param1, msg.param2, msg.param3], addr, result)
             self._reply(self.enc.command_ack(msg.command, result, msg.get_srcSystem(),
@@ -292,68 +288,10 @@ class SimServer:
         elif mid == mavlink2.MAVLINK_MSG_ID_TIMESYNC and msg.tc1 == 0:
             self._reply(self.enc.timesync(core.t_us * 1000 + 1, msg.ts1), addr)
 
-    def _message_bytes(self, msg_id: int) -> bytes | None:
-        core = self.core
-        ap = core.autopilot
-        if msg_id == MSG_AUTOPILOT_VERSION:
-            return self.enc.autopilot_version()
-        if msg_id == MSG_HOME_POSITION:
-            return self.enc.home_position()
-        if msg_id == MSG_EXTENDED_SYS_STATE:
-            return self.enc.extended_sys_state(ap, core.state)
-        if msg_id == MSG_SYS_STATUS:
-            return self.enc.sys_status(0)
-        if msg_id == MSG_HEARTBEAT:
-            return self.enc.heartbeat(ap)
-        return None
-
-    def _command(self, msg) -> tuple[int, list[bytes]]:
-        core = self.core
-        ap = core.autopilot
-        t = core.t_s
-        cmd = msg.command
-        if cmd == mavlink2.MAV_CMD_DO_SET_MODE:
-            return ap.set_mode_command(t, core.state, msg.param1, msg.param2, msg.param3), []
-        if cmd == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
-            return ap.arm_command(t, core.state, msg.param1, msg.param2), []
-        if cmd == mavlink2.MAV_CMD_NAV_LAND:
-            return ap.land_command(t, core.state), []
-        if cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE:
-            mid = int(msg.param1) if math.isfinite(msg.param1) else -1
-            data = self._message_bytes(mid)
-            return (MAV_RESULT_ACCEPTED, [data]) if data else (MAV_RESULT_UNSUPPORTED, [])
-        if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            return MAV_RESULT_ACCEPTED, [self.enc.autopilot_version()]
-        if cmd == mavlink2.MAV_CMD_GET_HOME_POSITION:
-            return MAV_RESULT_ACCEPTED, [self.enc.home_position()]
-        if cmd == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
-            return self._set_interval(msg.param1, msg.param2), []
-        return MAV_RESULT_UNSUPPORTED, []
-
-    def _set_interval(self, msg_id_f: float, interval_us_f: float) -> int:
-        if not (math.isfinite(msg_id_f) and math.isfinite(interval_us_f)):
-            return MAV_RESULT_UNSUPPORTED
-        mid = int(msg_id_f)
-        key: object = MSG_ATTITUDE_QUATERNION if mid in VEHICLE_STREAMS else mid
-        known = {MSG_HEARTBEAT, MSG_SYS_STATUS, MSG_EXTENDED_SYS_STATE, MSG_GLOBAL_POSITION_INT,
-                 MSG_HOME_POSITION, MSG_ATTITUDE_QUATERNION}
-        if key not in known:
-            return MAV_RESULT_UNSUPPORTED
-        if self.config.lockstep and key == MSG_ATTITUDE_QUATERNION:
-            return MAV_RESULT_ACCEPTED  # lockstep publishes once per control step
-        interval = int(interval_us_f)
-        if interval == 0:
-            return MAV_RESULT_ACCEPTED  # keep the default
-        if interval < 0:
-            self.periods_us[key] = 0
-        else:
-            self.periods_us[key] = max(interval, self.core.dt_us)
-            self._next_due[key] = self.core.t_us
-        return MAV_RESULT_ACCEPTED
-
     # ------------------------------------------------------------------ loops
     def _wall_exceeded(self) -> bool:
-        return time.monotonic() - self.wall_start > self.config.max_wall_s
+        limit = self.config.max_wall_s
+        return limit > 0 and time.monotonic() - self.wall_start > limit
 
     def stop(self) -> None:
         self.stopped = True
@@ -398,11 +336,13 @@ class SimServer:
         for data in self._last_vehicle_batch[-4:]:
             send_datagram(self.sock, data, tuple(self.peers), self.stats)
 
-    def _wait_answer(self, wait_s: float, *, repeat: bool) -> bool:
+    def _wait_answer(self, wait_s: float, *, repeat: bool, any_setpoint: bool = False) -> bool:
+        """Wait for the step's answer (or, with ``any_setpoint``, any setpoint at all)."""
         now = time.monotonic()
         deadline = now + wait_s
         next_repeat = now + self.config.repeat_period_s
-        while not self._answered and not self.stopped:
+        while not (self._answered or (any_setpoint and self._setpoint_seen)) \
+                and not self.stopped:
             now = time.monotonic()
             if now >= deadline:
                 return False
@@ -412,8 +352,8 @@ class SimServer:
             wake = min(deadline, next_repeat) if repeat else deadline
             readable, _, _ = select.select(self._socks, [], [], max(0.0, wake - now))
             if readable:
-                self._receive()
-        return self._answered
+                self._receive(until_answer=True)
+        return self._answered or (any_setpoint and self._setpoint_seen)
 
     def _run_lockstep(self) -> None:
         core = self.core
@@ -430,14 +370,17 @@ class SimServer:
             if new_state:
                 self._awaited_stamp_ms = self._delivered_stamp_ms
                 self._answered = False
-                self._receive()  # an answer already queued counts
+                self._setpoint_seen = False
+                self._receive(until_answer=True)  # an answer already queued counts
                 if free_run:
-                    if not self._wait_answer(max(0.0, step_wall - (time.monotonic()
-                                                                   - last_step_wall)),
-                                             repeat=False):
-                        self.free_run_steps += 1
-                    else:
+                    # Paced at real time; any setpoint shows the peer is back: lockstep again.
+                    if self._wait_answer(max(0.0, step_wall - (time.monotonic()
+                                                               - last_step_wall)),
+                                         repeat=False, any_setpoint=True):
                         free_run = False
+                        logger.info("lockstep: commands are back at t=%.3f", core.t_s)
+                    else:
+                        self.free_run_steps += 1
                 elif not self._wait_answer(cfg.lockstep_timeout_s, repeat=True):
                     self.lockstep_timeouts += 1
                     free_run = True
@@ -493,5 +436,6 @@ class SimServer:
             "link": {"out_sent": self.stats.out_sent, "out_dropped": self.stats.out_dropped,
                      "in_dropped": self.stats.in_dropped},
             "lockstep_timeouts": self.lockstep_timeouts,
+            "free_run_steps": self.free_run_steps,
             "events": [f"{t:.3f} {e}" for t, e in ap.events],
         }

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_bridge.rotation import body_down_axis_ned, wrap_pi
+from sim_bridge.rotation import wrap_pi
 
 logger = logging.getLogger(__name__)
 
@@ -39,8 +39,10 @@ class VehicleParams:
     command_latency_ms: float = 0.0
     setpoint_timeout_s: float = 1.0
     failsafe_hold_s: float = 3.0
-    hold_kp_per_s2: float = 2.0
-    hold_kd_per_s: float = 2.2
+    hold_kp_per_s2: float = 0.6
+    hold_kd_per_s: float = 1.2
+    hold_kp_z_per_s2: float = 2.0
+    hold_kd_z_per_s: float = 2.2
     hold_max_tilt_rad: float = 0.35
     land_speed_m_s: float = 0.5
     auto_disarm_s: float = 2.0
@@ -121,7 +123,7 @@ class VehicleState:
     yaw_rad: float = 0.0
     thrust_m_s2: float = 0.0
     on_ground: bool = False
-    rates_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rates_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # body FRD
     acc_ned_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def copy(self) -> VehicleState:
@@ -154,22 +156,34 @@ def step_vehicle(
     pitch = state.pitch_rad + dt_s * pitch_rate
     yaw = wrap_pi(state.yaw_rad + dt_s * yaw_rate)
 
-    drag = np.asarray(params.drag_per_s)
-    acc = -thrust * body_down_axis_ned(roll, pitch, yaw) - drag * state.vel_ned_m_s
-    acc[2] += g
-    vel = state.vel_ned_m_s + dt_s * acc
-    pos = state.pos_ned_m + dt_s * vel
+    # Thrust acceleration along -body z, in NED (scalar math: this is the hot loop).
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    dx, dy, dz = params.drag_per_s
+    vx, vy, vz = state.vel_ned_m_s.tolist()
+    ax = -thrust * (cy * sp * cr + sy * sr) - dx * vx
+    ay = -thrust * (sy * sp * cr - cy * sr) - dy * vy
+    az = -thrust * (cp * cr) - dz * vz + g
+    vx, vy, vz = vx + dt_s * ax, vy + dt_s * ay, vz + dt_s * az
+    px, py, pz = state.pos_ned_m.tolist()
+    px, py, pz = px + dt_s * vx, py + dt_s * vy, pz + dt_s * vz
 
     on_ground = False
-    if pos[2] >= 0.0 and vel[2] >= 0.0:
+    if pz >= 0.0 and vz >= 0.0:
         # Resting on (or hitting) the floor at z_ned = 0: the floor takes the load.
-        pos[2] = 0.0
-        vel[:] = 0.0
-        acc[:] = 0.0
+        pz = 0.0
+        vx = vy = vz = ax = ay = az = 0.0
         on_ground = True
         roll = pitch = 0.0
         roll_rate = pitch_rate = 0.0
-    return VehicleState(
-        pos, vel, roll, pitch, yaw, thrust, on_ground,
-        np.array([roll_rate, pitch_rate, yaw_rate]), acc,
-    )
+    pos = np.array((px, py, pz))
+    vel = np.array((vx, vy, vz))
+    acc = np.array((ax, ay, az))
+    # Body rates (FRD) from the Euler angle rates.
+    body_rates = np.array((
+        roll_rate - yaw_rate * sp,
+        pitch_rate * cr + yaw_rate * sr * cp,
+        -pitch_rate * sr + yaw_rate * cr * cp,
+    ))
+    return VehicleState(pos, vel, roll, pitch, yaw, thrust, on_ground, body_rates, acc)

@@ -8,17 +8,50 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.link import FaultConfig
+from sim_bridge.scenario import SCENARIO_NAMES, load_scenario
 from sim_bridge.scripted import ScriptedClient, fly_in_process
+from sim_bridge.server import ServerConfig, SimServer
+from sim_bridge.vehicle import VehicleParams
 
 ROOT = Path(__file__).resolve().parents[2]
 VOLATILE = {"wall_time_s", "link"}  # out_sent counts the wall-clock repeats
+
+
+class ServerThread:
+    """A simulator serving in a thread of the test process."""
+
+    def __init__(self, scenario: str, target_port: int, **config) -> None:
+        config.setdefault("lockstep", True)
+        cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", target_port), **config)
+        self.server = SimServer(load_scenario(scenario), VehicleParams.from_toml(), cfg)
+        self.summary: dict = {}
+        self._thread = threading.Thread(target=lambda: self.summary.update(self.server.run()),
+                                        daemon=True)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def __enter__(self) -> ServerThread:
+        self._thread.start()
+        return self
+
+    def join(self, timeout_s: float = 30.0) -> None:
+        self._thread.join(timeout=timeout_s)
+
+    def __exit__(self, *exc) -> None:
+        self.server.stop()
+        self._thread.join(timeout=10)
+        self.server.close()
 
 
 def stable(summary: dict) -> dict:
@@ -41,6 +74,17 @@ def test_lockstep_is_deterministic_for_a_seed():
     assert obs["id"] == 100 and obs["r_obs_m"] == 0.4
     assert obs["min_distance_m"] < 0.2 and obs["collisions"] == 1
     assert a["frames"]["rejected"] == 0 and a["frames"]["setpoints_rejected"] == 0
+
+
+def test_a_command_sent_after_the_setpoint_lands_on_the_next_step_every_time():
+    kwargs = {"offboard_after_steps": 10, "command_first": False}
+    runs = [fly_in_process("projectile", seed=9, duration_s=1.5, client_kwargs=kwargs)[0]
+            for _ in range(3)]
+    assert all(r["events"] == ["0.550 mode AUTO.LOITER -> OFFBOARD (commanded)"] for r in runs)
+    assert stable(runs[0]) == stable(runs[1]) == stable(runs[2])
+    first, _ = fly_in_process("projectile", seed=9, duration_s=1.5,
+                              client_kwargs={"offboard_after_steps": 10})
+    assert first["events"] == ["0.500 mode AUTO.LOITER -> OFFBOARD (commanded)"]
 
 
 def test_step_order_obstacles_then_attitude_then_position():
@@ -87,40 +131,30 @@ def test_failsafe_on_setpoint_loss_in_lockstep():
 
 
 def test_bad_input_on_the_wire_is_counted_and_the_run_goes_on():
-    import threading
-
-    from sim_bridge.scenario import load_scenario
-    from sim_bridge.server import ServerConfig, SimServer
-    from sim_bridge.vehicle import VehicleParams
-
     client = ScriptedClient()
-    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port), lockstep=True,
-                       duration_s=2.0, seed=4)
-    server = SimServer(load_scenario("projectile"), VehicleParams.from_toml(), cfg)
-    out: dict = {}
-    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
-    th.start()
     rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
-    addr = ("127.0.0.1", server.port)
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        rogue.sendto(rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes(),
-                     addr)
-    good = bytes(mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5).pack(mav))
-    rogue.sendto(good[:12], addr)  # truncated
-    bad_crc = bytearray(good)
-    bad_crc[-1] ^= 0x55
-    rogue.sendto(bytes(bad_crc), addr)
-    nan_q = mav.set_attitude_target_encode(0, 1, 1, 7, [math.nan, 0, 0, 0], 0, 0, 0, 0.5)
-    rogue.sendto(bytes(nan_q.pack(mav)), addr)
-    big = mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 1.7)
-    rogue.sendto(bytes(big.pack(mav)), addr)
-    client.fly_lockstep(offboard_after_steps=10, until=lambda: not th.is_alive())
-    th.join(timeout=30)
-    server.close()
+    with ServerThread("projectile", client.port, duration_s=2.0, seed=4) as sim:
+        addr = ("127.0.0.1", sim.server.port)
+        rng = np.random.default_rng(0)
+        for _ in range(20):
+            size = int(rng.integers(1, 120))
+            rogue.sendto(rng.integers(0, 256, size, dtype=np.uint8).tobytes(), addr)
+        good = mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5)
+        good = bytes(good.pack(mav))
+        rogue.sendto(good[:12], addr)  # truncated
+        bad_crc = bytearray(good)
+        bad_crc[-1] ^= 0x55
+        rogue.sendto(bytes(bad_crc), addr)
+        nan_q = mav.set_attitude_target_encode(0, 1, 1, 7, [math.nan, 0, 0, 0], 0, 0, 0, 0.5)
+        rogue.sendto(bytes(nan_q.pack(mav)), addr)
+        big = mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 1.7)
+        rogue.sendto(bytes(big.pack(mav)), addr)
+        client.fly_lockstep(offboard_after_steps=10, until=lambda: not sim.alive)
+        sim.join()
     client.close()
     rogue.close()
+    out = sim.summary
     frames = out["frames"]
     assert out["offboard_engaged"] and out["duration_s"] == 2.0
     assert frames["rejected"] >= 3  # garbage, truncated, CRC
@@ -226,27 +260,137 @@ def test_cli_exits_with_a_summary_at_the_wall_limit_without_offboard():
 
 
 def test_a_late_client_gets_the_repeated_telemetry_and_takes_over():
-    import threading
-
-    from sim_bridge.scenario import load_scenario
-    from sim_bridge.server import ServerConfig, SimServer
-    from sim_bridge.vehicle import VehicleParams
-
     port = _free_port()
-    cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", port), lockstep=True,
-                       duration_s=1.0)
-    server = SimServer(load_scenario("hover"), VehicleParams.from_toml(), cfg)
-    out: dict = {}
-    th = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
-    th.start()
-    time.sleep(0.7)  # nobody listening yet: the first step's telemetry is lost
-    client = ScriptedClient(bind_port=port)
-    t0 = time.monotonic()
-    assert client.poll(0.5)
-    assert time.monotonic() - t0 < 0.45  # repeated every 0.2 s of wall time
-    assert client.last_stamp_ms == 0 and client.custom_mode == 4 << 16 | 3 << 24
-    client.fly_lockstep(offboard_after_steps=5, until=lambda: not th.is_alive())
-    th.join(timeout=10)
-    server.close()
+    with ServerThread("hover", port, duration_s=1.0) as sim:
+        time.sleep(0.7)  # nobody listening yet: the first step's telemetry is lost
+        client = ScriptedClient(bind_port=port)
+        t0 = time.monotonic()
+        assert client.poll(0.5)
+        assert time.monotonic() - t0 < 0.45  # repeated every 0.2 s of wall time
+        assert client.last_stamp_ms == 0 and client.custom_mode == 4 << 16 | 3 << 24
+        client.fly_lockstep(offboard_after_steps=5, until=lambda: not sim.alive)
+        sim.join()
     client.close()
+    out = sim.summary
     assert out["offboard_engaged"] and out["lockstep_timeouts"] == 0
+
+
+def test_a_stalled_client_is_waited_for_then_lockstep_resumes():
+    summary, client = fly_in_process(
+        "hover", seed=1, duration_s=1.0, lockstep_timeout_s=0.3,
+        client_kwargs={"offboard_after_steps": 5, "pause_at_ms": 400, "pause_s": 0.5})
+    assert summary["lockstep_timeouts"] == 1
+    assert 1 <= summary["free_run_steps"] <= 8  # ~0.2 s of real-time pacing, then back
+    stamps = client.log.stamps_ms
+    after = [s for s in stamps if s > 750]
+    assert len(after) >= 8 and set(np.diff(after)) == {50}
+    assert summary["offboard_engaged"]
+
+
+def test_commands_are_answered_like_px4_in_lockstep():
+    client = ScriptedClient()
+    client.keep_trace = True
+    with ServerThread("hover", client.port, duration_s=0.5, max_wall_s=20) as sim:
+        assert client.poll(1.0)
+        nan = math.nan
+        cmd = client.command
+        # OFFBOARD without a setpoint stream is refused.
+        assert cmd(mavlink2.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mavlink2.MAV_RESULT_DENIED
+        # MAVSDK's requests, with NaN in the unused parameters.
+        assert cmd(mavlink2.MAV_CMD_REQUEST_MESSAGE, 148, nan, nan, nan, nan, nan, nan) == 0
+        assert cmd(mavlink2.MAV_CMD_REQUEST_MESSAGE, 242, nan, nan, nan, nan, nan, nan) == 0
+        assert cmd(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 245, 1e6, nan) == 0
+        assert cmd(mavlink2.MAV_CMD_REQUEST_MESSAGE, 999, nan) == mavlink2.MAV_RESULT_UNSUPPORTED
+        assert cmd(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, 2.0) == \
+            mavlink2.MAV_RESULT_UNSUPPORTED
+        assert cmd(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        assert cmd(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mavlink2.MAV_RESULT_DENIED
+        client.send(client.mav.command_int_encode(1, 1, 0, 31000, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+        client.send(client.mav.timesync_encode(0, 12345))
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and 31000 not in dict(client.log.acks):
+            client.poll(0.02)
+        client.poll(0.05)
+        assert dict(client.log.acks)[31000] == mavlink2.MAV_RESULT_UNSUPPORTED
+        kinds = {(s, comp, m) for s, comp, m, _ in client.trace}
+        assert (1, 1, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION) in kinds
+        assert (1, 1, mavlink2.MAVLINK_MSG_ID_HOME_POSITION) in kinds
+        assert (1, 1, mavlink2.MAVLINK_MSG_ID_TIMESYNC) in kinds
+        # None of that advanced the simulated clock: only setpoints do.
+        assert client.last_stamp_ms == 0
+        client.fly_lockstep(offboard_after_steps=3, until=lambda: not sim.alive)
+        sim.join()
+    client.close()
+    assert sim.summary["offboard_engaged"]
+
+
+def test_real_time_mode_streams_at_px4_like_rates():
+    client = ScriptedClient()
+    client.keep_trace = True
+    with ServerThread("static", client.port, lockstep=False, max_wall_s=1.5) as sim:
+        while sim.alive:
+            client.poll(0.05)
+        client.poll(0.05)
+    client.close()
+    out = sim.summary
+    counts: dict[tuple[int, str], int] = {}
+    for s, _, m, _ in client.trace:
+        name = mavlink2.mavlink_map[m].msgname
+        counts[(s, name)] = counts.get((s, name), 0) + 1
+    wall = out["wall_time_s"]
+    assert abs(out["sim_time_s"] - wall) < 0.1  # real time
+    assert counts[(1, "LOCAL_POSITION_NED")] / wall > 40
+    assert counts[(1, "ATTITUDE_QUATERNION")] / wall > 40
+    assert counts[(1, "ATTITUDE_TARGET")] / wall > 40
+    assert counts[(100, "LOCAL_POSITION_NED")] / wall > 80  # mocap rate
+    assert 1 <= counts[(1, "HEARTBEAT")] <= 3 and counts[(100, "HEARTBEAT")] >= 1
+    assert counts[(1, "SYS_STATUS")] >= 1 and counts[(1, "EXTENDED_SYS_STATE")] >= 5
+    assert not out["offboard_engaged"] and out["final_mode"] == "AUTO.LOITER"
+
+
+def test_cli_telemetry_cut_mismatched_vehicle_and_mocap_rate(tmp_path):
+    vehicle = tmp_path / "heavy.toml"
+    vehicle.write_text("[dynamics]\nhover_throttle = 0.55\n")  # the client assumes 0.5
+    client = ScriptedClient()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge", "--lockstep", "--scenario", "static",
+         "--bind", "127.0.0.1:0", "--target", f"127.0.0.1:{client.port}", "--duration", "1.5",
+         "--telemetry-cut-s", "1.0", "--vehicle", str(vehicle), "--log", str(tmp_path / "t.npz"),
+         "--mocap-rate-hz", "50"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    try:
+        client.fly_lockstep(offboard_after_steps=5, until=lambda: proc.poll() is not None)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        client.close()
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip())
+    engaged_ms = 5 * 50 - 50  # OFFBOARD went in on the 5th answered step
+    assert max(client.log.stamps_ms) <= engaged_ms + 1000 + 50
+    assert summary["duration_s"] == 1.5 and summary["lockstep_timeouts"] == 0
+    assert summary["final_pos_ned_m"][2] > -0.99  # the heavier plant sagged below the point
+    steps = len(client.log.stamps_ms)
+    assert abs(client.log.obstacle_samples - 2.5 * steps) <= 3  # 50 Hz tracks, 20 Hz steps
+    log = np.load(tmp_path / "t.npz")
+    assert log["vehicle"].shape[1] == 10 and len(log["t_s"]) == len(log["mode"])
+
+
+def test_every_scenario_plays_back_and_the_paper_ones_threaten_a_hovering_vehicle():
+    for name in SCENARIO_NAMES:
+        scenario = load_scenario(name)
+        summary, _ = fly_in_process(name, seed=0, client_kwargs={"offboard_after_steps": 3})
+        assert summary["scenario"] == name
+        assert summary["duration_s"] == pytest.approx(scenario.duration_s)
+        assert [(o["id"], o["r_obs_m"]) for o in summary["obstacles"]] == \
+            [(o.id, o.r_obs_m) for o in scenario.obstacles]
+        if name in ("projectile", "pedestrian", "bounce", "multiple"):
+            for o in summary["obstacles"]:
+                assert o["min_distance_m"] < o["r_obs_m"], (name, o)
+                assert o["radius_violations"] >= 1
+        elif name == "static":
+            assert summary["obstacles"][0]["min_distance_m"] == pytest.approx(1.0, abs=0.05)
+            assert summary["radius_violations"] == 0
+        assert summary["final_mode"] == "OFFBOARD" and summary["lockstep_timeouts"] == 0

@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sim_bridge.autopilot import (
     MAV_RESULT_ACCEPTED,
@@ -12,7 +14,7 @@ from sim_bridge.autopilot import (
     Autopilot,
     Mode,
 )
-from sim_bridge.core import SimCore
+from sim_bridge.core import AttitudeSetpoint, SimCore
 from sim_bridge.rotation import euler_from_quat, quat_from_euler
 from sim_bridge.scenario import load_scenario
 from sim_bridge.vehicle import VehicleParams, VehicleState
@@ -29,8 +31,7 @@ def feed(core, seconds, q=LEVEL_Q, throttle=0.5, every_s=0.05):
     """Stream setpoints every ``every_s`` while stepping; returns the core."""
     steps = round(seconds / every_s)
     for _ in range(steps):
-        core.autopilot.handle_setpoint(core.t_s, 7, q, (0.0, 0.0, 0.0), throttle)
-        core.step(every_s)
+        assert core.step(every_s, AttitudeSetpoint(q, throttle)) is True
     return core
 
 
@@ -216,3 +217,33 @@ def test_command_latency_delays_application():
     assert ap.last_command.roll_rad == 0.0
     core.step(0.1)
     assert ap.last_command.roll_rad == pytest.approx(0.3)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    q=st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=4,
+               max_size=4),
+    thrust=st.floats(allow_nan=True, allow_infinity=True, width=32),
+    mask=st.integers(0, 255),
+)
+def test_any_setpoint_is_either_applied_valid_or_rejected_and_counted(q, thrust, mask):
+    ap = Autopilot(P, [0.0, 0.0, -1.0])
+    ok = ap.handle_setpoint(0.0, mask, q, (0.0, 0.0, 0.0), thrust)
+    assert ap.setpoints_applied + ap.setpoints_rejected == 1
+    if ok and not mask & 64:
+        assert 0.0 <= thrust <= 1.0
+    if ok and not mask & 128:
+        assert all(math.isfinite(c) for c in q)
+    state = VehicleState(pos_ned_m=np.array([0.0, 0.0, -1.0]))
+    ap.mode = Mode.OFFBOARD
+    cmd = ap.update(0.0, 0.005, state)
+    assert all(math.isfinite(v) for v in (cmd.roll_rad, cmd.pitch_rad, cmd.yaw_rad,
+                                          cmd.thrust_m_s2))
+
+
+def test_step_reports_a_rejected_command_and_validates_dt():
+    core = make_core()
+    assert core.step(0.05, AttitudeSetpoint(LEVEL_Q, 1.2)) is False
+    assert core.step(0.05) is None
+    with pytest.raises(ValueError, match="dt_s"):
+        core.step(-1.0)
