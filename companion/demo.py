@@ -190,10 +190,16 @@ def run_demo(args: argparse.Namespace, cfg: CompanionConfig) -> int:
         if not Path(args.vehicle).is_file():
             raise DemoError(f"file not found: {args.vehicle}", "--vehicle")
         sim_args += ["--vehicle", args.vehicle]
-    if args.latency_ms is not None:
-        sim_args += ["--latency-ms", args.latency_ms]
-    if args.loss is not None:
-        sim_args += ["--loss", args.loss]
+    for flag, value, hi in (("--latency-ms", args.latency_ms, 1000.0), ("--loss", args.loss, 0.9)):
+        if value is None:
+            continue
+        try:
+            v = float(value)
+        except ValueError:
+            raise DemoError(f"expected a number, got {value!r}", flag) from None
+        if not 0.0 <= v <= hi:
+            raise DemoError(f"must be within 0..{hi:g}, got {value!r}", flag)
+        sim_args += [flag, str(v)]
     summary = fly(scenario, cfg, out_dir=out_dir, realtime=args.realtime, seed=args.seed,
                   sim_args=tuple(sim_args))
     if not args.no_plots:

@@ -126,3 +126,10 @@ def test_plot_of_a_missing_or_empty_log_exits_2(tmp_path, capsys):
 
 def test_unknown_demo_scenario_exits_2(capsys):
     assert "unknown scenario" in _usage_error(capsys, "demo", "volcano")
+
+
+@pytest.mark.parametrize(("argv", "flag"), [(["--loss", "2"], "--loss"),
+                                            (["--latency-ms", "soon"], "--latency-ms"),
+                                            (["--vehicle", "/nonexistent.toml"], "--vehicle")])
+def test_bad_demo_fault_flags_exit_2(capsys, argv, flag):
+    assert flag in _usage_error(capsys, "demo", "hover", *argv)
