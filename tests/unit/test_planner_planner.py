@@ -288,3 +288,28 @@ def test_mismatched_plant_with_latency_and_noise_stays_valid(planner):
         u_prev = np.array(plan.u0)
     assert min_d >= R_OBS_M - 0.05
     assert planner.stats["exceptions"] == 0
+
+
+def test_unavoidable_obstacle_gives_valid_plan_and_reports_violation(planner):
+    """An obstacle already on the vehicle: the slack keeps the QP feasible."""
+    planner.reset()
+    obs, clr, act = no_obstacles()
+    obs[0] = HOVER_X[:3] + np.array([0.05, 0.0, 0.0])
+    clr[0] = 0.6
+    act[0] = True
+    plan = planner.solve(HOVER_X, np.array(CFG.u_ref), HOVER_X, obs, clr, act)
+    assert_valid(plan, np.array(CFG.u_ref))
+    assert plan.max_clearance_violation_m > 0.1
+    assert planner.stats["exceptions"] == 0
+
+
+def test_far_reference_gives_valid_plans(planner):
+    planner.reset()
+    x, u_prev = HOVER_X.copy(), np.array(CFG.u_ref)
+    ref = np.array([60.0, -40.0, 30.0, 0, 0, 0, 0, 0])
+    for _ in range(5):
+        plan = planner.solve(x, u_prev, ref, *no_obstacles())
+        assert_valid(plan, u_prev)
+        x = rk4_np(x, plan.u0, CFG.ts_s, cfg=CFG)
+        u_prev = np.array(plan.u0)
+    assert plan.u0[0] == pytest.approx(U_MAX[0])  # climbing at full thrust

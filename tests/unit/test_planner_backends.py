@@ -1,0 +1,65 @@
+"""The back-ends solve the same problem: converged RTI, fatrop and ipopt agree."""
+
+import numpy as np
+import pytest
+
+from planner import PlannerConfig, available_backends
+from planner.backends.nlp import FatropBackend, IpoptBackend
+from planner.backends.rti import SqpRtiHpipm, slot_variants
+from planner.bench import R_OBS_M, obstacle_positions
+from planner.problem import Problem
+
+CFG = PlannerConfig(max_obstacles=2, deadline_ms=5000.0)
+N = CFG.horizon_steps
+
+
+@pytest.fixture(scope="module")
+def setup():
+    problem = Problem(CFG)
+    lay = problem.layout
+    x0 = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    u = np.array(CFG.u_ref)
+    j = np.arange(N + 1)
+    obs = np.zeros((2, N + 1, 3))
+    obs[0] = obstacle_positions(j * CFG.ts_s, 1, CFG.gravity_m_s2)[0]
+    clr = np.zeros((2, N + 1))
+    clr[0] = R_OBS_M + CFG.safety_radius_max_m * j / N
+    act = np.array([True, False])
+    p = problem.pack(x0, u, x0, *problem.pack_obstacles(obs, clr, act))
+    z = np.tile(np.concatenate([x0, u]), (N + 1, 1))
+    w = np.tile(np.concatenate([u, [0.0]]), (N, 1))
+    return problem, p, lay.stack(z, w)
+
+
+def test_available_backends_lists_the_default_first():
+    names = available_backends()
+    assert names[0] == "sqp_rti_hpipm" and {"fatrop", "ipopt"} <= set(names)
+
+
+def test_slot_variants():
+    assert slot_variants(8) == (1, 2, 4, 8)
+    assert slot_variants(5) == (1, 2, 4, 5)
+    assert slot_variants(1) == (1,)
+
+
+def test_backends_agree_on_the_projectile_problem(setup):
+    problem, p, guess = setup
+    from dataclasses import replace
+    rti = SqpRtiHpipm(replace(CFG, rti_margin_m=0.0), problem)  # exact fixed point
+    v = guess
+    for _ in range(10):  # iterate the real-time scheme to convergence
+        r_rti = rti.solve(v, p, 1000.0, shift_duals=False)
+        assert r_rti.ok, r_rti.reason
+        v = r_rti.v
+    results = {"rti": r_rti}
+    for cls in (FatropBackend, IpoptBackend):
+        be = cls(CFG, problem)
+        r = be.solve(r_rti.v, p, 5000.0, shift_duals=False)
+        assert r.ok, (cls.name, r.reason)
+        results[cls.name] = r
+    for name, r in results.items():
+        assert r.max_clearance_violation_m <= 1e-4, name
+        assert r.max_rate_violation_rad <= 1e-6, name
+    for name in ("fatrop", "ipopt"):
+        np.testing.assert_allclose(results[name].u_traj, r_rti.u_traj, atol=2e-3)
+        assert results[name].cost == pytest.approx(r_rti.cost, rel=1e-4)
