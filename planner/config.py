@@ -48,6 +48,8 @@ class PlannerConfig:
     rti_violation_tol_m: float = 1.0e-4
     rti_margin_m: float = 0.01
     rti_inside_weight_z: float = 3.0
+    # Try the equality-constrained QP first (exact when no inequality is active).
+    rti_fast_path: bool = True
     hpipm_mode: str = "speed"
     hpipm_iter_max: int = 50
     hpipm_warm_start: int = 0

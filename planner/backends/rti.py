@@ -30,6 +30,9 @@ logger = logging.getLogger(__name__)
 # Bounds equal to +-inf are masked out by the HPIPM interface on its first call, so a row
 # that switches between inactive and active keeps a finite (never binding) bound.
 INACTIVE_BOUND = 50.0
+FAST_TOL = 1e-8  # inequality violation accepted from the fast path
+FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
+FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 
 
@@ -41,6 +44,58 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
         k *= 2
     out.append(max_obstacles)
     return tuple(out)
+
+
+def _equality_qp(problem: Problem, jac_sp: ca.Sparsity, hess: ca.DM) -> ca.Function:
+    """Fast path: the QP with every inequality dropped and the slacks fixed at zero.
+
+    One sparse LDL solve of the KKT system (about one interior-point iteration). When its
+    solution satisfies every bound and row of the full QP it is the full QP's solution
+    (convex QP, zero multipliers on the inactive rows, and the slack bound holds with a
+    positive multiplier because the slack's cost gradient is positive).
+    (a_nz, g, lba, uba, lbx, ubx) -> (dv, max inequality violation, dynamics residual).
+    """
+    lay = problem.layout
+    n, nv, nc = lay.n, lay.n_var, lay.n_con
+    fixed = np.zeros(nv, dtype=bool)
+    fixed[:NZ] = True
+    for k in range(n):
+        fixed[lay.w_idx(k) + NU] = True
+    free = np.flatnonzero(~fixed).tolist()
+    fix = np.flatnonzero(fixed).tolist()
+    per = NZ + lay.ng_stage
+    dyn = [k * per + i for k in range(n) for i in range(NZ)]
+    ineq = [k * per + i for k in range(n) for i in range(NZ, per)]
+    a_nz = ca.SX.sym("a", jac_sp.nnz())
+    g = ca.SX.sym("g", nv)
+    lba, uba = ca.SX.sym("lba", nc), ca.SX.sym("uba", nc)
+    lbx, ubx = ca.SX.sym("lbx", nv), ca.SX.sym("ubx", nv)
+    a = ca.SX(jac_sp, a_nz)
+    h = ca.SX(hess)
+    a_dyn = a[dyn, :]
+    d_fix = lbx[fix]
+    reg = 1e-9
+    kkt = ca.blockcat([[h[free, free] + reg * ca.SX.eye(len(free)), a_dyn[:, free].T],
+                       [a_dyn[:, free], -reg * ca.SX.eye(len(dyn))]])
+    rhs = ca.vertcat(-(g[free] + ca.mtimes(h[free, fix], d_fix)),
+                     lba[dyn] - ca.mtimes(a_dyn[:, fix], d_fix))
+    assemble = ca.Function("eq_kkt", [a_nz, g, lba, lbx], [kkt, rhs])
+    sol = ca.SX.sym("sol", kkt.shape[0])
+    dv = ca.SX.zeros(nv)
+    dv[free] = sol[: len(free)]
+    dv[fix] = d_fix
+    av = ca.mtimes(a, dv)
+    viol = ca.mmax(ca.vertcat(lba[ineq] - av[ineq], av[ineq] - uba[ineq], lbx - dv, dv - ubx))
+    res = ca.mmax(ca.fabs(av[dyn] - lba[dyn]))
+    check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv, viol, res])
+    ins = [ca.MX.sym(nm, sp.nnz()) for nm, sp in (("a", jac_sp), ("g", g.sparsity()),
+                                                  ("lba", lba.sparsity()), ("uba", uba.sparsity()),
+                                                  ("lbx", lbx.sparsity()), ("ubx", ubx.sparsity()))]
+    k_mx, rhs_mx = assemble(ins[0], ins[1], ins[2], ins[4])
+    x = ca.solve(k_mx, rhs_mx, "ldl")
+    outs = check(x, ins[0], ins[2], ins[3], ins[4], ins[5])
+    return ca.Function("eq_qp", ins, list(outs), ["a", "g", "lba", "uba", "lbx", "ubx"],
+                       ["dv", "viol", "res"])
 
 
 class _Variant:
@@ -83,6 +138,8 @@ class _Variant:
         self.qp = Buffered(qp, ins, rebind_outputs=True)
         self.dv = self.qp.outs[qp.name_out().index("x")]
         self.eval = Buffered(problem.evaluate_function())
+        eq = _equality_qp(problem, jac.sparsity(), hess_dm)
+        self.eq = Buffered(eq, {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
 
 
 class SqpRtiHpipm(Backend):
@@ -97,6 +154,9 @@ class SqpRtiHpipm(Backend):
             sub = problem if k == cfg.max_obstacles else Problem(replace(cfg, max_obstacles=k))
             self.variants[k] = _Variant(cfg, sub)
         self.qp_failures = 0
+        self.fast_solves = 0
+        self._fast_credit = FAST_RETRY
+        self._fast_wait = FAST_RETRY
 
     def _compact(self, p: np.ndarray) -> tuple[_Variant, np.ndarray]:
         """Pick the smallest variant holding every active slot; pack p for it."""
@@ -124,6 +184,17 @@ class SqpRtiHpipm(Backend):
         var.lin.ins[0][:] = v
         var.lin.ins[1][:] = p
         var.lin()
+        if self.cfg.rti_fast_path and self._fast_credit > 0:
+            dv, viol, res = var.eq()
+            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and np.all(np.isfinite(dv)):
+                self._fast_credit = FAST_RETRY
+                self.fast_solves += 1
+                return v + dv, True, "ok", 1
+            self._fast_credit -= 1
+        elif self.cfg.rti_fast_path:
+            self._fast_wait -= 1
+            if self._fast_wait <= 0:
+                self._fast_credit, self._fast_wait = 1, FAST_RETRY
         var.qp()
         st = var.qp.stats()
         status = int(st.get("return_status", -1))
