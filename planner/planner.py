@@ -204,24 +204,21 @@ class Planner:
     def _guess(self, x: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Previous solution shifted by one stage, or hover; z_0 = [x, u_prev]."""
         lay = self.layout
-        n = lay.n
-        if self._v_prev is None:
-            z = np.tile(np.concatenate([x, u_prev]), (n + 1, 1))
-            w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (n, 1))
-        else:
-            z_old, w_old = lay.split(self._v_prev)
-            z = np.empty_like(z_old)
-            w = np.empty_like(w_old)
-            z[:-1] = z_old[1:]
-            w[:-1] = w_old[1:]
-            w[-1] = w_old[-1]
-            z[-1, :NX] = euler_np(z_old[-1, :NX], w_old[-1, :NU], cfg=self.cfg)
-            z[-1, NX:] = w_old[-1, :NU]
-        z[0] = np.concatenate([x, u_prev])
-        v = lay.stack(z, w)
-        if not np.all(np.isfinite(v)):
-            self._v_prev = None
-            return self._guess(x, u_prev)
+        blk = NZ + NW
+        old = self._v_prev
+        if old is None or not np.all(np.isfinite(old)):
+            z = np.tile(np.concatenate([x, u_prev]), (lay.n + 1, 1))
+            w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (lay.n, 1))
+            return lay.stack(z, w)
+        v = np.empty_like(old)
+        v[: lay.n_var - blk] = old[blk:]  # z_k <- z_{k+1}, w_k <- w_{k+1}
+        iw, iz = lay.w_idx(lay.n - 1), lay.z_idx(lay.n)
+        v[iw: iw + NW] = old[iw: iw + NW]  # last input repeated
+        u_last = old[iw: iw + NU]
+        v[iz: iz + NX] = euler_np(old[iz: iz + NX], u_last, cfg=self.cfg)
+        v[iz + NX: iz + NZ] = u_last
+        v[:NX] = x
+        v[NX:NZ] = u_prev
         return v
 
     def _shifted(self, guess: np.ndarray, p: np.ndarray) -> BackendResult:

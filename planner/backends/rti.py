@@ -9,6 +9,9 @@ rollout of the plan still violates a sphere by more than rti_violation_tol_m.
 
 The QP is built for several slot counts (1, 2, 4, ... max_obstacles): active obstacles
 are packed into the smallest variant that holds them, so inactive slots cost nothing.
+Fast path: each iteration first solves the QP with its inequalities dropped (one sparse
+LDL solve of the KKT system); if that solution satisfies every bound and row it is the
+QP's solution and HPIPM is skipped. After a few misses the fast path rests for a while.
 """
 
 from __future__ import annotations

@@ -63,3 +63,32 @@ def test_backends_agree_on_the_projectile_problem(setup):
     for name in ("fatrop", "ipopt"):
         np.testing.assert_allclose(results[name].u_traj, r_rti.u_traj, atol=2e-3)
         assert results[name].cost == pytest.approx(r_rti.cost, rel=1e-4)
+
+
+def test_fast_path_matches_hpipm_and_steps_aside_when_constraints_bind():
+    from dataclasses import replace
+
+    from planner import Planner
+    from planner.model import rk4_np
+    cfg = PlannerConfig(max_obstacles=2, fallback_backends=())
+    fast = Planner(cfg)
+    slow = Planner(replace(cfg, rti_fast_path=False))
+    x = np.array([0.3, -0.2, 0.9, 0.1, 0.0, 0.0, 0.0, 0.0])
+    u = np.array(cfg.u_ref)
+    ref = np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0])
+    obs = np.zeros((2, N + 1, 3))
+    clr = np.zeros((2, N + 1))
+    act = np.zeros(2, dtype=bool)
+    for _ in range(10):  # small offset: no inequality active, the fast path answers
+        a = fast.solve(x, u, ref, obs, clr, act)
+        b = slow.solve(x, u, ref, obs, clr, act)
+        np.testing.assert_allclose(a.u_traj, b.u_traj, atol=1e-5)
+        x = rk4_np(x, a.u0, cfg.ts_s, cfg=cfg)
+        u = np.array(a.u0)
+    assert fast.backends[0].fast_solves >= 5 and slow.backends[0].fast_solves == 0
+    far = np.array([3.0, 0.0, 1.0, 0, 0, 0, 0, 0])  # pitch saturates: HPIPM must answer
+    before = fast.backends[0].fast_solves
+    a = fast.solve(x, u, far, obs, clr, act)
+    b = slow.solve(x, u, far, obs, clr, act)
+    assert fast.backends[0].fast_solves == before
+    np.testing.assert_allclose(a.u_traj, b.u_traj, atol=1e-5)
