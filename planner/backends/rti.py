@@ -131,6 +131,10 @@ class _Variant:
         }
         qp = ca.conic(f"rti_qp_{m}", "hpipm", {"h": hess.sparsity(), "a": jac.sparsity()},
                       opts)
+        robust_opts = dict(opts, hpipm={"mode": "robust", "iter_max": 4 * cfg.hpipm_iter_max,
+                                        "warm_start": 0})
+        qp_robust = ca.conic(f"rti_qp_robust_{m}", "hpipm",
+                             {"h": hess.sparsity(), "a": jac.sparsity()}, robust_opts)
         self.lin = Buffered(lin)
         g_a, a_a, lba_a, uba_a, lbx_a, ubx_a = self.lin.outs
         names = qp.name_in()
@@ -139,7 +143,8 @@ class _Variant:
                names.index("lba"): lba_a, names.index("uba"): uba_a,
                names.index("lbx"): lbx_a, names.index("ubx"): ubx_a}
         self.qp = Buffered(qp, ins, rebind_outputs=True)
-        self.dv = self.qp.outs[qp.name_out().index("x")]
+        self.qp_robust = Buffered(qp_robust, ins, rebind_outputs=True)
+        self.i_x = qp.name_out().index("x")
         self.eval = Buffered(problem.evaluate_function())
         eq = _equality_qp(problem, jac.sparsity(), hess_dm)
         self.eq = Buffered(eq, {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
@@ -182,8 +187,8 @@ class SqpRtiHpipm(Backend):
         a_k[: idx.size] = 1.0
         return var, np.concatenate([p[:o], c_k.ravel(), r_k.ravel(), a_k])
 
-    def _iterate(self, var: _Variant, v: np.ndarray, p: np.ndarray
-                 ) -> tuple[np.ndarray, bool, str, int]:
+    def _iterate(self, var: _Variant, v: np.ndarray, p: np.ndarray, t0: float,
+                 budget_ms: float) -> tuple[np.ndarray, bool, str, int]:
         var.lin.ins[0][:] = v
         var.lin.ins[1][:] = p
         var.lin()
@@ -198,15 +203,20 @@ class SqpRtiHpipm(Backend):
             self._fast_wait -= 1
             if self._fast_wait <= 0:
                 self._fast_credit, self._fast_wait = 1, FAST_RETRY
-        var.qp()
-        st = var.qp.stats()
-        status = int(st.get("return_status", -1))
-        qp_iter = int(st.get("iter_count", 0))
-        dv = var.dv
-        if status != 0 or not np.all(np.isfinite(dv)):
+        qp_iter = 0
+        status = -1
+        # speed mode first; HPIPM's robust mode when it stalls (badly scaled cold starts)
+        for qp in (var.qp, var.qp_robust):
+            if qp is var.qp_robust and (time.perf_counter() - t0) * 1e3 > 0.5 * budget_ms:
+                break
+            dv = qp()[var.i_x]
+            st = qp.stats()
+            status = int(st.get("return_status", -1))
+            qp_iter += int(st.get("iter_count", 0))
+            if status == 0 and np.all(np.isfinite(dv)):
+                return v + dv, True, "ok", qp_iter
             self.qp_failures += 1
-            return v, False, f"qp_{HPIPM_STATUS.get(status, status)}", qp_iter
-        return v + dv, True, "ok", qp_iter
+        return v, False, f"qp_{HPIPM_STATUS.get(status, status)}", qp_iter
 
     def solve(self, v_guess: np.ndarray, p: np.ndarray, budget_ms: float,
               shift_duals: bool) -> BackendResult:
@@ -217,7 +227,7 @@ class SqpRtiHpipm(Backend):
         best: BackendResult | None = None
         reason = "not_run"
         while it < self.cfg.rti_max_iterations:
-            v_new, ok, reason, n_qp = self._iterate(var, v, p_k)
+            v_new, ok, reason, n_qp = self._iterate(var, v, p_k, t0, budget_ms)
             it += 1
             qp_iters += n_qp
             if not ok:

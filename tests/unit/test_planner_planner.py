@@ -313,3 +313,24 @@ def test_far_reference_gives_valid_plans(planner):
         x = rk4_np(x, plan.u0, CFG.ts_s, cfg=CFG)
         u_prev = np.array(plan.u0)
     assert plan.u0[0] == pytest.approx(U_MAX[0])  # climbing at full thrust
+
+
+def test_random_situations_always_give_valid_plans(planner):
+    rng = np.random.default_rng(7)
+    planner.reset()
+    for _ in range(80):
+        x = np.concatenate([rng.uniform(-2, 2, 3), rng.uniform(-3, 3, 3),
+                            rng.uniform(-0.6, 0.6, 2)])
+        u_prev = rng.uniform(U_MIN, U_MAX)
+        obs, clr, act = no_obstacles()
+        k = int(rng.integers(0, M + 1))
+        act[:k] = True
+        start = x[:3] + rng.uniform(-1.5, 1.5, (k, 3))
+        vel = rng.uniform(-4, 4, (k, 3))
+        t = np.arange(N + 1)[None, :, None] * CFG.ts_s
+        obs[:k] = start[:, None, :] + vel[:, None, :] * t
+        clr[:k] = rng.uniform(0.2, 0.8, (k, 1))
+        plan = planner.solve(x, u_prev, HOVER_X, obs, clr, act)
+        assert_valid(plan, u_prev)
+        assert np.isfinite(plan.cost) and np.isfinite(plan.max_clearance_violation_m)
+    assert planner.stats["exceptions"] == 0
