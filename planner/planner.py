@@ -232,13 +232,11 @@ class Planner:
             u[k] = self._guard(u[k], prev)
             prev = u[k]
         w = np.hstack([u, np.zeros((lay.n, 1))])
-        x = z[0, :NX]
         zz = np.empty((lay.n + 1, NZ))
         zz[0] = z[0]
         for k in range(lay.n):
             zz[k + 1, :NX] = euler_np(zz[k, :NX], u[k], cfg=self.cfg)
             zz[k + 1, NX:] = u[k]
-        assert w.shape[1] == NW and np.allclose(zz[0, :NX], x)
         v = lay.stack(zz, w)
         res = self.backends[0].result(v, p, True, "shifted", 0)
         if not np.all(np.isfinite(res.u_traj)):

@@ -60,6 +60,8 @@ class _NlpBackend(Backend):
             return self.result(np.asarray(v_guess, dtype=float), p, False, "exception", 0)
         stats = self._solver.stats()
         v = np.asarray(sol["x"], dtype=float).ravel()
+        # interior-point solvers relax bounds by ~1e-8: put the inputs exactly in the box
+        np.clip(v, lbx, ubx, out=v)
         status = str(stats.get("return_status", "unknown"))
         ok = bool(stats.get("success", False)) or status in _OK_STATUSES
         iters = int(stats.get("iter_count", 0))
@@ -112,5 +114,5 @@ class IpoptBackend(_NlpBackend):
             "ipopt": {"print_level": 0, "sb": "yes", "max_iter": self.cfg.nlp_max_iter,
                       "tol": self.cfg.nlp_tol, "max_wall_time": 0.9 * self.cfg.deadline_ms / 1e3,
                       "warm_start_init_point": "yes", "mu_init": 1e-2,
-                      "linear_solver": "mumps"},
+                      "linear_solver": "mumps", "mu_strategy": "adaptive"},
         }

@@ -161,6 +161,7 @@ class SqpRtiHpipm(Backend):
         for k in slot_variants(cfg.max_obstacles):
             sub = problem if k == cfg.max_obstacles else Problem(replace(cfg, max_obstacles=k))
             self.variants[k] = _Variant(cfg, sub)
+        self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
         self.qp_failures = 0
         self.fast_solves = 0
         self._fast_credit = FAST_RETRY
@@ -170,22 +171,34 @@ class SqpRtiHpipm(Backend):
         """Pick the smallest variant holding every active slot; pack p for it."""
         n, m = self.layout.n, self.layout.m
         o = 2 * NX + NU
-        act = p[o + 4 * n * m:]
-        idx = np.flatnonzero(act > 0.5)
-        k = next(s for s in self.variants if s >= idx.size)
-        var = self.variants[k]
-        if k == m:
+        idx = tuple(np.flatnonzero(p[o + 4 * n * m:] > 0.5).tolist())
+        hit = self._gather.get(idx)
+        if hit is None:
+            hit = self._gather[idx] = self._gather_index(idx)
+        var, gather = hit
+        if gather is None:
             return var, p
-        c = p[o: o + 3 * n * m].reshape(3 * m, n)  # column-major (n, 3m) -> rows = columns
-        r = p[o + 3 * n * m: o + 4 * n * m].reshape(m, n)
-        cols = (3 * idx[:, None] + np.arange(3)).ravel()
-        c_k = np.zeros((3 * k, n))
-        c_k[: cols.size] = c[cols]
-        r_k = np.zeros((k, n))
-        r_k[: idx.size] = r[idx]
-        a_k = np.zeros(k)
-        a_k[: idx.size] = 1.0
-        return var, np.concatenate([p[:o], c_k.ravel(), r_k.ravel(), a_k])
+        return var, np.append(p, (0.0, 1.0))[gather]
+
+    def _gather_index(self, idx: tuple[int, ...]) -> tuple[_Variant, np.ndarray | None]:
+        """Index into [p, 0, 1] that builds the packed parameter vector of a variant."""
+        n, m = self.layout.n, self.layout.m
+        o = 2 * NX + NU
+        k = next(s for s in self.variants if s >= len(idx))
+        if k == m:
+            return self.variants[k], None
+        zero, one = o + 4 * n * m + m, o + 4 * n * m + m + 1
+        c_old = o + np.arange(3 * n * m).reshape(3 * m, n)  # column-major (n, 3m)
+        r_old = o + 3 * n * m + np.arange(n * m).reshape(m, n)
+        c_new = np.full((3 * k, n), zero)
+        r_new = np.full((k, n), zero)
+        a_new = np.full(k, zero)
+        for j, i in enumerate(idx):
+            c_new[3 * j: 3 * j + 3] = c_old[3 * i: 3 * i + 3]
+            r_new[j] = r_old[i]
+            a_new[j] = one
+        gather = np.concatenate([np.arange(o), c_new.ravel(), r_new.ravel(), a_new])
+        return self.variants[k], gather
 
     def _iterate(self, var: _Variant, v: np.ndarray, p: np.ndarray, t0: float,
                  budget_ms: float) -> tuple[np.ndarray, bool, str, int]:

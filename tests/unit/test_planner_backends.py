@@ -92,3 +92,19 @@ def test_fast_path_matches_hpipm_and_steps_aside_when_constraints_bind():
     b = slow.solve(x, u, far, obs, clr, act)
     assert fast.backends[0].fast_solves == before
     np.testing.assert_allclose(a.u_traj, b.u_traj, atol=1e-5)
+
+
+def test_active_slots_are_packed_into_the_smallest_variant(setup):
+    problem, _, _ = setup
+    rti = SqpRtiHpipm(CFG, problem)
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=(N, 6))
+    r = rng.random((N, 2))
+    x0, u, ref = rng.normal(size=8), rng.normal(size=3), rng.normal(size=8)
+    p = problem.pack(x0, u, ref, c, r, np.array([0.0, 1.0]))
+    var, p_k = rti._compact(p)
+    assert var.problem.layout.m == 1
+    expected = var.problem.pack(x0, u, ref, c[:, 3:6], r[:, 1:2], np.array([1.0]))
+    np.testing.assert_array_equal(p_k, expected)
+    var, p_k = rti._compact(problem.pack(x0, u, ref, c, r, np.array([1.0, 1.0])))
+    assert var.problem.layout.m == 2 and p_k.size == problem.n_p
