@@ -1,4 +1,12 @@
-"""Nonlinear MPC on roll, pitch and thrust with parametric obstacle spheres (pure computation)."""
+"""Nonlinear MPC on roll, pitch and thrust with parametric obstacle spheres (pure computation).
+
+    from planner import Planner, PlannerConfig
+    planner = Planner(PlannerConfig())            # builds, compiles, first solves
+    plan = planner.solve(x, u_prev, x_ref, obs_pos_m, clearance_m, active)
+    plan.u0                                       # (T m/s^2, phi_ref rad, theta_ref rad)
+
+Frames: NWU (z up), R = Ry(theta) Rx(phi). Benchmark: `python -m planner.bench --json`.
+"""
 
 from planner.backends import available_backends
 from planner.config import PlannerConfig

@@ -130,6 +130,11 @@ class PlannerConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
     @classmethod
+    def default_toml_path(cls) -> Path:
+        """The packaged TOML file with the paper's defaults."""
+        return Path(__file__).with_name("planner.toml")
+
+    @classmethod
     def from_toml(cls, path: str | Path) -> PlannerConfig:
         """Load from a TOML file: keys at the top level or under a [planner] table."""
         with open(path, "rb") as fh:

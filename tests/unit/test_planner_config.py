@@ -50,3 +50,7 @@ def test_from_toml_unknown_key(tmp_path):
 def test_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         PlannerConfig(**{field: value})
+
+
+def test_packaged_toml_holds_the_defaults():
+    assert PlannerConfig.from_toml(PlannerConfig.default_toml_path()) == PlannerConfig()
