@@ -7,6 +7,8 @@ Plan.status values:
   "fallback:shifted:<why>"      every back-end failed; the previous plan shifted by one step
 Any status may end in "+u0_projected" when the final guard had to move u0 into the input
 box or the rate window of u_prev. Only "ok" has plan.ok == True.
+A fallback back-end runs only while half the deadline is left and is built with that half
+as its own time cap, so a failing step returns within about one deadline.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,6 +28,7 @@ from planner.problem import NW, NZ, Problem
 logger = logging.getLogger(__name__)
 
 PROJECTION_TOL = 1e-7
+FALLBACK_SHARE = 0.5  # share of the deadline a fallback back-end needs and may use
 
 
 @dataclass(frozen=True)
@@ -70,7 +73,10 @@ class Planner:
         if backends is None:
             primary = DEFAULT_BACKEND if cfg.backend == "auto" else cfg.backend
             names = [primary] + [b for b in cfg.fallback_backends if b != primary]
-            backends = [BACKEND_CLASSES[b](cfg, self.problem) for b in names]
+            # a fallback only runs with half the deadline left and is capped to that half
+            half = replace(cfg, deadline_ms=FALLBACK_SHARE * cfg.deadline_ms)
+            backends = [BACKEND_CLASSES[b](cfg if i == 0 else half, self.problem)
+                        for i, b in enumerate(names)]
         if not backends:
             raise ValueError("backends: need at least one back-end")
         self.backends = backends
@@ -100,7 +106,7 @@ class Planner:
         reason = ""
         for i, be in enumerate(self.backends):
             left = deadline - (time.perf_counter() - t0) * 1e3
-            if i > 0 and left <= 0.0:
+            if i > 0 and left < FALLBACK_SHARE * deadline:
                 break
             r_i = self._run(be, guess, p, left)
             if r_i.ok:

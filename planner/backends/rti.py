@@ -131,7 +131,7 @@ class _Variant:
         }
         qp = ca.conic(f"rti_qp_{m}", "hpipm", {"h": hess.sparsity(), "a": jac.sparsity()},
                       opts)
-        robust_opts = dict(opts, hpipm={"mode": "robust", "iter_max": 4 * cfg.hpipm_iter_max,
+        robust_opts = dict(opts, hpipm={"mode": "robust", "iter_max": 2 * cfg.hpipm_iter_max,
                                         "warm_start": 0})
         qp_robust = ca.conic(f"rti_qp_robust_{m}", "hpipm",
                              {"h": hess.sparsity(), "a": jac.sparsity()}, robust_opts)
