@@ -19,7 +19,7 @@ from planner.problem import Problem
 
 logger = logging.getLogger(__name__)
 
-_OK_STATUSES = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Feasible_Point_Found"}
+_OK_STATUSES = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 
 
 class _NlpBackend(Backend):
@@ -36,22 +36,20 @@ class _NlpBackend(Backend):
     def _options(self) -> dict:
         raise NotImplementedError
 
-    def _set_budget(self, budget_ms: float) -> None:
-        """Per-call wall-time cap where the solver supports one."""
-
     def reset(self) -> None:
         self._lam_x = None
         self._lam_g = None
 
     def solve(self, v_guess: np.ndarray, p: np.ndarray, budget_ms: float,
               shift_duals: bool) -> BackendResult:
+        """Solve from v_guess; the time cap is fixed at build (ipopt's max_wall_time,
+        fatrop's iteration limit), so budget_ms is not used per call."""
         self._bounds.ins[0][:] = p
         lbx, ubx, lbg, ubg = (a.copy() for a in self._bounds())
         args = {"x0": v_guess, "p": p, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if self._lam_x is not None and self._lam_g is not None:
             args["lam_x0"] = self._shift(self._lam_x, x=True) if shift_duals else self._lam_x
             args["lam_g0"] = self._shift(self._lam_g, x=False) if shift_duals else self._lam_g
-        self._set_budget(budget_ms)
         t0 = time.perf_counter()
         try:
             sol = self._solver(**args)

@@ -25,7 +25,7 @@ import numpy as np
 
 from planner.backends.base import Backend, BackendResult, Buffered
 from planner.config import PlannerConfig
-from planner.model import NU, NX
+from planner.model import NU, NX, euler_ca
 from planner.problem import NW, NZ, Problem
 
 logger = logging.getLogger(__name__)
@@ -101,6 +101,63 @@ def _equality_qp(problem: Problem, jac_sp: ca.Sparsity, hess: ca.DM) -> ca.Funct
                        ["dv", "viol", "res"])
 
 
+def hover_lqr_gain(cfg: PlannerConfig) -> np.ndarray:
+    """Infinite-horizon LQR gain K[3, 11] of the stage cost about hover, u = K (z - z_ref).
+
+    Used to roll the plan out with feedback on the QP trajectory: after a large step the
+    open-loop rollout drifts from the linearised prediction, the closed-loop one stays near
+    it (and so near the half-spaces it satisfies).
+    """
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", NU)
+    f = euler_ca(x, u, cfg=cfg)
+    jac = ca.Function("hover_jacobians", [x, u], [ca.jacobian(f, x), ca.jacobian(f, u)])
+    hover = np.zeros(NX)
+    ax, bx = (np.array(m) for m in jac(hover, np.array(cfg.u_ref)))
+    a = np.zeros((NZ, NZ))
+    a[:NX, :NX] = ax
+    b = np.zeros((NZ, NU))
+    b[:NX] = bx
+    b[NX:] = np.eye(NU)
+    q = np.diag(np.concatenate([cfg.q_x, cfg.q_du]))
+    r = np.diag(cfg.q_u) + np.diag(cfg.q_du)
+    s = np.zeros((NU, NZ))
+    s[:, NX:] = -np.diag(cfg.q_du)
+    p = q.copy()
+    k = np.zeros((NU, NZ))
+    for _ in range(2000):
+        g = r + b.T @ p @ b
+        h = s + b.T @ p @ a
+        k_new = -np.linalg.solve(g, h)
+        p = q + a.T @ p @ a + h.T @ k_new
+        if np.max(np.abs(k_new - k)) < 1e-12:
+            break
+        k = k_new
+    return k_new
+
+
+def _feedback_rollout(cfg: PlannerConfig, problem: Problem, gain: np.ndarray) -> ca.Function:
+    """v -> v_fb: inputs u_k + K (z_k - z_k^qp), clipped to the box and the rate window of
+    u_{k-1}, states rolled out with the model from z_0; slacks kept."""
+    lay = problem.layout
+    v = problem.v
+    k_dm = ca.DM(gain)
+    u_min, u_max = ca.DM(cfg.u_min), ca.DM(cfg.u_max)
+    dmax = ca.DM([1e9, cfg.dphi_max_rad, cfg.dtheta_max_rad])
+    z = problem.zs[0]
+    parts = []
+    for k in range(lay.n):
+        z_qp, w_qp = problem.zs[k], problem.ws[k]
+        up = z[NX:]
+        lo = ca.fmax(u_min, up - dmax)
+        hi = ca.fmin(u_max, up + dmax)
+        u = ca.fmin(ca.fmax(w_qp[:NU] + ca.mtimes(k_dm, z - z_qp), lo), hi)
+        parts += [z, u, w_qp[NU]]
+        z = ca.vertcat(euler_ca(z[:NX], u, cfg=cfg), u)
+    parts.append(z)
+    return ca.Function("rti_feedback", [v], [ca.vertcat(*parts)])
+
+
 class _Variant:
     """Linearisation, QP and rollout for one slot count."""
 
@@ -146,6 +203,7 @@ class _Variant:
         self.qp_robust = Buffered(qp_robust, ins, rebind_outputs=True)
         self.i_x = qp.name_out().index("x")
         self.eval = Buffered(problem.evaluate_function())
+        self.feedback = Buffered(_feedback_rollout(cfg, problem, hover_lqr_gain(cfg)))
         eq = _equality_qp(problem, jac.sparsity(), hess_dm)
         self.eq = Buffered(eq, {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
 
@@ -164,6 +222,7 @@ class SqpRtiHpipm(Backend):
         self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
         self.qp_failures = 0
         self.fast_solves = 0
+        self.feedback_used = 0
         self._fast_credit = FAST_RETRY
         self._fast_wait = FAST_RETRY
 
@@ -247,6 +306,13 @@ class SqpRtiHpipm(Backend):
                 break
             v = v_new
             best = self._result(var, v, p_k, qp_iters)
+            if best.max_clearance_violation_m > self.cfg.rti_violation_tol_m:
+                var.feedback.ins[0][:] = v
+                v_fb = var.feedback()[0]
+                res_fb = self._result(var, v_fb, p_k, qp_iters)
+                if res_fb.max_clearance_violation_m < best.max_clearance_violation_m:
+                    v, best = res_fb.v, res_fb
+                    self.feedback_used += 1
             if best.max_clearance_violation_m <= self.cfg.rti_violation_tol_m:
                 break
             elapsed = (time.perf_counter() - t0) * 1e3

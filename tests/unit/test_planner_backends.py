@@ -108,3 +108,22 @@ def test_active_slots_are_packed_into_the_smallest_variant(setup):
     np.testing.assert_array_equal(p_k, expected)
     var, p_k = rti._compact(problem.pack(x0, u, ref, c, r, np.array([1.0, 1.0])))
     assert var.problem.layout.m == 2 and p_k.size == problem.n_p
+
+
+def test_hover_lqr_gain_stabilises_the_linearised_model():
+    import casadi as ca
+
+    from planner.backends.rti import hover_lqr_gain
+    from planner.model import euler_ca
+    cfg = PlannerConfig()
+    k = hover_lqr_gain(cfg)
+    x, u = ca.SX.sym("x", 8), ca.SX.sym("u", 3)
+    f = euler_ca(x, u, cfg=cfg)
+    ax = np.array(ca.Function("ax", [x, u], [ca.jacobian(f, x)])(np.zeros(8), cfg.u_ref))
+    bx = np.array(ca.Function("bx", [x, u], [ca.jacobian(f, u)])(np.zeros(8), cfg.u_ref))
+    a = np.zeros((11, 11))
+    a[:8, :8] = ax
+    b = np.zeros((11, 3))
+    b[:8], b[8:] = bx, np.eye(3)
+    assert np.max(np.abs(np.linalg.eigvals(a + b @ k))) < 1.0
+    assert k[0, 2] < 0 and k[1, 1] > 0 and k[2, 0] < 0  # z, y, x errors: thrust, roll, pitch
