@@ -14,6 +14,7 @@ as its own time cap, so a failing step returns within about one deadline.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass, replace
@@ -165,7 +166,7 @@ class Planner:
         u_prev = _as_array(u_prev, "u_prev", (NU,))
         x_ref = _as_array(x_ref, "x_ref", (NX,))
         for name, a in (("x", x), ("u_prev", u_prev), ("x_ref", x_ref)):
-            if not np.all(np.isfinite(a)):
+            if not np.isfinite(a).all():
                 raise ValueError(f"{name}: contains NaN or inf")
         obs = np.asarray(obs_pos_m, dtype=float)
         if obs.ndim != 3 or obs.shape[1:] != (n1, 3):
@@ -181,12 +182,12 @@ class Planner:
         if act_raw.dtype != bool and not np.all(np.isin(act_raw, (0, 1))):
             raise ValueError("active: must be booleans (or 0/1)")
         act = act_raw.astype(bool)
-        if np.any(act):
-            if not np.all(np.isfinite(obs[act])):
+        if act.any():
+            if not np.isfinite(obs[act]).all():
                 raise ValueError("obs_pos_m: NaN or inf in an active slot")
-            if not np.all(np.isfinite(clr[act][:, 1:])):
+            if not np.isfinite(clr[act][:, 1:]).all():
                 raise ValueError("clearance_m: NaN or inf in an active slot")
-            if np.any(clr[act][:, 1:] < 0.0):
+            if (clr[act][:, 1:] < 0.0).any():
                 raise ValueError("clearance_m: negative clearance in an active slot")
         return x, u_prev, x_ref, obs, clr, act
 
@@ -195,15 +196,15 @@ class Planner:
         cfg = self.cfg
         x = x.copy()
         lim = cfg.max_abs_angle_rad
-        if np.any(np.abs(x[6:8]) > lim):
+        if (np.abs(x[6:8]) > lim).any():
             self.stats["state_clipped"] += 1
             x[6:8] = np.clip(x[6:8], -lim, lim)
-        speed = float(np.linalg.norm(x[3:6]))
+        speed = math.sqrt(float(x[3] * x[3] + x[4] * x[4] + x[5] * x[5]))
         if speed > cfg.max_speed_m_s:
             self.stats["state_clipped"] += 1
             x[3:6] *= cfg.max_speed_m_s / speed
-        u_c = np.clip(u_prev, self._u_min, self._u_max)
-        if np.any(u_c != u_prev):
+        u_c = np.minimum(np.maximum(u_prev, self._u_min), self._u_max)
+        if (u_c != u_prev).any():
             self.stats["u_prev_clipped"] += 1
         return x, u_c
 
@@ -212,17 +213,15 @@ class Planner:
         lay = self.layout
         blk = NZ + NW
         old = self._v_prev
-        if old is None or not np.all(np.isfinite(old)):
+        if old is None or not np.isfinite(old).all():
             z = np.tile(np.concatenate([x, u_prev]), (lay.n + 1, 1))
             w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (lay.n, 1))
             return lay.stack(z, w)
         v = np.empty_like(old)
         v[: lay.n_var - blk] = old[blk:]  # z_k <- z_{k+1}, w_k <- w_{k+1}
         iw, iz = lay.w_idx(lay.n - 1), lay.z_idx(lay.n)
-        v[iw: iw + NW] = old[iw: iw + NW]  # last input repeated
-        u_last = old[iw: iw + NU]
-        v[iz: iz + NX] = euler_np(old[iz: iz + NX], u_last, cfg=self.cfg)
-        v[iz + NX: iz + NZ] = u_last
+        v[iw: iw + NW] = old[iw: iw + NW]  # last input and last state repeated
+        v[iz: iz + NZ] = old[iz: iz + NZ]
         v[:NX] = x
         v[NX:NZ] = u_prev
         return v
@@ -245,17 +244,18 @@ class Planner:
             zz[k + 1, NX:] = u[k]
         v = lay.stack(zz, w)
         res = self.backends[0].result(v, p, True, "shifted", 0)
-        if not np.all(np.isfinite(res.u_traj)):
+        if not np.isfinite(res.u_traj).all():
             hover = np.tile(self.cfg.u_ref, (lay.n, 1))
             res.u_traj[:] = hover
         return res
 
     def _guard(self, u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Project an input into the box and the rate window of u_prev (never NaN)."""
-        u = np.where(np.isfinite(u), u, np.asarray(self.cfg.u_ref))
+        if not np.isfinite(u).all():
+            u = np.where(np.isfinite(u), u, np.asarray(self.cfg.u_ref))
         lo = np.maximum(self._u_min, u_prev - self._dmax)
         hi = np.minimum(self._u_max, u_prev + self._dmax)
-        return np.clip(u, lo, hi)
+        return np.minimum(np.maximum(u, lo), hi)
 
     def _plan(self, res: BackendResult, u0: np.ndarray, ok: bool, status: str,
               solve_ms: float, backend: str) -> Plan:

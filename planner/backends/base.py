@@ -106,7 +106,7 @@ class Backend(ABC):
     def result(self, v: np.ndarray, p: np.ndarray, ok: bool, reason: str,
                iterations: int) -> BackendResult:
         u, x, viol, rate, cost = self.evaluate(v, p)
-        finite = bool(np.all(np.isfinite(v)) and np.isfinite(cost))
+        finite = bool(np.isfinite(v).all() and np.isfinite(cost))
         if not finite:
             ok, reason = False, "nan"
         return BackendResult(v=v.copy(), u_traj=u, x_traj=x, ok=ok, reason=reason,

@@ -266,7 +266,7 @@ class SqpRtiHpipm(Backend):
         var.lin()
         if self.cfg.rti_fast_path and self._fast_credit > 0:
             dv, viol, res = var.eq()
-            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and np.all(np.isfinite(dv)):
+            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and np.isfinite(dv).all():
                 self._fast_credit = FAST_RETRY
                 self.fast_solves += 1
                 return v + dv, True, "ok", 1
@@ -285,7 +285,7 @@ class SqpRtiHpipm(Backend):
             st = qp.stats()
             status = int(st.get("return_status", -1))
             qp_iter += int(st.get("iter_count", 0))
-            if status == 0 and np.all(np.isfinite(dv)):
+            if status == 0 and np.isfinite(dv).all():
                 return v + dv, True, "ok", qp_iter
             self.qp_failures += 1
         return v, False, f"qp_{HPIPM_STATUS.get(status, status)}", qp_iter
@@ -335,6 +335,6 @@ class SqpRtiHpipm(Backend):
                             iterations=iters, cost=float(cost[0]),
                             max_clearance_violation_m=max(float(viol[0]), 0.0),
                             max_rate_violation_rad=max(float(rate[0]), 0.0))
-        if not (np.all(np.isfinite(res.v)) and np.isfinite(res.cost)):
+        if not (np.isfinite(res.v).all() and np.isfinite(res.cost)):
             res.ok, res.reason = False, "nan"
         return res
