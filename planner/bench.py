@@ -7,6 +7,9 @@ cross on other lines; r_obs = 0.4 m, clearance r_obs + r_s with r_s 0 -> 0.2 m o
 horizon. Plant: the model of eq. 1 integrated with RK4 at 5 ms; 60 steps of 50 ms. The run
 is repeated (--repeats) so p99 is meaningful; the first solve of every run is included.
 Each back-end runs alone (no fallback chain) so its own numbers are measured.
+"iterations" is the mean per solve of the back-end's iteration count (HPIPM iterations
+for the real-time iteration, NLP iterations for fatrop and ipopt). "targets" checks the
+default back-end against the issue's targets.
 """
 
 from __future__ import annotations

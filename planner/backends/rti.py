@@ -4,8 +4,11 @@ Per iteration: linearise the stage-local problem at the current guess (one casad
 Function), solve the structured QP in the deviations (HPIPM: N stages of 11 states and
 4 inputs), check HPIPM's return status, and take the full step. The sphere constraint is
 linearised as the tangent half-space at the guess; it lies in the feasible side of the
-sphere, and its slack keeps the QP feasible. A further iteration runs only while the
-rollout of the plan still violates a sphere by more than rti_violation_tol_m.
+sphere, and its slack keeps the QP feasible (obstacle rows carry a 1 cm margin for the
+linearisation error). The plan is the model rollout of the QP's inputs; when that drifts
+into a sphere, the rollout with hover-LQR feedback on the QP trajectory is tried instead.
+A further iteration runs only while the plan still violates a sphere by more than
+rti_violation_tol_m. Plan.iterations counts HPIPM iterations (1 for the fast path).
 
 The QP is built for several slot counts (1, 2, 4, ... max_obstacles): active obstacles
 are packed into the smallest variant that holds them, so inactive slots cost nothing.
