@@ -33,8 +33,8 @@ from planner.problem import NW, NZ, Problem
 
 logger = logging.getLogger(__name__)
 
-# Bounds equal to +-inf are masked out by the HPIPM interface on its first call, so a row
-# that switches between inactive and active keeps a finite (never binding) bound.
+# Lower bound of the rows of inactive obstacle slots: finite and far from binding (the rows
+# are n'(p - c) + s >= bound with |n| = 1, and everything here lives within metres).
 INACTIVE_BOUND = 50.0
 FAST_TOL = 1e-8  # inequality violation accepted from the fast path
 FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
