@@ -105,6 +105,7 @@ class Planner:
         status = ""
         used = self.backends[0].name
         reason = ""
+        iterate: np.ndarray | None = None  # primary's unfinished iterate, to warm start from
         for i, be in enumerate(self.backends):
             left = deadline - (time.perf_counter() - t0) * 1e3
             if i > 0 and left < FALLBACK_SHARE * deadline:
@@ -116,7 +117,10 @@ class Planner:
                 status = ("late" if late else "ok") if i == 0 else f"fallback:{be.name}:{reason}"
                 break
             reason = reason or f"{be.name}_{r_i.reason}"
-            be.reset()
+            if i == 0 and r_i.iterations > 0 and np.isfinite(r_i.v).all():
+                iterate = r_i.v  # the back-end keeps its own duals of that iterate
+            else:
+                be.reset()
         if res is None:
             res = self._shifted(guess, p)
             used = "shifted"
@@ -128,8 +132,11 @@ class Planner:
             self.stats["u0_projected"] += 1
             logger.warning("u0 projected into limits (%s): %s -> %s", status, u0, u0_safe)
         res.u_traj[0] = u0_safe
-        self._v_prev = res.v.copy()
-        self._v_prev[self.layout.w_idx(0): self.layout.w_idx(0) + NU] = u0_safe
+        if used == "shifted" and iterate is not None:
+            self._v_prev = iterate.copy()  # an interrupted solve is the better next guess
+        else:
+            self._v_prev = res.v.copy()
+            self._v_prev[self.layout.w_idx(0): self.layout.w_idx(0) + NU] = u0_safe
         ok = status == "ok"
         self.stats["solves"] += 1
         self.stats[status.split(":")[0].split("+")[0]] += 1

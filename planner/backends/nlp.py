@@ -63,9 +63,10 @@ class _NlpBackend(Backend):
         status = str(stats.get("return_status", "unknown"))
         ok = bool(stats.get("success", False)) or status in _OK_STATUSES
         iters = int(stats.get("iter_count", 0))
-        if ok:
-            self._lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
-            self._lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
+        lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
+        lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
+        if np.isfinite(lam_x).all() and np.isfinite(lam_g).all():  # also of an interrupted solve
+            self._lam_x, self._lam_g = lam_x, lam_g
         else:
             self.reset()
         logger.debug("%s: %s in %.2f ms", self.name, status, (time.perf_counter() - t0) * 1e3)
