@@ -159,7 +159,8 @@ def _targets(res: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m planner.bench", description=__doc__.split("\n")[0])
-    ap.add_argument("--json", action="store_true", help="print one JSON object (default)")
+    ap.add_argument("--json", action="store_true", help="one JSON object on one line "
+                    "(without: the same object indented)")
     ap.add_argument("--repeats", type=int, default=10, help="closed-loop runs per case")
     ap.add_argument("--quick", action="store_true", help="2 repeats, 1 and 4 obstacles")
     ap.add_argument("--backends", default=",".join(available_backends()),
