@@ -7,14 +7,17 @@ Plan.status values:
   "fallback:shifted:<why>"      every back-end failed; the previous plan shifted by one step
 Any status may end in "+u0_projected" when the final guard had to move u0 into the input
 box or the rate window of u_prev. Only "ok" has plan.ok == True.
+A fallback back-end runs only while half the deadline is left and is built with that half
+as its own time cap, so a failing step returns within about one deadline.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,6 +29,7 @@ from planner.problem import NW, NZ, Problem
 logger = logging.getLogger(__name__)
 
 PROJECTION_TOL = 1e-7
+FALLBACK_SHARE = 0.5  # share of the deadline a fallback back-end needs and may use
 
 
 @dataclass(frozen=True)
@@ -70,7 +74,10 @@ class Planner:
         if backends is None:
             primary = DEFAULT_BACKEND if cfg.backend == "auto" else cfg.backend
             names = [primary] + [b for b in cfg.fallback_backends if b != primary]
-            backends = [BACKEND_CLASSES[b](cfg, self.problem) for b in names]
+            # a fallback only runs with half the deadline left and is capped to that half
+            half = replace(cfg, deadline_ms=FALLBACK_SHARE * cfg.deadline_ms)
+            backends = [BACKEND_CLASSES[b](cfg if i == 0 else half, self.problem)
+                        for i, b in enumerate(names)]
         if not backends:
             raise ValueError("backends: need at least one back-end")
         self.backends = backends
@@ -98,9 +105,10 @@ class Planner:
         status = ""
         used = self.backends[0].name
         reason = ""
+        iterate: np.ndarray | None = None  # primary's unfinished iterate, to warm start from
         for i, be in enumerate(self.backends):
             left = deadline - (time.perf_counter() - t0) * 1e3
-            if i > 0 and left <= 0.0:
+            if i > 0 and left < FALLBACK_SHARE * deadline:
                 break
             r_i = self._run(be, guess, p, left)
             if r_i.ok:
@@ -109,7 +117,10 @@ class Planner:
                 status = ("late" if late else "ok") if i == 0 else f"fallback:{be.name}:{reason}"
                 break
             reason = reason or f"{be.name}_{r_i.reason}"
-            be.reset()
+            if i == 0 and r_i.iterations > 0 and np.isfinite(r_i.v).all():
+                iterate = r_i.v  # the back-end keeps its own duals of that iterate
+            else:
+                be.reset()
         if res is None:
             res = self._shifted(guess, p)
             used = "shifted"
@@ -121,8 +132,11 @@ class Planner:
             self.stats["u0_projected"] += 1
             logger.warning("u0 projected into limits (%s): %s -> %s", status, u0, u0_safe)
         res.u_traj[0] = u0_safe
-        self._v_prev = res.v.copy()
-        self._v_prev[self.layout.w_idx(0): self.layout.w_idx(0) + NU] = u0_safe
+        if used == "shifted" and iterate is not None:
+            self._v_prev = iterate.copy()  # an interrupted solve is the better next guess
+        else:
+            self._v_prev = res.v.copy()
+            self._v_prev[self.layout.w_idx(0): self.layout.w_idx(0) + NU] = u0_safe
         ok = status == "ok"
         self.stats["solves"] += 1
         self.stats[status.split(":")[0].split("+")[0]] += 1
@@ -159,7 +173,7 @@ class Planner:
         u_prev = _as_array(u_prev, "u_prev", (NU,))
         x_ref = _as_array(x_ref, "x_ref", (NX,))
         for name, a in (("x", x), ("u_prev", u_prev), ("x_ref", x_ref)):
-            if not np.all(np.isfinite(a)):
+            if not np.isfinite(a).all():
                 raise ValueError(f"{name}: contains NaN or inf")
         obs = np.asarray(obs_pos_m, dtype=float)
         if obs.ndim != 3 or obs.shape[1:] != (n1, 3):
@@ -175,12 +189,12 @@ class Planner:
         if act_raw.dtype != bool and not np.all(np.isin(act_raw, (0, 1))):
             raise ValueError("active: must be booleans (or 0/1)")
         act = act_raw.astype(bool)
-        if np.any(act):
-            if not np.all(np.isfinite(obs[act])):
+        if act.any():
+            if not np.isfinite(obs[act]).all():
                 raise ValueError("obs_pos_m: NaN or inf in an active slot")
-            if not np.all(np.isfinite(clr[act][:, 1:])):
+            if not np.isfinite(clr[act][:, 1:]).all():
                 raise ValueError("clearance_m: NaN or inf in an active slot")
-            if np.any(clr[act][:, 1:] < 0.0):
+            if (clr[act][:, 1:] < 0.0).any():
                 raise ValueError("clearance_m: negative clearance in an active slot")
         return x, u_prev, x_ref, obs, clr, act
 
@@ -189,39 +203,34 @@ class Planner:
         cfg = self.cfg
         x = x.copy()
         lim = cfg.max_abs_angle_rad
-        if np.any(np.abs(x[6:8]) > lim):
+        if (np.abs(x[6:8]) > lim).any():
             self.stats["state_clipped"] += 1
             x[6:8] = np.clip(x[6:8], -lim, lim)
-        speed = float(np.linalg.norm(x[3:6]))
+        speed = math.sqrt(float(x[3] * x[3] + x[4] * x[4] + x[5] * x[5]))
         if speed > cfg.max_speed_m_s:
             self.stats["state_clipped"] += 1
             x[3:6] *= cfg.max_speed_m_s / speed
-        u_c = np.clip(u_prev, self._u_min, self._u_max)
-        if np.any(u_c != u_prev):
+        u_c = np.minimum(np.maximum(u_prev, self._u_min), self._u_max)
+        if (u_c != u_prev).any():
             self.stats["u_prev_clipped"] += 1
         return x, u_c
 
     def _guess(self, x: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Previous solution shifted by one stage, or hover; z_0 = [x, u_prev]."""
         lay = self.layout
-        n = lay.n
-        if self._v_prev is None:
-            z = np.tile(np.concatenate([x, u_prev]), (n + 1, 1))
-            w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (n, 1))
-        else:
-            z_old, w_old = lay.split(self._v_prev)
-            z = np.empty_like(z_old)
-            w = np.empty_like(w_old)
-            z[:-1] = z_old[1:]
-            w[:-1] = w_old[1:]
-            w[-1] = w_old[-1]
-            z[-1, :NX] = euler_np(z_old[-1, :NX], w_old[-1, :NU], cfg=self.cfg)
-            z[-1, NX:] = w_old[-1, :NU]
-        z[0] = np.concatenate([x, u_prev])
-        v = lay.stack(z, w)
-        if not np.all(np.isfinite(v)):
-            self._v_prev = None
-            return self._guess(x, u_prev)
+        blk = NZ + NW
+        old = self._v_prev
+        if old is None or not np.isfinite(old).all():
+            z = np.tile(np.concatenate([x, u_prev]), (lay.n + 1, 1))
+            w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (lay.n, 1))
+            return lay.stack(z, w)
+        v = np.empty_like(old)
+        v[: lay.n_var - blk] = old[blk:]  # z_k <- z_{k+1}, w_k <- w_{k+1}
+        iw, iz = lay.w_idx(lay.n - 1), lay.z_idx(lay.n)
+        v[iw: iw + NW] = old[iw: iw + NW]  # last input and last state repeated
+        v[iz: iz + NZ] = old[iz: iz + NZ]
+        v[:NX] = x
+        v[NX:NZ] = u_prev
         return v
 
     def _shifted(self, guess: np.ndarray, p: np.ndarray) -> BackendResult:
@@ -235,26 +244,25 @@ class Planner:
             u[k] = self._guard(u[k], prev)
             prev = u[k]
         w = np.hstack([u, np.zeros((lay.n, 1))])
-        x = z[0, :NX]
         zz = np.empty((lay.n + 1, NZ))
         zz[0] = z[0]
         for k in range(lay.n):
             zz[k + 1, :NX] = euler_np(zz[k, :NX], u[k], cfg=self.cfg)
             zz[k + 1, NX:] = u[k]
-        assert w.shape[1] == NW and np.allclose(zz[0, :NX], x)
         v = lay.stack(zz, w)
         res = self.backends[0].result(v, p, True, "shifted", 0)
-        if not np.all(np.isfinite(res.u_traj)):
+        if not np.isfinite(res.u_traj).all():
             hover = np.tile(self.cfg.u_ref, (lay.n, 1))
             res.u_traj[:] = hover
         return res
 
     def _guard(self, u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Project an input into the box and the rate window of u_prev (never NaN)."""
-        u = np.where(np.isfinite(u), u, np.asarray(self.cfg.u_ref))
+        if not np.isfinite(u).all():
+            u = np.where(np.isfinite(u), u, np.asarray(self.cfg.u_ref))
         lo = np.maximum(self._u_min, u_prev - self._dmax)
         hi = np.minimum(self._u_max, u_prev + self._dmax)
-        return np.clip(u, lo, hi)
+        return np.minimum(np.maximum(u, lo), hi)
 
     def _plan(self, res: BackendResult, u0: np.ndarray, ok: bool, status: str,
               solve_ms: float, backend: str) -> Plan:

@@ -19,7 +19,7 @@ from planner.problem import Problem
 
 logger = logging.getLogger(__name__)
 
-_OK_STATUSES = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Feasible_Point_Found"}
+_OK_STATUSES = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 
 
 class _NlpBackend(Backend):
@@ -36,22 +36,20 @@ class _NlpBackend(Backend):
     def _options(self) -> dict:
         raise NotImplementedError
 
-    def _set_budget(self, budget_ms: float) -> None:
-        """Per-call wall-time cap where the solver supports one."""
-
     def reset(self) -> None:
         self._lam_x = None
         self._lam_g = None
 
     def solve(self, v_guess: np.ndarray, p: np.ndarray, budget_ms: float,
               shift_duals: bool) -> BackendResult:
+        """Solve from v_guess; the time cap is fixed at build (ipopt's max_wall_time,
+        fatrop's iteration limit), so budget_ms is not used per call."""
         self._bounds.ins[0][:] = p
         lbx, ubx, lbg, ubg = (a.copy() for a in self._bounds())
         args = {"x0": v_guess, "p": p, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if self._lam_x is not None and self._lam_g is not None:
             args["lam_x0"] = self._shift(self._lam_x, x=True) if shift_duals else self._lam_x
             args["lam_g0"] = self._shift(self._lam_g, x=False) if shift_duals else self._lam_g
-        self._set_budget(budget_ms)
         t0 = time.perf_counter()
         try:
             sol = self._solver(**args)
@@ -60,12 +58,15 @@ class _NlpBackend(Backend):
             return self.result(np.asarray(v_guess, dtype=float), p, False, "exception", 0)
         stats = self._solver.stats()
         v = np.asarray(sol["x"], dtype=float).ravel()
+        # interior-point solvers relax bounds by ~1e-8: put the inputs exactly in the box
+        np.clip(v, lbx, ubx, out=v)
         status = str(stats.get("return_status", "unknown"))
         ok = bool(stats.get("success", False)) or status in _OK_STATUSES
         iters = int(stats.get("iter_count", 0))
-        if ok:
-            self._lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
-            self._lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
+        lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
+        lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
+        if np.isfinite(lam_x).all() and np.isfinite(lam_g).all():  # also of an interrupted solve
+            self._lam_x, self._lam_g = lam_x, lam_g
         else:
             self.reset()
         logger.debug("%s: %s in %.2f ms", self.name, status, (time.perf_counter() - t0) * 1e3)
@@ -112,5 +113,5 @@ class IpoptBackend(_NlpBackend):
             "ipopt": {"print_level": 0, "sb": "yes", "max_iter": self.cfg.nlp_max_iter,
                       "tol": self.cfg.nlp_tol, "max_wall_time": 0.9 * self.cfg.deadline_ms / 1e3,
                       "warm_start_init_point": "yes", "mu_init": 1e-2,
-                      "linear_solver": "mumps"},
+                      "linear_solver": "mumps", "mu_strategy": "adaptive"},
         }

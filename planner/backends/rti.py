@@ -4,11 +4,17 @@ Per iteration: linearise the stage-local problem at the current guess (one casad
 Function), solve the structured QP in the deviations (HPIPM: N stages of 11 states and
 4 inputs), check HPIPM's return status, and take the full step. The sphere constraint is
 linearised as the tangent half-space at the guess; it lies in the feasible side of the
-sphere, and its slack keeps the QP feasible. A further iteration runs only while the
-rollout of the plan still violates a sphere by more than rti_violation_tol_m.
+sphere, and its slack keeps the QP feasible (obstacle rows carry a 1 cm margin for the
+linearisation error). The plan is the model rollout of the QP's inputs; when that drifts
+into a sphere, the rollout with hover-LQR feedback on the QP trajectory is tried instead.
+A further iteration runs only while the plan still violates a sphere by more than
+rti_violation_tol_m. Plan.iterations counts HPIPM iterations (1 for the fast path).
 
 The QP is built for several slot counts (1, 2, 4, ... max_obstacles): active obstacles
 are packed into the smallest variant that holds them, so inactive slots cost nothing.
+Fast path: each iteration first solves the QP with its inequalities dropped (one sparse
+LDL solve of the KKT system); if that solution satisfies every bound and row it is the
+QP's solution and HPIPM is skipped. After a few misses the fast path rests for a while.
 """
 
 from __future__ import annotations
@@ -22,14 +28,17 @@ import numpy as np
 
 from planner.backends.base import Backend, BackendResult, Buffered
 from planner.config import PlannerConfig
-from planner.model import NU, NX
+from planner.model import NU, NX, euler_ca
 from planner.problem import NW, NZ, Problem
 
 logger = logging.getLogger(__name__)
 
-# Bounds equal to +-inf are masked out by the HPIPM interface on its first call, so a row
-# that switches between inactive and active keeps a finite (never binding) bound.
+# Lower bound of the rows of inactive obstacle slots: finite and far from binding (the rows
+# are n'(p - c) + s >= bound with |n| = 1, and everything here lives within metres).
 INACTIVE_BOUND = 50.0
+FAST_TOL = 1e-8  # inequality violation accepted from the fast path
+FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
+FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 
 
@@ -41,6 +50,115 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
         k *= 2
     out.append(max_obstacles)
     return tuple(out)
+
+
+def _equality_qp(problem: Problem, jac_sp: ca.Sparsity, hess: ca.DM) -> ca.Function:
+    """Fast path: the QP with every inequality dropped and the slacks fixed at zero.
+
+    One sparse LDL solve of the KKT system (about one interior-point iteration). When its
+    solution satisfies every bound and row of the full QP it is the full QP's solution
+    (convex QP, zero multipliers on the inactive rows, and the slack bound holds with a
+    positive multiplier because the slack's cost gradient is positive).
+    (a_nz, g, lba, uba, lbx, ubx) -> (dv, max inequality violation, dynamics residual).
+    """
+    lay = problem.layout
+    n, nv, nc = lay.n, lay.n_var, lay.n_con
+    fixed = np.zeros(nv, dtype=bool)
+    fixed[:NZ] = True
+    for k in range(n):
+        fixed[lay.w_idx(k) + NU] = True
+    free = np.flatnonzero(~fixed).tolist()
+    fix = np.flatnonzero(fixed).tolist()
+    per = NZ + lay.ng_stage
+    dyn = [k * per + i for k in range(n) for i in range(NZ)]
+    ineq = [k * per + i for k in range(n) for i in range(NZ, per)]
+    a_nz = ca.SX.sym("a", jac_sp.nnz())
+    g = ca.SX.sym("g", nv)
+    lba, uba = ca.SX.sym("lba", nc), ca.SX.sym("uba", nc)
+    lbx, ubx = ca.SX.sym("lbx", nv), ca.SX.sym("ubx", nv)
+    a = ca.SX(jac_sp, a_nz)
+    h = ca.SX(hess)
+    a_dyn = a[dyn, :]
+    d_fix = lbx[fix]
+    reg = 1e-9
+    kkt = ca.blockcat([[h[free, free] + reg * ca.SX.eye(len(free)), a_dyn[:, free].T],
+                       [a_dyn[:, free], -reg * ca.SX.eye(len(dyn))]])
+    rhs = ca.vertcat(-(g[free] + ca.mtimes(h[free, fix], d_fix)),
+                     lba[dyn] - ca.mtimes(a_dyn[:, fix], d_fix))
+    assemble = ca.Function("eq_kkt", [a_nz, g, lba, lbx], [kkt, rhs])
+    sol = ca.SX.sym("sol", kkt.shape[0])
+    dv = ca.SX.zeros(nv)
+    dv[free] = sol[: len(free)]
+    dv[fix] = d_fix
+    av = ca.mtimes(a, dv)
+    viol = ca.mmax(ca.vertcat(lba[ineq] - av[ineq], av[ineq] - uba[ineq], lbx - dv, dv - ubx))
+    res = ca.mmax(ca.fabs(av[dyn] - lba[dyn]))
+    check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv, viol, res])
+    ins = [ca.MX.sym(nm, sp.nnz()) for nm, sp in (("a", jac_sp), ("g", g.sparsity()),
+                                                  ("lba", lba.sparsity()), ("uba", uba.sparsity()),
+                                                  ("lbx", lbx.sparsity()), ("ubx", ubx.sparsity()))]
+    k_mx, rhs_mx = assemble(ins[0], ins[1], ins[2], ins[4])
+    x = ca.solve(k_mx, rhs_mx, "ldl")
+    outs = check(x, ins[0], ins[2], ins[3], ins[4], ins[5])
+    return ca.Function("eq_qp", ins, list(outs), ["a", "g", "lba", "uba", "lbx", "ubx"],
+                       ["dv", "viol", "res"])
+
+
+def hover_lqr_gain(cfg: PlannerConfig) -> np.ndarray:
+    """Infinite-horizon LQR gain K[3, 11] of the stage cost about hover, u = K (z - z_ref).
+
+    Used to roll the plan out with feedback on the QP trajectory: after a large step the
+    open-loop rollout drifts from the linearised prediction, the closed-loop one stays near
+    it (and so near the half-spaces it satisfies).
+    """
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", NU)
+    f = euler_ca(x, u, cfg=cfg)
+    jac = ca.Function("hover_jacobians", [x, u], [ca.jacobian(f, x), ca.jacobian(f, u)])
+    hover = np.zeros(NX)
+    ax, bx = (np.array(m) for m in jac(hover, np.array(cfg.u_ref)))
+    a = np.zeros((NZ, NZ))
+    a[:NX, :NX] = ax
+    b = np.zeros((NZ, NU))
+    b[:NX] = bx
+    b[NX:] = np.eye(NU)
+    q = np.diag(np.concatenate([cfg.q_x, cfg.q_du]))
+    r = np.diag(cfg.q_u) + np.diag(cfg.q_du)
+    s = np.zeros((NU, NZ))
+    s[:, NX:] = -np.diag(cfg.q_du)
+    p = q.copy()
+    k = np.zeros((NU, NZ))
+    for _ in range(2000):
+        g = r + b.T @ p @ b
+        h = s + b.T @ p @ a
+        k_new = -np.linalg.solve(g, h)
+        p = q + a.T @ p @ a + h.T @ k_new
+        if np.max(np.abs(k_new - k)) < 1e-12:
+            break
+        k = k_new
+    return k_new
+
+
+def _feedback_rollout(cfg: PlannerConfig, problem: Problem, gain: np.ndarray) -> ca.Function:
+    """v -> v_fb: inputs u_k + K (z_k - z_k^qp), clipped to the box and the rate window of
+    u_{k-1}, states rolled out with the model from z_0; slacks kept."""
+    lay = problem.layout
+    v = problem.v
+    k_dm = ca.DM(gain)
+    u_min, u_max = ca.DM(cfg.u_min), ca.DM(cfg.u_max)
+    dmax = ca.DM([1e9, cfg.dphi_max_rad, cfg.dtheta_max_rad])
+    z = problem.zs[0]
+    parts = []
+    for k in range(lay.n):
+        z_qp, w_qp = problem.zs[k], problem.ws[k]
+        up = z[NX:]
+        lo = ca.fmax(u_min, up - dmax)
+        hi = ca.fmin(u_max, up + dmax)
+        u = ca.fmin(ca.fmax(w_qp[:NU] + ca.mtimes(k_dm, z - z_qp), lo), hi)
+        parts += [z, u, w_qp[NU]]
+        z = ca.vertcat(euler_ca(z[:NX], u, cfg=cfg), u)
+    parts.append(z)
+    return ca.Function("rti_feedback", [v], [ca.vertcat(*parts)])
 
 
 class _Variant:
@@ -73,6 +191,10 @@ class _Variant:
         }
         qp = ca.conic(f"rti_qp_{m}", "hpipm", {"h": hess.sparsity(), "a": jac.sparsity()},
                       opts)
+        robust_opts = dict(opts, hpipm={"mode": "robust", "iter_max": 2 * cfg.hpipm_iter_max,
+                                        "warm_start": 0})
+        qp_robust = ca.conic(f"rti_qp_robust_{m}", "hpipm",
+                             {"h": hess.sparsity(), "a": jac.sparsity()}, robust_opts)
         self.lin = Buffered(lin)
         g_a, a_a, lba_a, uba_a, lbx_a, ubx_a = self.lin.outs
         names = qp.name_in()
@@ -81,8 +203,12 @@ class _Variant:
                names.index("lba"): lba_a, names.index("uba"): uba_a,
                names.index("lbx"): lbx_a, names.index("ubx"): ubx_a}
         self.qp = Buffered(qp, ins, rebind_outputs=True)
-        self.dv = self.qp.outs[qp.name_out().index("x")]
+        self.qp_robust = Buffered(qp_robust, ins, rebind_outputs=True)
+        self.i_x = qp.name_out().index("x")
         self.eval = Buffered(problem.evaluate_function())
+        self.feedback = Buffered(_feedback_rollout(cfg, problem, hover_lqr_gain(cfg)))
+        eq = _equality_qp(problem, jac.sparsity(), hess_dm)
+        self.eq = Buffered(eq, {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
 
 
 class SqpRtiHpipm(Backend):
@@ -96,43 +222,76 @@ class SqpRtiHpipm(Backend):
         for k in slot_variants(cfg.max_obstacles):
             sub = problem if k == cfg.max_obstacles else Problem(replace(cfg, max_obstacles=k))
             self.variants[k] = _Variant(cfg, sub)
+        self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
         self.qp_failures = 0
+        self.fast_solves = 0
+        self.feedback_used = 0
+        self._fast_credit = FAST_RETRY
+        self._fast_wait = FAST_RETRY
 
     def _compact(self, p: np.ndarray) -> tuple[_Variant, np.ndarray]:
         """Pick the smallest variant holding every active slot; pack p for it."""
         n, m = self.layout.n, self.layout.m
         o = 2 * NX + NU
-        act = p[o + 4 * n * m:]
-        idx = np.flatnonzero(act > 0.5)
-        k = next(s for s in self.variants if s >= idx.size)
-        var = self.variants[k]
-        if k == m:
+        idx = tuple(np.flatnonzero(p[o + 4 * n * m:] > 0.5).tolist())
+        hit = self._gather.get(idx)
+        if hit is None:
+            hit = self._gather[idx] = self._gather_index(idx)
+        var, gather = hit
+        if gather is None:
             return var, p
-        c = p[o: o + 3 * n * m].reshape(3 * m, n)  # column-major (n, 3m) -> rows = columns
-        r = p[o + 3 * n * m: o + 4 * n * m].reshape(m, n)
-        cols = (3 * idx[:, None] + np.arange(3)).ravel()
-        c_k = np.zeros((3 * k, n))
-        c_k[: cols.size] = c[cols]
-        r_k = np.zeros((k, n))
-        r_k[: idx.size] = r[idx]
-        a_k = np.zeros(k)
-        a_k[: idx.size] = 1.0
-        return var, np.concatenate([p[:o], c_k.ravel(), r_k.ravel(), a_k])
+        return var, np.append(p, (0.0, 1.0))[gather]
 
-    def _iterate(self, var: _Variant, v: np.ndarray, p: np.ndarray
-                 ) -> tuple[np.ndarray, bool, str, int]:
+    def _gather_index(self, idx: tuple[int, ...]) -> tuple[_Variant, np.ndarray | None]:
+        """Index into [p, 0, 1] that builds the packed parameter vector of a variant."""
+        n, m = self.layout.n, self.layout.m
+        o = 2 * NX + NU
+        k = next(s for s in self.variants if s >= len(idx))
+        if k == m:
+            return self.variants[k], None
+        zero, one = o + 4 * n * m + m, o + 4 * n * m + m + 1
+        c_old = o + np.arange(3 * n * m).reshape(3 * m, n)  # column-major (n, 3m)
+        r_old = o + 3 * n * m + np.arange(n * m).reshape(m, n)
+        c_new = np.full((3 * k, n), zero)
+        r_new = np.full((k, n), zero)
+        a_new = np.full(k, zero)
+        for j, i in enumerate(idx):
+            c_new[3 * j: 3 * j + 3] = c_old[3 * i: 3 * i + 3]
+            r_new[j] = r_old[i]
+            a_new[j] = one
+        gather = np.concatenate([np.arange(o), c_new.ravel(), r_new.ravel(), a_new])
+        return self.variants[k], gather
+
+    def _iterate(self, var: _Variant, v: np.ndarray, p: np.ndarray, t0: float,
+                 budget_ms: float) -> tuple[np.ndarray, bool, str, int]:
         var.lin.ins[0][:] = v
         var.lin.ins[1][:] = p
         var.lin()
-        var.qp()
-        st = var.qp.stats()
-        status = int(st.get("return_status", -1))
-        qp_iter = int(st.get("iter_count", 0))
-        dv = var.dv
-        if status != 0 or not np.all(np.isfinite(dv)):
+        if self.cfg.rti_fast_path and self._fast_credit > 0:
+            dv, viol, res = var.eq()
+            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and np.isfinite(dv).all():
+                self._fast_credit = FAST_RETRY
+                self.fast_solves += 1
+                return v + dv, True, "ok", 1
+            self._fast_credit -= 1
+        elif self.cfg.rti_fast_path:
+            self._fast_wait -= 1
+            if self._fast_wait <= 0:
+                self._fast_credit, self._fast_wait = 1, FAST_RETRY
+        qp_iter = 0
+        status = -1
+        # speed mode first; HPIPM's robust mode when it stalls (badly scaled cold starts)
+        for qp in (var.qp, var.qp_robust):
+            if qp is var.qp_robust and (time.perf_counter() - t0) * 1e3 > 0.5 * budget_ms:
+                break
+            dv = qp()[var.i_x]
+            st = qp.stats()
+            status = int(st.get("return_status", -1))
+            qp_iter += int(st.get("iter_count", 0))
+            if status == 0 and np.isfinite(dv).all():
+                return v + dv, True, "ok", qp_iter
             self.qp_failures += 1
-            return v, False, f"qp_{HPIPM_STATUS.get(status, status)}", qp_iter
-        return v + dv, True, "ok", qp_iter
+        return v, False, f"qp_{HPIPM_STATUS.get(status, status)}", qp_iter
 
     def solve(self, v_guess: np.ndarray, p: np.ndarray, budget_ms: float,
               shift_duals: bool) -> BackendResult:
@@ -143,13 +302,20 @@ class SqpRtiHpipm(Backend):
         best: BackendResult | None = None
         reason = "not_run"
         while it < self.cfg.rti_max_iterations:
-            v_new, ok, reason, n_qp = self._iterate(var, v, p_k)
+            v_new, ok, reason, n_qp = self._iterate(var, v, p_k, t0, budget_ms)
             it += 1
             qp_iters += n_qp
             if not ok:
                 break
             v = v_new
             best = self._result(var, v, p_k, qp_iters)
+            if best.max_clearance_violation_m > self.cfg.rti_violation_tol_m:
+                var.feedback.ins[0][:] = v
+                v_fb = var.feedback()[0]
+                res_fb = self._result(var, v_fb, p_k, qp_iters)
+                if res_fb.max_clearance_violation_m < best.max_clearance_violation_m:
+                    v, best = res_fb.v, res_fb
+                    self.feedback_used += 1
             if best.max_clearance_violation_m <= self.cfg.rti_violation_tol_m:
                 break
             elapsed = (time.perf_counter() - t0) * 1e3
@@ -172,6 +338,6 @@ class SqpRtiHpipm(Backend):
                             iterations=iters, cost=float(cost[0]),
                             max_clearance_violation_m=max(float(viol[0]), 0.0),
                             max_rate_violation_rad=max(float(rate[0]), 0.0))
-        if not (np.all(np.isfinite(res.v)) and np.isfinite(res.cost)):
+        if not (np.isfinite(res.v).all() and np.isfinite(res.cost)):
             res.ok, res.reason = False, "nan"
         return res
