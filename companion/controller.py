@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -56,6 +57,7 @@ class CycleRecord:
     hover_throttle: float
     plan_ok: bool
     rejected_measurements: int = 0
+    perception_ms: float = 0.0
     notes: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -190,6 +192,7 @@ class Controller:
         the autopilot's own throttle instead of ours.
         """
         time_s = state.time_boot_ms / 1000.0
+        t0 = time.perf_counter()
         rejected = self.ingest(measurements)
         pos = np.asarray(state.pos_nwu_m, dtype=float)
         vel = np.asarray(state.vel_nwu_m_s, dtype=float)
@@ -205,6 +208,7 @@ class Controller:
                 self._hover.observe_autopilot(time_s, state.autopilot_thrust_norm,
                                               float(vel[2]), tilt_cos)
         preds = self.tracker.predict(time_s)
+        perception_ms = (time.perf_counter() - t0) * 1000.0
         obs, clr, active, dist = self._obstacle_arrays(preds, pos)
         near = any(float(np.min(np.linalg.norm(p.pos_m - pos, axis=1) - p.clearance_m)) < 1.0
                    for p in preds)
@@ -231,4 +235,5 @@ class Controller:
                            u_world=self.u_prev.copy(), command=cmd, plan=plan,
                            predictions=tuple(preds), distances_m=dist,
                            hover_throttle=self._hover.hover_throttle, plan_ok=ok,
-                           rejected_measurements=rejected, notes=tuple(notes))
+                           rejected_measurements=rejected, perception_ms=perception_ms,
+                           notes=tuple(notes))

@@ -36,7 +36,7 @@ _BASE = ("time_s", "safety_state", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s",
          "vel_d_m_s", "roll_rad", "pitch_rad", "yaw_rad", "ref_n_m", "ref_e_m", "ref_d_m",
          "cmd_roll_rad", "cmd_pitch_rad", "cmd_yaw_rad", "cmd_throttle", "u_thrust_m_s2",
          "u_phi_rad", "u_theta_rad", "hover_throttle", "solve_ms", "plan_status", "iterations",
-         "clearance_violation_m", "rejected_measurements")
+         "clearance_violation_m", "rejected_measurements", "perception_ms")
 
 
 def _slot_columns(k: int, pred_steps: Sequence[int]) -> list[str]:
@@ -89,7 +89,7 @@ class FlightLog:
             math.nan if plan is None else plan.solve_ms, status,
             -1 if plan is None else plan.iterations,
             math.nan if plan is None else plan.max_clearance_violation_m,
-            rec.rejected_measurements,
+            rec.rejected_measurements, rec.perception_ms,
         ]
         preds = sorted(rec.predictions, key=lambda p: p.obstacle_id)[: self.slots]
         for k in range(self.slots):
