@@ -68,7 +68,7 @@ def load_scenario(name_or_file: str) -> Scenario:
     return Scenario(name, p, (float(hold[0]), float(hold[1]), float(hold[2])), radii)
 
 
-def _free_udp_port() -> int:
+def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -104,7 +104,7 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
                     meta={"scenario": scenario.name, "config": repr(cfg)})
     summary_path = out_dir / "sim_summary.json"
     cmd = [sys.executable, "-m", "sim_bridge", "--scenario", str(scenario.path),
-           "--bind", str(_free_udp_port()), "--target", f"127.0.0.1:{client.link.local_address[1]}",
+           "--bind", str(free_udp_port()), "--target", f"127.0.0.1:{client.link.local_address[1]}",
            "--seed", str(seed), "--summary-json", str(summary_path), *sim_args]
     if not realtime:
         cmd.append("--lockstep")

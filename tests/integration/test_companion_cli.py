@@ -2,7 +2,6 @@
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -10,17 +9,12 @@ import time
 import numpy as np
 
 from companion import flightlog
+from companion.demo import free_udp_port
 from companion.safety import FlightState
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_sigint_asks_for_hold_and_closes_the_log(tmp_path):
-    port = _free_port()
+    port = free_udp_port()
     log = tmp_path / "flight.csv"
     summary = tmp_path / "sim.json"
     comp = subprocess.Popen(
@@ -29,7 +23,7 @@ def test_sigint_asks_for_hold_and_closes_the_log(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sim = subprocess.Popen(
         [sys.executable, "-m", "sim_bridge", "--scenario", "hover", "--duration", "60",
-         "--bind", str(_free_port()), "--target", f"127.0.0.1:{port}",
+         "--bind", str(free_udp_port()), "--target", f"127.0.0.1:{port}",
          "--summary-json", str(summary)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

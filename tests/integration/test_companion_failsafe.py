@@ -1,6 +1,5 @@
 """Link-loss behaviour on both sides of the loopback link."""
 
-import socket
 import subprocess
 import sys
 import threading
@@ -8,7 +7,7 @@ import time
 
 from companion.config import CompanionConfig
 from companion.controller import Controller
-from companion.demo import fly, load_scenario
+from companion.demo import fly, free_udp_port, load_scenario
 from companion.runner import Runner
 from companion.safety import FlightState
 from mavlink_io.autopilot import AutopilotClient
@@ -24,18 +23,13 @@ def test_telemetry_loss_stops_commanding_and_asks_for_hold(tmp_path, shared_plan
     assert s["sim"]["final_mode"] in ("AUTO.LOITER", "AUTO.LAND"), s["sim"]["final_mode"]
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def test_setpoint_loss_hands_over_to_the_simulator_failsafe(shared_planner):
     """Real time: the companion goes silent in OFFBOARD; the autopilot holds by itself."""
     client = AutopilotClient.connect("udpin:127.0.0.1:0")
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim_bridge", "--scenario", "hover", "--duration", "30",
-         "--bind", str(_free_port()), "--target", f"127.0.0.1:{client.link.local_address[1]}"],
+         "--bind", str(free_udp_port()), "--target", f"127.0.0.1:{client.link.local_address[1]}"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         runner = Runner(Controller(CompanionConfig(), planner=shared_planner), client)
