@@ -59,7 +59,9 @@ def run_track(tr: SyntheticTrack, cfg: TrackerConfig) -> dict:
                 errs[h].append(float(np.linalg.norm(preds[0].pos_m[steps[h]] - truth)))
     right = [c is lab for c, lab in zip(classes, tr.labels, strict=True)]
     scored = right[m:]
-    flips = sum(1 for a, b in itertools.pairwise(scored) if a and not b)
+    # a flip: the class leaves the right one while the true class stays the same
+    flips = sum(1 for i in range(m + 1, len(classes))
+                if right[i - 1] and not right[i] and tr.labels[i] is tr.labels[i - 1])
     changes = sum(1 for a, b in itertools.pairwise(classes[m:]) if a is not b)
     out: dict = {
         "samples": len(classes),

@@ -51,8 +51,8 @@ class TrackerConfig:
     track_timeout_s: float = 0.5
     # measurement and process noise
     meas_noise_m: float = 0.01
-    cv_accel_noise_m_s2: float = 4.0
-    projectile_accel_noise_m_s2: float = 2.0
+    cv_accel_noise_m_s2: float = 2.0
+    projectile_accel_noise_m_s2: float = 4.0
     init_vel_std_m_s: float = 1.0
     onset_vel_std_m_s: float = 8.0
     # gating: an innovation is gated when it exceeds, for both filters,
@@ -62,7 +62,7 @@ class TrackerConfig:
     gate_sigma: float = 4.0
     # innovation squared Mahalanobis distance above which a filter treats the sample as a
     # manoeuvre (velocity covariance reset); both filters at once = motion onset
-    maneuver_d2: float = 16.0
+    maneuver_d2: float = 25.0
     reinit_after: int = 3
     # physics of the projectile hypothesis
     gravity_m_s2: float = 9.81
@@ -76,7 +76,8 @@ class TrackerConfig:
     rest_speed_m_s: float = 0.3
     # class selection
     static_speed_m_s: float = 0.1
-    switch_margin: float = 0.0
+    switch_margin: float = 0.1
+    release_speed_m_s: float = 2.0
     # radii and clearance
     default_radius_m: float = 0.4
     radius_by_id: Mapping[int, float] = field(default_factory=dict)
@@ -99,7 +100,7 @@ class TrackerConfig:
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         nonneg = (
             "body_radius_m", "restitution_std", "rest_speed_m_s", "static_speed_m_s",
-            "switch_margin", "default_radius_m", "safety_radius_max_m",
+            "switch_margin", "release_speed_m_s", "default_radius_m", "safety_radius_max_m",
             "cov_inflation_k_sigma",
         )
         for name in nonneg:

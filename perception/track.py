@@ -134,6 +134,8 @@ class Track:
         self.motion_class = MotionClass.STATIC
         self.class_errors: dict[str, float] = {}
         self.radius_latched_m: float | None = None
+        self._onset_from_rest = False
+        self._window_from_onset = False
         self.gated_run = 0
         self._gated_t: list[float] = []
         self._gated_z: list[np.ndarray] = []
@@ -258,9 +260,14 @@ class Track:
         if man_c and (man_b or self.motion_class is not MotionClass.PROJECTILE):
             # motion onset: the window restarts here; this sample's velocity straddles the
             # onset, so only its position counts in e_traj
+            self._onset_from_rest = (self.motion_class is MotionClass.STATIC and (
+                self.samples > cfg.window_m + 1)) or self._onset_from_rest
             self._hist.clear()
+            self._window_from_onset = True
             event = "motion_onset"
             wv = 0.0
+        elif len(self._hist) >= 2:
+            self._onset_from_rest = False
         self._push(t_s, z, wv)
         if self.motion_class is MotionClass.STATIC:
             # an object at rest is not in free flight: the projectile filter restarts from
@@ -272,12 +279,15 @@ class Track:
     def _reinit(self, t_s: float, z: np.ndarray) -> None:
         cfg = self.cache.cfg
         vel = np.zeros(3)
-        if len(self._gated_t) >= 2 and self._gated_t[-1] > self._gated_t[-2]:
-            vel = (self._gated_z[-1] - self._gated_z[-2]) / (self._gated_t[-1] - self._gated_t[-2])
+        if len(self._gated_t) >= 2 and self._gated_t[-1] > self._gated_t[0]:
+            # mean velocity over the run of gated samples
+            vel = (self._gated_z[-1] - self._gated_z[0]) / (self._gated_t[-1] - self._gated_t[0])
             speed = float(np.linalg.norm(vel))
             if speed > cfg.gate_speed_m_s:
                 vel *= cfg.gate_speed_m_s / speed
-        self._set_state(z, vel, cfg.onset_vel_std_m_s)
+        self._set_state(z, vel, cfg.init_vel_std_m_s)
+        self._onset_from_rest = False
+        self._window_from_onset = False
         logger.info("track %d: re-initialised after %d gated samples", self.obstacle_id,
                     self.gated_run)
         self.gated_run = 0
@@ -331,27 +341,39 @@ class Track:
 
     def _classify(self) -> None:
         cfg = self.cache.cfg
-        n = len(self._hist)
+        h = self._hist
         prev = self.motion_class
         errs = self.window_errors()
         self.class_errors = errs
+        x = self.kf.x
         if not errs:
-            xc = self.kf.x[:6]
-            speed = math.sqrt(float(xc[3:] @ xc[3:]))
+            # a single sample since (re)start or onset: nothing to compare yet
+            speed = math.sqrt(float(x[3:6] @ x[3:6]))
             new = prev
-            if self.samples > 1 and speed > cfg.static_speed_m_s and prev is MotionClass.STATIC:
+            if (self._window_from_onset and speed > cfg.static_speed_m_s
+                    and prev is MotionClass.STATIC):
                 new = MotionClass.LINEAR
         else:
+            t_now = h[-1][0]
+            span = sum(t_now - r[0] + r[4] for r in list(h)[:-1])  # sum |tau_j| + w_j
             # linear contains static: static wins unless linear explains the window better
-            # by more than the static speed per sample
-            scores = (errs["static"] - (n - 1) * cfg.static_speed_m_s, errs["linear"],
+            # than an object moving at static_speed_m_s would
+            scores = (errs["static"] - cfg.static_speed_m_s * span, errs["linear"],
                       errs["projectile"])
             best = min(range(3), key=lambda i: (scores[i], i))
             new = _ORDER[best]
             if new is not prev and cfg.switch_margin > 0.0:
+                # hysteresis: leave the current class only for a clearly better one
                 cur = scores[_ORDER.index(prev)]
-                if scores[best] + cfg.switch_margin * (n - 1) >= cur:
+                if scores[best] + cfg.switch_margin * (len(h) - 1) >= cur:
                     new = prev
+            speed = math.sqrt(float(x[3:6] @ x[3:6]))
+            if (len(h) == 2 and self._onset_from_rest and speed > cfg.release_speed_m_s
+                    and x[2] > self.model.plane_z_m):
+                # prior of a release: an onset from rest that the next sample confirms
+                # (no new onset) at a throwing speed is taken as a throw; the window
+                # (with the hysteresis) decides from there
+                new = MotionClass.PROJECTILE
             if self.radius_latched_m is None:
                 self.radius_latched_m = cfg.radius_by_class.get(new.value,
                                                                cfg.default_radius_m)
