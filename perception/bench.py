@@ -6,8 +6,9 @@ Seeded synthetic tracks (``perception.synthetic``: quadratic-drag truth, irregul
 * ``classification[name]``: fraction of samples with the right class after the first M
   samples, samples from release to the first projectile class (ball tracks), flips
   (changes away from a right class) and class changes;
-* ``prediction_error_m[name]``: error of the predicted position 1 s and 2 s ahead against
-  the truth, median and max (ball tracks: from release on);
+* ``prediction_error_m[name]``: error of the predicted position 0.5 s, 1 s and 2 s ahead
+  against the truth, median and max over samples after the first M (ball tracks: from
+  release on, while the truth lasts);
 * ``timing_ms``: update + classify + predict per track and per frame for 1 and 8 tracks
   (one frame = one sample of every track, then one ``predict`` of all), median and p99;
 * ``tracker``: gated / re-initialised counts.
@@ -32,7 +33,7 @@ from perception.tracker import Tracker
 
 logger = logging.getLogger(__name__)
 
-HORIZONS_S = (1.0, 2.0)
+HORIZONS_S = (0.5, 1.0, 2.0)
 
 
 def run_track(tr: SyntheticTrack, cfg: TrackerConfig) -> dict:
@@ -151,7 +152,7 @@ def run(seeds: int = 20, seed: int = 0, timing_repeats: int = 5,
         classification[name] = entry
         if name != "jump":
             pe = {}
-            for h in ("1s", "2s"):
+            for h in (f"{h:g}s" for h in HORIZONS_S):
                 vals = [r["pred"][h] for r in rs if r["pred"][h] is not None]
                 if vals:
                     pe[h] = {"median": round(float(np.median([v["median"] for v in vals])), 4),

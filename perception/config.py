@@ -63,6 +63,9 @@ class TrackerConfig:
     # innovation squared Mahalanobis distance above which a filter treats the sample as a
     # manoeuvre (velocity covariance reset); both filters at once = motion onset
     maneuver_d2: float = 25.0
+    # for the next samples after an onset the threshold drops to onset_follow_d2
+    onset_follow_d2: float = 9.0
+    onset_follow_samples: int = 2
     reinit_after: int = 3
     # physics of the projectile hypothesis
     gravity_m_s2: float = 9.81
@@ -90,7 +93,8 @@ class TrackerConfig:
         positive = (
             "ts_s", "track_timeout_s", "meas_noise_m", "cv_accel_noise_m_s2",
             "projectile_accel_noise_m_s2", "init_vel_std_m_s", "onset_vel_std_m_s",
-            "gate_speed_m_s", "gate_max_m", "gate_sigma", "maneuver_d2", "gravity_m_s2",
+            "gate_speed_m_s", "gate_max_m", "gate_sigma", "maneuver_d2", "onset_follow_d2",
+            "gravity_m_s2",
         )
         for name in positive:
             v = getattr(self, name)
@@ -112,7 +116,7 @@ class TrackerConfig:
         if not isinstance(self.floor_z_m, int | float) or not math.isfinite(self.floor_z_m):
             raise ValueError(f"floor_z_m must be finite, got {self.floor_z_m!r}")
         for name, lo in (("horizon_steps", 1), ("window_m", 2), ("reinit_after", 1),
-                         ("max_tracks", 1)):
+                         ("max_tracks", 1), ("onset_follow_samples", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")

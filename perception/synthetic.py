@@ -124,7 +124,7 @@ def pedestrian(seed: int = 0, oid: int = 101, duration_s: float = 5.0, speed_m_s
 
 
 def thrown_ball(seed: int = 0, oid: int = 102, noise_m: float = 0.005,
-                v0: tuple[float, float, float] = (4.5, 0.5, 3.5),
+                v0: tuple[float, float, float] = (4.0, 0.5, 4.5),
                 hold_s: float = 1.0, bounce_once: bool = False) -> SyntheticTrack:
     """Held at 1.2 m, released (at a random instant) and flown to the floor.
 
@@ -135,22 +135,20 @@ def thrown_ball(seed: int = 0, oid: int = 102, noise_m: float = 0.005,
     t_rel = hold_s + rng.uniform(0.0, 0.03)
     p0 = np.array([0.0, 0.0, 1.2])
     ts, pos, bounces = ball_truth(p0, np.asarray(v0, float), t_rel, t_rel + 4.0)
-    if bounce_once and len(bounces) >= 2:
-        t_end = bounces[1] - 0.02
-    elif bounces:
-        t_end = bounces[0] - 0.02 if not bounce_once else ts[-1]
+    # samples stop just before the first floor contact (thrown) or the second (bounce);
+    # the truth runs on (with its bounces) so predictions made in flight can be scored
+    if bounce_once:
+        t_stop = bounces[1] - 0.02 if len(bounces) >= 2 else float(ts[-1])
     else:
-        t_end = ts[-1]
-    keep = ts <= t_end
-    ts, pos = ts[keep], pos[keep]
-    t = sample_times(rng, 0.0, float(ts[-1]))
+        t_stop = bounces[0] - 0.02 if bounces else float(ts[-1])
+    t = sample_times(rng, 0.0, t_stop)
 
     def label(tt: float) -> MotionClass:
         return MotionClass.STATIC if tt < t_rel else MotionClass.PROJECTILE
 
     name = "bounce" if bounce_once else "thrown"
     return _finish(name, oid, rng, ts, pos, t, noise_m, label, release_s=t_rel,
-                   bounce_s=tuple(b for b in bounces if b <= t_end))
+                   bounce_s=tuple(b for b in bounces if b <= t_stop))
 
 
 def jump_track(seed: int = 0, oid: int = 104, duration_s: float = 4.0, noise_m: float = 0.01,

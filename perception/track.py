@@ -136,6 +136,7 @@ class Track:
         self.radius_latched_m: float | None = None
         self._onset_from_rest = False
         self._window_from_onset = False
+        self._since_onset = 1 << 30
         self.gated_run = 0
         self._gated_t: list[float] = []
         self._gated_z: list[np.ndarray] = []
@@ -236,8 +237,13 @@ class Track:
             self.gated_run = 0
             self._gated_t.clear()
             self._gated_z.clear()
-        man_c = d2_c > cfg.maneuver_d2
-        man_b = d2_b > cfg.maneuver_d2
+        # right after an onset the filters are still catching up (the onset sample saw only
+        # part of the motion): a lower threshold keeps re-opening the velocity
+        thr = cfg.onset_follow_d2 if self._since_onset < cfg.onset_follow_samples else (
+            cfg.maneuver_d2)
+        self._since_onset += 1
+        man_c = d2_c > thr
+        man_b = d2_b > thr
         if man_c or man_b:
             # manoeuvre: that filter forgets its velocity before this step
             kf.x = self._save_x.copy()
@@ -263,6 +269,7 @@ class Track:
             self._onset_from_rest = (self.motion_class is MotionClass.STATIC and (
                 self.samples > cfg.window_m + 1)) or self._onset_from_rest
             self._hist.clear()
+            self._since_onset = 0
             self._window_from_onset = True
             event = "motion_onset"
             wv = 0.0
