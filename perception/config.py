@@ -63,10 +63,10 @@ class TrackerConfig:
     # innovation squared Mahalanobis distance above which a filter treats the sample as a
     # manoeuvre (velocity covariance reset); both filters at once = motion onset
     maneuver_d2: float = 25.0
-    # for the next samples after an onset the threshold drops to onset_follow_d2
-    onset_follow_d2: float = 9.0
-    onset_follow_samples: int = 2
-    reinit_after: int = 3
+    # for the next samples after an onset the velocity re-opens above onset_follow_d2
+    onset_follow_d2: float = 0.0
+    onset_follow_samples: int = 1
+    reinit_after: int = 2
     # physics of the projectile hypothesis
     gravity_m_s2: float = 9.81
     drag_per_s: tuple[float, float, float] = (0.1, 0.1, 0.1)
@@ -93,7 +93,7 @@ class TrackerConfig:
         positive = (
             "ts_s", "track_timeout_s", "meas_noise_m", "cv_accel_noise_m_s2",
             "projectile_accel_noise_m_s2", "init_vel_std_m_s", "onset_vel_std_m_s",
-            "gate_speed_m_s", "gate_max_m", "gate_sigma", "maneuver_d2", "onset_follow_d2",
+            "gate_speed_m_s", "gate_max_m", "gate_sigma", "maneuver_d2",
             "gravity_m_s2",
         )
         for name in positive:
@@ -103,7 +103,8 @@ class TrackerConfig:
             ):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         nonneg = (
-            "body_radius_m", "restitution_std", "rest_speed_m_s", "static_speed_m_s",
+            "onset_follow_d2", "body_radius_m", "restitution_std", "rest_speed_m_s",
+            "static_speed_m_s",
             "switch_margin", "release_speed_m_s", "default_radius_m", "safety_radius_max_m",
             "cov_inflation_k_sigma",
         )

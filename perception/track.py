@@ -225,6 +225,14 @@ class Track:
         if out_c and out_b:
             kf.x = self._save_x.copy()
             kf.P = self._save_p.copy()
+            if self._gated_t:
+                # a persistent jump is a run of gated samples consistent with each other
+                dtg = t_s - self._gated_t[-1]
+                step = float(np.linalg.norm(z - self._gated_z[-1]))
+                if step > cfg.gate_speed_m_s * dtg + cfg.gate_sigma * cfg.meas_noise_m * 1.5:
+                    self.gated_run = 0
+                    self._gated_t.clear()
+                    self._gated_z.clear()
             self.gated_run += 1
             self._gated_t.append(t_s)
             self._gated_z.append(z.copy())
@@ -237,19 +245,21 @@ class Track:
             self.gated_run = 0
             self._gated_t.clear()
             self._gated_z.clear()
+        man_c = d2_c > cfg.maneuver_d2
+        man_b = d2_b > cfg.maneuver_d2
         # right after an onset the filters are still catching up (the onset sample saw only
-        # part of the motion): a lower threshold keeps re-opening the velocity
-        thr = cfg.onset_follow_d2 if self._since_onset < cfg.onset_follow_samples else (
-            cfg.maneuver_d2)
+        # part of the motion): a lower threshold re-opens the velocity, without restarting
+        # the window
+        follow = self._since_onset < cfg.onset_follow_samples
         self._since_onset += 1
-        man_c = d2_c > thr
-        man_b = d2_b > thr
-        if man_c or man_b:
+        infl_c = man_c or (follow and d2_c > cfg.onset_follow_d2)
+        infl_b = man_b or (follow and d2_b > cfg.onset_follow_d2)
+        if infl_c or infl_b:
             # manoeuvre: that filter forgets its velocity before this step
             kf.x = self._save_x.copy()
             kf.P = self._save_p.copy()
             vinf = cfg.onset_vel_std_m_s**2
-            for k, hit in ((3, man_c), (9, man_b)):
+            for k, hit in ((3, infl_c), (9, infl_b)):
                 if hit:
                     kf.P[k, k] += vinf
                     kf.P[k + 1, k + 1] += vinf
@@ -292,9 +302,13 @@ class Track:
             speed = float(np.linalg.norm(vel))
             if speed > cfg.gate_speed_m_s:
                 vel *= cfg.gate_speed_m_s / speed
-        self._set_state(z, vel, cfg.init_vel_std_m_s)
-        self._onset_from_rest = False
-        self._window_from_onset = False
+        # a run that moves fast (a throw seen through a dropout) restarts like an onset
+        moving = float(np.linalg.norm(vel)) > cfg.release_speed_m_s
+        self._set_state(z, vel, cfg.onset_vel_std_m_s if moving else cfg.init_vel_std_m_s)
+        self._onset_from_rest = moving and self.motion_class is MotionClass.STATIC and (
+            self.samples > cfg.window_m + 1)
+        self._window_from_onset = moving
+        self._since_onset = 0 if moving else 1 << 30
         logger.info("track %d: re-initialised after %d gated samples", self.obstacle_id,
                     self.gated_run)
         self.gated_run = 0
@@ -381,7 +395,8 @@ class Track:
                 # (no new onset) at a throwing speed is taken as a throw; the window
                 # (with the hysteresis) decides from there
                 new = MotionClass.PROJECTILE
-            if self.radius_latched_m is None:
+            if self.radius_latched_m is None and len(h) == h.maxlen:
+                # latched at the first full-window classification: never flips mid-flight
                 self.radius_latched_m = cfg.radius_by_class.get(new.value,
                                                                cfg.default_radius_m)
         if new is not prev:
