@@ -240,57 +240,61 @@ def projectile_positions(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel
                          ) -> tuple[np.ndarray, float | None, float]:
     """Forward projectile positions (n, 3) at ascending ``tau >= 0`` with floor bounces.
 
-    The positions-only twin of ``projectile_states`` for the horizon. Returns the
-    positions, the offset of the first bounce (None if none) and the normal speed at it.
+    The positions-only twin of ``projectile_states`` for the horizon: the bounce chain is
+    found with scalar math, then all positions are evaluated in one vectorised pass.
+    Returns the positions, the offset of the first bounce (None if none) and the normal
+    speed at it. ``coef`` may carry precomputed ``phi_psi(tau, drag)``.
     """
     tau = np.asarray(tau, dtype=float)
-    n = tau.shape[0]
-    out = np.empty((n, 3))
     g, plane = model.gravity_m_s2, model.plane_z_m
     drag = np.asarray(model.drag_per_s, dtype=float)
     x = np.array(x0, dtype=float)
     first: float | None = None
     vz_first = 0.0
-    resting = False
     if x[2] < plane:
         x[2] = plane
         if x[5] < 0.0:
             first, vz_first = 0.0, -float(x[5])
             x = _reflect(x, model, False)
-    if x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s:
-        resting = True
-    t_off = 0.0
-    start = 0
-    for _ in range(model.max_bounces + 1):
-        if start >= n:
+    resting = x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s
+    if not resting and first is None:
+        _, phi, psi = coef if coef is not None else phi_psi(tau, drag)
+        out = x[:3] + phi * x[3:]
+        out[:, 2] -= g * psi[:, 2]
+        if out[:, 2].min() >= plane - _EPS_Z:
+            return out, None, 0.0
+    # bounce chain: segment start offsets and states; resting segments have no gravity
+    t_end = float(tau[-1])
+    seg_t, seg_x, seg_g = [0.0], [x], [0.0 if resting else 1.0]
+    t = 0.0
+    while not resting and len(seg_t) <= model.max_bounces + 1:
+        z_end, _ = _z_and_vz(t_end - t, float(x[2]), float(x[5]), float(drag[2]), g)
+        if z_end >= plane:
             break
-        _, phi, psi = (coef if coef is not None and start == 0 and t_off == 0.0
-                       else phi_psi(tau[start:] - t_off, drag))
-        seg = out[start:]
-        if resting:
-            seg[:] = x[:3] + phi * x[3:] * (1.0, 1.0, 0.0)
-            seg[:, 2] = plane
-            return out, first, vz_first
-        seg[:] = x[:3] + phi * x[3:]
-        seg[:, 2] -= g * psi[:, 2]
-        below = np.flatnonzero(seg[:, 2] < plane - _EPS_Z)
-        if below.size == 0:
-            return out, first, vz_first
-        i = int(below[0])
-        a = float(tau[start + i - 1] - t_off) if i > 0 else 0.0
-        tc = contact_time(x, a, float(tau[start + i] - t_off), model)
+        tc = contact_time(x, 0.0, t_end - t, model)
         xc = free_flight_one(x, tc, g, model.drag_per_s)
         if first is None:
-            first, vz_first = t_off + tc, abs(float(xc[5]))
+            first, vz_first = t + tc, abs(float(xc[5]))
         x = _reflect(xc, model, False)
-        t_off += tc
-        start += i
-        if abs(x[5]) < model.rest_speed_m_s:
-            resting = True
-    if start < n:
-        _, phi, _ = phi_psi(tau[start:] - t_off, drag)
-        out[start:] = x[:3] + phi * x[3:] * (1.0, 1.0, 0.0)
-        out[start:, 2] = plane
+        t += tc
+        resting = abs(x[5]) < model.rest_speed_m_s
+        if resting:
+            x[5] = 0.0
+        seg_t.append(t)
+        seg_x.append(x)
+        seg_g.append(0.0 if resting else 1.0)
+    if len(seg_t) > model.max_bounces + 1 and not resting:
+        seg_x[-1] = seg_x[-1].copy()
+        seg_x[-1][5] = 0.0
+        seg_g[-1] = 0.0
+    st = np.asarray(seg_t)
+    sx = np.asarray(seg_x)
+    idx = np.searchsorted(st, tau, side="right") - 1
+    _, phi, psi = phi_psi(tau - st[idx], drag)
+    x_s = sx[idx]
+    out = x_s[:, :3] + phi * x_s[:, 3:]
+    out[:, 2] -= (g * np.asarray(seg_g)[idx]) * psi[:, 2]
+    np.maximum(out[:, 2], plane, out=out[:, 2])
     return out, first, vz_first
 
 

@@ -28,6 +28,7 @@ from perception.classes import (
     drag_transition,
     horizon_covariance_terms,
     phi_psi,
+    phi_psi_scalar,
     projectile_at,
     projectile_one,
     projectile_positions,
@@ -56,12 +57,48 @@ class ModelCache:
         self.r_s = cfg.safety_radius_max_m * np.arange(n + 1) / n
         f_cv = cv_transition(cfg.ts_s)
         phi, q = horizon_covariance_terms(f_cv, white_noise_q(cfg.ts_s, self.var_cv), n)
-        self.phi_cv_pos, self.q_cv_pos = phi[:, :3, :].copy(), q[:, :3, :3].copy()
+        self.w_cv, self.q_cv_pos = _cov_weights(phi), q[:, :3, :3].reshape(n + 1, 9).copy()
         f_b, _ = drag_transition(cfg.ts_s, self.drag, cfg.gravity_m_s2)
         phi, q = horizon_covariance_terms(f_b, white_noise_q(cfg.ts_s, self.var_bal), n)
-        self.phi_b_pos, self.q_b_pos = phi[:, :3, :].copy(), q[:, :3, :3].copy()
+        self.w_b, self.q_b_pos = _cov_weights(phi), q[:, :3, :3].reshape(n + 1, 9).copy()
         self.u_gravity = np.array([0.0, 0.0, -cfg.gravity_m_s2])
         self.coef_h = phi_psi(self.tau_h, self.drag)
+        self.drag_t = tuple(float(v) for v in self.drag)
+        # flat indices into the stacked 12x12 F, 12x3 B and 12x12 Q
+        r3 = np.arange(3)
+        self.f_idx = np.concatenate([r3 * 12 + r3 + 3, (r3 + 6) * 12 + r3 + 9,
+                                     (r3 + 9) * 12 + r3 + 9])
+        self.b_idx = np.concatenate([(r3 + 6) * 3 + r3, (r3 + 9) * 3 + r3])
+        qi = []
+        for off in (0, 6):
+            pp = (r3 + off) * 12 + r3 + off
+            pv = np.concatenate([(r3 + off) * 12 + r3 + off + 3, (r3 + off + 3) * 12 + r3 + off])
+            vv = (r3 + off + 3) * 12 + r3 + off + 3
+            qi.append((pp, pv, vv))
+        self.q_idx = np.concatenate([qi[0][0], qi[0][1], qi[0][2], qi[1][0], qi[1][1], qi[1][2]])
+
+
+def _cov_weights(phi: np.ndarray) -> np.ndarray:
+    """Weights W (n, 4, 9) with pos_cov_j = sum_k W[j, k] * blocks_k(P) + Q_j.
+
+    For transitions whose position rows are [I, diag(c_j)] (constant velocity: c = t,
+    linear drag: c = phi(t)), the position covariance of step j is
+    Ppp + Ppv diag(c) + diag(c) Pvp + diag(c) Pvv diag(c), element-wise in c.
+    """
+    c = np.einsum("jii->ji", phi[:, :3, 3:])  # (n, 3)
+    ca = np.repeat(c[:, :, None], 3, axis=2).reshape(-1, 9)  # c_a for element (a, b)
+    cb = np.repeat(c[:, None, :], 3, axis=1).reshape(-1, 9)  # c_b
+    w = np.empty((phi.shape[0], 4, 9))
+    w[:, 0] = 1.0  # Ppp
+    w[:, 1] = cb  # Ppv diag(c)
+    w[:, 2] = ca  # diag(c) Pvp
+    w[:, 3] = ca * cb  # diag(c) Pvv diag(c)
+    return w
+
+
+def _pos_cov(w: np.ndarray, p6: np.ndarray, q: np.ndarray) -> np.ndarray:
+    blocks = p6.reshape(2, 3, 2, 3).transpose(0, 2, 1, 3).reshape(4, 9)
+    return (np.einsum("jkm,km->jm", w, blocks) + q).reshape(-1, 3, 3)
 
 
 def inv3(a: np.ndarray) -> np.ndarray:
@@ -177,10 +214,15 @@ class Track:
     def _predict(self, dt: float, x_prev: np.ndarray) -> None:
         c = self.cache
         f, b, q = self._f, self._b, self._q
-        f[:6, :6] = cv_transition(dt, self._fcv6)
-        f[6:, 6:], b[6:] = drag_transition(dt, c.drag, c.cfg.gravity_m_s2, self._fb6, self._b6)
-        q[:6, :6] = white_noise_q(dt, c.var_cv, self._q6)
-        q[6:, 6:] = white_noise_q(dt, c.var_bal, self._q6)
+        # the same matrices as cv_transition, drag_transition and white_noise_q (blocks of
+        # the stacked filter), written with one flat assignment each
+        dec, phi, psi = phi_psi_scalar(dt, c.drag_t)
+        f.flat[c.f_idx] = (dt, dt, dt, *phi, *dec)
+        b.flat[c.b_idx] = (*psi, *phi)
+        d2, d3, d4 = dt * dt, 0.5 * dt**3, 0.25 * dt**4
+        vc, vb = c.var_cv, c.var_bal
+        q.flat[c.q_idx] = ((d4 * vc,) * 3 + (d3 * vc,) * 6 + (d2 * vc,) * 3
+                           + (d4 * vb,) * 3 + (d3 * vb,) * 6 + (d2 * vb,) * 3)
         kf = self.kf
         kf.predict(u=c.u_gravity, B=b, F=f, Q=q)
         plane = self.model.plane_z_m
@@ -430,7 +472,7 @@ class Track:
             if dt_a > 0.0:
                 f, _ = drag_transition(dt_a, c.drag, cfg.gravity_m_s2, self._fb6, self._b6)
                 p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_bal, self._q6)
-            cov = c.phi_b_pos @ p_a @ c.phi_b_pos.transpose(0, 2, 1) + c.q_b_pos
+            cov = _pos_cov(c.w_b, p_a, c.q_b_pos)
             if t_b is not None:
                 after = c.tau_h >= t_b
                 cov[after, 0:2, 2] *= -1.0
@@ -445,7 +487,7 @@ class Track:
             if dt_a > 0.0:
                 f = cv_transition(dt_a, self._fcv6)
                 p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_cv, self._q6)
-            cov = c.phi_cv_pos @ p_a @ c.phi_cv_pos.transpose(0, 2, 1) + c.q_cv_pos
+            cov = _pos_cov(c.w_cv, p_a, c.q_cv_pos)
         else:
             pos = np.repeat(self.kf.x[None, :3], c.tau_h.shape[0], axis=0)
             vel = np.zeros(3)

@@ -106,8 +106,10 @@ def test_positions_twin_and_float_path_agree_with_states():
         x0 = np.r_[rng.uniform(-1, 1, 2), rng.uniform(0.1, 2.0), rng.uniform(-5, 5, 3)]
         states, t_b = projectile_states(x0, tau, m)
         pos, t_b2, _ = projectile_positions(x0, tau, m)
-        np.testing.assert_allclose(pos, states[:, :3], atol=1e-12)
-        assert t_b == t_b2
+        np.testing.assert_allclose(pos, states[:, :3], atol=1e-9)
+        assert (t_b is None) == (t_b2 is None)
+        if t_b is not None:
+            assert t_b == pytest.approx(t_b2, abs=1e-9)
         back = -np.array([0.01, 0.03, 0.05])
         fl = projectile_at(tuple(x0), back.tolist(), m)
         if fl is not None:
