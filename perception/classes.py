@@ -43,10 +43,10 @@ def phi_psi(tau: np.ndarray, drag: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     v(t) = decay v0 + phi c,  p(t) = p0 + phi v0 + psi c, with decay = exp(-B t),
     phi = (1 - exp(-B t)) / B, psi = (t - phi) / B (t and t^2 / 2 when B = 0).
     """
-    tau = np.asarray(tau, dtype=float).reshape(-1, 1)
-    b = np.asarray(drag, dtype=float).reshape(1, 3)
-    if (b > 0.0).all():
-        decay = np.exp(-tau * b)
+    tau = np.asarray(tau, dtype=float)[:, None]
+    b = np.asarray(drag, dtype=float)
+    if b.min() > 0.0:
+        decay = np.exp(tau * -b)
         phi = (1.0 - decay) / b
         return decay, phi, (tau - phi) / b
     nz = b > 0.0
@@ -90,15 +90,20 @@ def free_flight(x0: np.ndarray, tau: np.ndarray, gravity_m_s2: float,
     return out
 
 
+def _flight_floats(x: list[float], dt: float, gravity_m_s2: float,
+                   drag: tuple[float, float, float]) -> list[float]:
+    dec, ph, ps = phi_psi_scalar(dt, drag)
+    return [
+        x[0] + ph[0] * x[3], x[1] + ph[1] * x[4], x[2] + ph[2] * x[5] - ps[2] * gravity_m_s2,
+        dec[0] * x[3], dec[1] * x[4], dec[2] * x[5] - ph[2] * gravity_m_s2,
+    ]
+
+
 def free_flight_one(x0: np.ndarray, dt: float, gravity_m_s2: float,
                     drag: tuple[float, float, float]) -> np.ndarray:
     """``free_flight`` for a single offset."""
-    dec, ph, ps = phi_psi_scalar(dt, drag)
-    x = [float(v) for v in x0]
-    return np.array([
-        x[0] + ph[0] * x[3], x[1] + ph[1] * x[4], x[2] + ph[2] * x[5] - ps[2] * gravity_m_s2,
-        dec[0] * x[3], dec[1] * x[4], dec[2] * x[5] - ph[2] * gravity_m_s2,
-    ])
+    return np.array(_flight_floats(x0.tolist() if isinstance(x0, np.ndarray) else list(x0),
+                                   dt, gravity_m_s2, drag))
 
 
 def static_states(x0: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -126,14 +131,22 @@ def _z_and_vz(t: float, z0: float, vz0: float, b: float, g: float) -> tuple[floa
     return z0 + vz0 * t - 0.5 * g * t * t, vz0 - g * t
 
 
-def contact_time(x0: np.ndarray, a: float, c: float, model: ProjectileModel) -> float:
+def contact_time(x0: np.ndarray | list[float], a: float, c: float,
+                 model: ProjectileModel) -> float:
     """Offset in [a, c] (either order) where free flight from x0 meets the bounce plane.
 
     Requires z(a) >= plane > z(c); safeguarded Newton on the exact solution.
     """
     z0, vz0 = float(x0[2]), float(x0[5])
     b, g, plane = float(model.drag_per_s[2]), model.gravity_m_s2, model.plane_z_m
+    # start from the drag-free root on the side of c
+    disc = vz0 * vz0 + 2.0 * g * (z0 - plane)
     t = c
+    if disc >= 0.0:
+        r = (vz0 + math.sqrt(disc)) / g if c > a else (vz0 - math.sqrt(disc)) / g
+        lo, hi = (a, c) if a < c else (c, a)
+        if lo < r < hi:
+            t = r
     for _ in range(40):
         z, vz = _z_and_vz(t, z0, vz0, b, g)
         f = z - plane
@@ -258,34 +271,40 @@ def projectile_positions(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel
             x = _reflect(x, model, False)
     resting = x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s
     if not resting and first is None:
-        _, phi, psi = coef if coef is not None else phi_psi(tau, drag)
-        out = x[:3] + phi * x[3:]
-        out[:, 2] -= g * psi[:, 2]
-        if out[:, 2].min() >= plane - _EPS_Z:
+        # z is concave in time: no contact if it is still above the plane at the end
+        z_end, _ = _z_and_vz(float(tau[-1]), float(x[2]), float(x[5]), float(drag[2]), g)
+        if z_end >= plane:
+            _, phi, psi = coef if coef is not None else phi_psi(tau, drag)
+            out = x[:3] + phi * x[3:]
+            out[:, 2] -= g * psi[:, 2]
             return out, None, 0.0
-    # bounce chain: segment start offsets and states; resting segments have no gravity
+    # bounce chain with plain floats: segment start offsets and states; resting segments
+    # carry no gravity
     t_end = float(tau[-1])
-    seg_t, seg_x, seg_g = [0.0], [x], [0.0 if resting else 1.0]
+    xs = x.tolist()
+    seg_t, seg_x, seg_g = [0.0], [xs], [0.0 if resting else 1.0]
     t = 0.0
+    bz = float(drag[2])
+    drag_t = model.drag_per_s
+    en, et = model.restitution, model.restitution_tangential
     while not resting and len(seg_t) <= model.max_bounces + 1:
-        z_end, _ = _z_and_vz(t_end - t, float(x[2]), float(x[5]), float(drag[2]), g)
+        z_end, _ = _z_and_vz(t_end - t, xs[2], xs[5], bz, g)
         if z_end >= plane:
             break
-        tc = contact_time(x, 0.0, t_end - t, model)
-        xc = free_flight_one(x, tc, g, model.drag_per_s)
+        tc = contact_time(xs, 0.0, t_end - t, model)
+        xc = _flight_floats(xs, tc, g, drag_t)
         if first is None:
-            first, vz_first = t + tc, abs(float(xc[5]))
-        x = _reflect(xc, model, False)
+            first, vz_first = t + tc, abs(xc[5])
+        xs = [xc[0], xc[1], plane, xc[3] * et, xc[4] * et, -xc[5] * en]
         t += tc
-        resting = abs(x[5]) < model.rest_speed_m_s
+        resting = abs(xs[5]) < model.rest_speed_m_s
         if resting:
-            x[5] = 0.0
+            xs[5] = 0.0
         seg_t.append(t)
-        seg_x.append(x)
+        seg_x.append(xs)
         seg_g.append(0.0 if resting else 1.0)
     if len(seg_t) > model.max_bounces + 1 and not resting:
-        seg_x[-1] = seg_x[-1].copy()
-        seg_x[-1][5] = 0.0
+        seg_x[-1] = [*seg_x[-1][:5], 0.0]
         seg_g[-1] = 0.0
     st = np.asarray(seg_t)
     sx = np.asarray(seg_x)

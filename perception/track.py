@@ -101,29 +101,32 @@ def _pos_cov(w: np.ndarray, p6: np.ndarray, q: np.ndarray) -> np.ndarray:
     return (np.einsum("jkm,km->jm", w, blocks) + q).reshape(-1, 3, 3)
 
 
-def inv3(a: np.ndarray) -> np.ndarray:
-    """Inverse of a 3x3 matrix by cofactors (filterpy's ``inv`` hook; S is tiny)."""
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
+def _inv3_rows(a: list[list[float]]) -> list[list[float]] | None:
+    """Rows of the inverse of a 3x3 matrix by cofactors (None if singular)."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a
     c00 = a11 * a22 - a12 * a21
     c01 = a12 * a20 - a10 * a22
     c02 = a10 * a21 - a11 * a20
     det = a00 * c00 + a01 * c01 + a02 * c02
     if det == 0.0 or not math.isfinite(det):
-        return np.linalg.inv(a)
+        return None
     r = 1.0 / det
-    return np.array([
+    return [
         [c00 * r, (a02 * a21 - a01 * a22) * r, (a01 * a12 - a02 * a11) * r],
         [c01 * r, (a00 * a22 - a02 * a20) * r, (a02 * a10 - a00 * a12) * r],
         [c02 * r, (a01 * a20 - a00 * a21) * r, (a00 * a11 - a01 * a10) * r],
-    ])
+    ]
 
 
 def inv_blocks(a: np.ndarray) -> np.ndarray:
     """Inverse of the block-diagonal 6x6 innovation covariance (filterpy's ``inv`` hook)."""
-    out = np.zeros((6, 6))
-    out[:3, :3] = inv3(a[:3, :3])
-    out[3:, 3:] = inv3(a[3:, 3:])
-    return out
+    rows = a.tolist()
+    top = _inv3_rows([r[:3] for r in rows[:3]])
+    bot = _inv3_rows([r[3:] for r in rows[3:]])
+    if top is None or bot is None:
+        return np.linalg.inv(a)
+    z = [0.0, 0.0, 0.0]
+    return np.array([t + z for t in top] + [z + b for b in bot])
 
 
 class Track:
@@ -160,7 +163,6 @@ class Track:
         self._f = np.eye(12)
         self._b = np.zeros((12, 3))
         self._q = np.zeros((12, 12))
-        self._z2 = np.zeros(6)
         self._fcv6 = np.eye(6)
         self._fb6 = np.eye(6)
         self._q6 = np.zeros((6, 6))
@@ -307,10 +309,7 @@ class Track:
                     kf.P[k + 1, k + 1] += vinf
                     kf.P[k + 2, k + 2] += vinf
             self._predict(dt, self._save_x)
-        z2 = self._z2
-        z2[:3] = z
-        z2[3:] = z
-        kf.update(z2)
+        kf.update(np.concatenate((z, z)))
         self.t_last_s = t_s
         self.samples += 1
         event = None

@@ -129,21 +129,22 @@ class Tracker:
 
     @staticmethod
     def _validate(meas: object) -> str | None:
-        if not isinstance(meas, Measurement):
+        if type(meas) is not Measurement and not isinstance(meas, Measurement):
             return "bad_type"
         oid = meas.obstacle_id
-        if isinstance(oid, bool) or not isinstance(oid, Integral):
+        if type(oid) is not int and (isinstance(oid, bool) or not isinstance(oid, Integral)):
             return "bad_id"
         t = meas.t_s
-        if isinstance(t, bool) or not isinstance(t, Real):
+        if type(t) is not float and (isinstance(t, bool) or not isinstance(t, Real)):
             return "bad_time"
-        if not math.isfinite(float(t)):
+        if not math.isfinite(t):
             return "non_finite_time"
         pos = meas.pos_m
         if not isinstance(pos, np.ndarray) or pos.dtype.kind != "f":
             return "bad_position_type"
         if pos.shape != (3,):
             return "bad_shape"
-        if not np.isfinite(pos).all():
+        x, y, z = pos.tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return "non_finite_position"
         return None
