@@ -8,7 +8,8 @@ Seeded synthetic tracks (``perception.synthetic``: quadratic-drag truth, irregul
   (changes away from a right class) and class changes;
 * ``prediction_error_m[name]``: error of the predicted position 0.5 s, 1 s and 2 s ahead
   against the truth, median and max over samples after the first M (ball tracks: from
-  release on, while the truth lasts);
+  release on, while the truth lasts), and the max once M samples have passed since the
+  release (or the track start): ``max_settled``;
 * ``timing_ms``: update + classify + predict per track and per frame for 1 and 8 tracks
   (one frame = one sample of every track, then one ``predict`` of all), median and p99;
 * ``tracker``: gated / re-initialised counts.
@@ -20,6 +21,7 @@ import argparse
 import itertools
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -42,6 +44,8 @@ def run_track(tr: SyntheticTrack, cfg: TrackerConfig) -> dict:
     m = cfg.window_m
     classes: list[MotionClass | None] = []
     errs: dict[float, list[float]] = {h: [] for h in HORIZONS_S}
+    settled: dict[float, list[float]] = {h: [] for h in HORIZONS_S}
+    since = 0  # samples since release (ball tracks) or since the track started
     steps = {h: round(h / cfg.ts_s) for h in HORIZONS_S}
     for t, p in zip(tr.t_s, tr.pos_m, strict=True):
         trk.update(Measurement(tr.obstacle_id, float(t), p))
@@ -51,13 +55,17 @@ def run_track(tr: SyntheticTrack, cfg: TrackerConfig) -> dict:
             continue
         if tr.release_s is not None and t < tr.release_s:
             continue
+        since += 1
         preds = trk.predict(float(t))
         if not preds:
             continue
         for h in HORIZONS_S:
             if t + h <= tr.t_end_s and steps[h] <= cfg.horizon_steps:
                 truth = tr.truth_at(t + h)
-                errs[h].append(float(np.linalg.norm(preds[0].pos_m[steps[h]] - truth)))
+                e = float(np.linalg.norm(preds[0].pos_m[steps[h]] - truth))
+                errs[h].append(e)
+                if since > m:
+                    settled[h].append(e)
     right = [c is lab for c, lab in zip(classes, tr.labels, strict=True)]
     scored = right[m:]
     # a flip: the class leaves the right one while the true class stays the same
@@ -82,8 +90,10 @@ def run_track(tr: SyntheticTrack, cfg: TrackerConfig) -> dict:
     pe = {}
     for h in HORIZONS_S:
         e = np.asarray(errs[h])
+        es = np.asarray(settled[h])
         pe[f"{h:g}s"] = ({"median": round(float(np.median(e)), 4),
-                          "max": round(float(e.max()), 4), "n": int(e.size)}
+                          "max": round(float(e.max()), 4), "n": int(e.size),
+                          "max_settled": round(float(es.max()), 4) if es.size else None}
                          if e.size else None)
     st = trk.stats
     return {"class": out, "pred": pe,
@@ -92,23 +102,30 @@ def run_track(tr: SyntheticTrack, cfg: TrackerConfig) -> dict:
 
 
 def timing(cfg: TrackerConfig, n_tracks: int, seed: int, repeats: int) -> dict:
-    """Per-frame and per-track time of update + classify + predict, in ms."""
+    """Per-frame and per-track time of update + classify + predict, in ms.
+
+    One frame = one sample of each of ``n_tracks`` tracks, then one ``predict`` of all.
+    With one track each synthetic kind is timed on its own; with 8 the kinds are mixed.
+    """
     per_frame: list[float] = []
     for r in range(repeats):
         base = all_tracks(seed + 10 * r)
-        tracks = [base[k % len(base)] for k in range(n_tracks)]
-        n = min(len(tr.t_s) for tr in tracks)
-        trk = Tracker(cfg)
-        for i in range(n):
-            t_frame = max(float(tr.t_s[i]) for tr in tracks)
-            ms = [Measurement(200 + k, float(tr.t_s[i]), tr.pos_m[i])
-                  for k, tr in enumerate(tracks)]
-            t0 = time.perf_counter()
-            for meas in ms:
-                trk.update(meas)
-            trk.predict(t_frame)
-            per_frame.append((time.perf_counter() - t0) * 1e3)
-    a = np.asarray(per_frame[n_tracks:])  # drop the creation frame
+        groups = ([[tr] for tr in base] if n_tracks == 1
+                  else [[base[k % len(base)] for k in range(n_tracks)]])
+        for tracks in groups:
+            n = min(len(tr.t_s) for tr in tracks)
+            frames = [[Measurement(200 + k, float(tr.t_s[i]), tr.pos_m[i])
+                       for k, tr in enumerate(tracks)] for i in range(n)]
+            trk = Tracker(cfg)
+            for i, ms in enumerate(frames):
+                t_frame = max(m.t_s for m in ms)
+                t0 = time.perf_counter()
+                for meas in ms:
+                    trk.update(meas)
+                trk.predict(t_frame)
+                if i > 0:  # the first frame creates the tracks
+                    per_frame.append((time.perf_counter() - t0) * 1e3)
+    a = np.asarray(per_frame)
     return {
         "frames": int(a.size),
         "frame_ms": {"median": round(float(np.median(a)), 4),
@@ -116,6 +133,18 @@ def timing(cfg: TrackerConfig, n_tracks: int, seed: int, repeats: int) -> dict:
         "per_track_ms": {"median": round(float(np.median(a)) / n_tracks, 4),
                          "p99": round(float(np.percentile(a, 99)) / n_tracks, 4)},
     }
+
+
+def machine_reference_us() -> float:
+    """Time of one 6x6 numpy matmul on this machine (context for the timings)."""
+    a = np.eye(6)
+    best = math.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(2000):
+            a @ a
+        best = min(best, (time.perf_counter() - t0) / 2000)
+    return round(best * 1e6, 3)
 
 
 def run(seeds: int = 20, seed: int = 0, timing_repeats: int = 5,
@@ -155,8 +184,10 @@ def run(seeds: int = 20, seed: int = 0, timing_repeats: int = 5,
             for h in (f"{h:g}s" for h in HORIZONS_S):
                 vals = [r["pred"][h] for r in rs if r["pred"][h] is not None]
                 if vals:
+                    st = [v["max_settled"] for v in vals if v["max_settled"] is not None]
                     pe[h] = {"median": round(float(np.median([v["median"] for v in vals])), 4),
-                             "max": round(float(np.max([v["max"] for v in vals])), 4)}
+                             "max": round(float(np.max([v["max"] for v in vals])), 4),
+                             "max_settled": round(float(np.max(st)), 4) if st else None}
             prediction[name] = pe
         tracker[name] = {k: int(sum(r["tracker"][k] for r in rs))
                          for k in ("gated", "reinitialised", "motion_onsets")}
@@ -170,7 +201,8 @@ def run(seeds: int = 20, seed: int = 0, timing_repeats: int = 5,
         "prediction_error_m": prediction,
         "timing_ms": {"tracks_1": timing(cfg, 1, seed, timing_repeats),
                       "tracks_8": timing(cfg, 8, seed, timing_repeats),
-                      "target_per_track_ms": 0.2},
+                      "target_per_track_ms": 0.2,
+                      "numpy_matmul_6x6_us": machine_reference_us()},
         "tracker": tracker,
     }
 

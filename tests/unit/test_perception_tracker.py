@@ -207,3 +207,16 @@ def test_radius_latched_at_first_classification():
     for i, _, _ in feed(trk, tr):
         radii.add(trk.predict(float(tr.t_s[i]))[0].radius_m)
     assert radii == {0.3}
+
+
+def test_predict_at_or_before_the_last_sample_and_bad_time():
+    trk = Tracker()
+    for k in range(30):
+        trk.update(Measurement(2, 0.02 * k, np.array([1.0 * 0.02 * k, 0.0, 1.0])))
+    t_last = 0.02 * 29
+    p_now = trk.predict(t_last)[0]
+    p_before = trk.predict(t_last - 0.01)[0]
+    np.testing.assert_allclose(p_before.pos_m[0], p_now.pos_m[0] - [0.01 * 1.0, 0.0, 0.0],
+                               atol=0.01)
+    with pytest.raises(ValueError, match="t_s"):
+        trk.predict(float("nan"))
