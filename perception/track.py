@@ -76,6 +76,8 @@ class ModelCache:
             vv = (r3 + off + 3) * 12 + r3 + off + 3
             qi.append((pp, pv, vv))
         self.q_idx = np.concatenate([qi[0][0], qi[0][1], qi[0][2], qi[1][0], qi[1][1], qi[1][2]])
+        self.s_idx = np.array([(r + o) * 12 + c + o for o in (0, 6) for r in range(3)
+                               for c in range(3)])
 
 
 def _cov_weights(phi: np.ndarray) -> np.ndarray:
@@ -236,25 +238,37 @@ class Track:
                 kf.P[6:, 6:] = j @ kf.P[6:, 6:] @ j.T
                 kf.P[11, 11] += (c.cfg.restitution_std * x_prev[11]) ** 2
 
-    def _innovation(self, k: int, z: np.ndarray, dt: float) -> tuple[bool, float]:
-        """(outside the gate, squared Mahalanobis distance) of z against a prior block."""
+    def _innovations(self, z: np.ndarray, dt: float) -> tuple[bool, float, bool, float]:
+        """Gate test and squared Mahalanobis distance of z against both priors.
+
+        Returns (outside_cv, d2_cv, outside_projectile, d2_projectile).
+        """
         cfg = self.cache.cfg
         kf = self.kf
-        y0, y1, y2 = (z - kf.x[k:k + 3]).tolist()
-        (s00, s01, s02), (s10, s11, s12), (s20, s21, s22) = (
-            kf.P[k:k + 3, k:k + 3] + self.cache.R).tolist()
-        allow = min(cfg.gate_speed_m_s * dt, cfg.gate_max_m) + cfg.gate_sigma * math.sqrt(
-            max(s00, s11, s22))
-        dist = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-        c00 = s11 * s22 - s12 * s21
-        c01 = s12 * s20 - s10 * s22
-        c02 = s10 * s21 - s11 * s20
-        det = s00 * c00 + s01 * c01 + s02 * c02
-        # y^T adj(S) y / det(S)
-        q = (y0 * (c00 * y0 + (s02 * s21 - s01 * s22) * y1 + (s01 * s12 - s02 * s11) * y2)
-             + y1 * (c01 * y0 + (s00 * s22 - s02 * s20) * y1 + (s02 * s10 - s00 * s12) * y2)
-             + y2 * (c02 * y0 + (s01 * s20 - s00 * s21) * y1 + (s00 * s11 - s01 * s10) * y2))
-        return dist > allow, q / det if det > 0.0 else math.inf
+        x = kf.x.tolist()
+        zx, zy, zz = z.tolist()
+        blocks = kf.P.ravel()[self.cache.s_idx].tolist()  # the two 3x3 position blocks
+        r = cfg.meas_noise_m**2
+        allow0 = min(cfg.gate_speed_m_s * dt, cfg.gate_max_m)
+        out = []
+        for k in (0, 1):
+            y0, y1, y2 = zx - x[6 * k], zy - x[6 * k + 1], zz - x[6 * k + 2]
+            s00, s01, s02, s10, s11, s12, s20, s21, s22 = blocks[9 * k:9 * k + 9]
+            s00 += r
+            s11 += r
+            s22 += r
+            allow = allow0 + cfg.gate_sigma * math.sqrt(max(s00, s11, s22))
+            c00 = s11 * s22 - s12 * s21
+            c01 = s12 * s20 - s10 * s22
+            c02 = s10 * s21 - s11 * s20
+            det = s00 * c00 + s01 * c01 + s02 * c02
+            # y^T adj(S) y / det(S)
+            q = (y0 * (c00 * y0 + (s02 * s21 - s01 * s22) * y1 + (s01 * s12 - s02 * s11) * y2)
+                 + y1 * (c01 * y0 + (s00 * s22 - s02 * s20) * y1 + (s02 * s10 - s00 * s12) * y2)
+                 + y2 * (c02 * y0 + (s01 * s20 - s00 * s21) * y1 + (s00 * s11 - s01 * s10) * y2))
+            out.append(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2) > allow)
+            out.append(q / det if det > 0.0 else math.inf)
+        return out[0], out[1], out[2], out[3]
 
     def update(self, t_s: float, z: np.ndarray) -> tuple[bool, str | None, str | None]:
         """Fuse one sample (t_s > t_last_s). Returns (accepted, reason, event)."""
@@ -264,8 +278,7 @@ class Track:
         np.copyto(self._save_x, kf.x)
         np.copyto(self._save_p, kf.P)
         self._predict(dt, self._save_x)
-        out_c, d2_c = self._innovation(0, z, dt)
-        out_b, d2_b = self._innovation(6, z, dt)
+        out_c, d2_c, out_b, d2_b = self._innovations(z, dt)
         if out_c and out_b:
             kf.x = self._save_x.copy()
             kf.P = self._save_p.copy()
@@ -389,16 +402,19 @@ class Track:
             proj = projectile_states(self.kf.x[6:], np.array(taus), self.model)[0].tolist()
         sq = math.sqrt
         e_s = e_l = e_p = 0.0
+        span = 0.0
         for (_, (zx, zy, zz), (ax, ay, az), (bx, by, bz), w), tau, xp in zip(
                 past, taus, proj, strict=True):
             e_s += sq((zx - pcx) ** 2 + (zy - pcy) ** 2 + (zz - pcz) ** 2)
             e_l += sq((zx - pcx - vcx * tau) ** 2 + (zy - pcy - vcy * tau) ** 2
                       + (zz - pcz - vcz * tau) ** 2)
             e_p += sq((zx - xp[0]) ** 2 + (zy - xp[1]) ** 2 + (zz - xp[2]) ** 2)
+            span += w - tau
             if w > 0.0:
                 e_s += w * sq(ax * ax + ay * ay + az * az)
                 e_l += w * sq((ax - vcx) ** 2 + (ay - vcy) ** 2 + (az - vcz) ** 2)
                 e_p += w * sq((bx - xp[3]) ** 2 + (by - xp[4]) ** 2 + (bz - xp[5]) ** 2)
+        self._span = span
         return {"static": e_s, "linear": e_l, "projectile": e_p}
 
     def _classify(self) -> None:
@@ -408,28 +424,31 @@ class Track:
         errs = self.window_errors()
         self.class_errors = errs
         x = self.kf.x
+        vx, vy, vz = self._hist[-1][2]
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if not errs:
             # a single sample since (re)start or onset: nothing to compare yet
-            speed = math.sqrt(float(x[3:6] @ x[3:6]))
             new = prev
             if (self._window_from_onset and speed > cfg.static_speed_m_s
                     and prev is MotionClass.STATIC):
                 new = MotionClass.LINEAR
         else:
-            t_now = h[-1][0]
-            span = sum(t_now - r[0] + r[4] for r in list(h)[:-1])  # sum |tau_j| + w_j
+            span = self._span  # sum over past samples of |tau_j| + w_j
             # linear contains static: static wins unless linear explains the window better
             # than an object moving at static_speed_m_s would
             scores = (errs["static"] - cfg.static_speed_m_s * span, errs["linear"],
                       errs["projectile"])
-            best = min(range(3), key=lambda i: (scores[i], i))
+            best = 0
+            if scores[1] < scores[best]:
+                best = 1
+            if scores[2] < scores[best]:
+                best = 2
             new = _ORDER[best]
             if new is not prev and cfg.switch_margin > 0.0:
                 # hysteresis: leave the current class only for a clearly better one
                 cur = scores[_ORDER.index(prev)]
                 if scores[best] + cfg.switch_margin * (len(h) - 1) >= cur:
                     new = prev
-            speed = math.sqrt(float(x[3:6] @ x[3:6]))
             if (len(h) == 2 and self._onset_from_rest and speed > cfg.release_speed_m_s
                     and x[2] > self.model.plane_z_m):
                 # prior of a release: an onset from rest that the next sample confirms
