@@ -59,6 +59,12 @@ def phi_psi(tau: np.ndarray, drag: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
 
 def phi_psi_scalar(dt: float, drag: tuple[float, float, float]) -> tuple[tuple, tuple, tuple]:
     """``phi_psi`` for one offset with plain floats (no array allocation)."""
+    b0, b1, b2 = drag
+    if b0 == b1 == b2 and b0 > 0.0:
+        e = math.exp(-b0 * dt)
+        f = -math.expm1(-b0 * dt) / b0
+        p = (dt - f) / b0
+        return (e, e, e), (f, f, f), (p, p, p)
     dec, ph, ps = [], [], []
     for b in drag:
         if b > 0.0:

@@ -63,6 +63,7 @@ class ModelCache:
         self.w_b, self.q_b_pos = _cov_weights(phi), q[:, :3, :3].reshape(n + 1, 9).copy()
         self.u_gravity = np.array([0.0, 0.0, -cfg.gravity_m_s2])
         self.coef_h = phi_psi(self.tau_h, self.drag)
+        self.mirror_z = np.array([[1.0, 1.0, -1.0], [1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
         self.drag_t = tuple(float(v) for v in self.drag)
         # flat indices into the stacked 12x12 F, 12x3 B and 12x12 Q
         r3 = np.arange(3)
@@ -492,10 +493,12 @@ class Track:
                 p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_bal, self._q6)
             cov = _pos_cov(c.w_b, p_a, c.q_b_pos)
             if t_b is not None:
-                after = c.tau_h >= t_b
-                cov[after, 0:2, 2] *= -1.0
-                cov[after, 2, 0:2] *= -1.0
-                cov[after, 2, 2] += (cfg.restitution_std * vz_in * (c.tau_h[after] - t_b)) ** 2
+                # after the bounce z is mirrored (z-x, z-y covariances change sign) and the
+                # restitution uncertainty grows the z variance
+                k = int(np.searchsorted(c.tau_h, t_b))
+                tail = cov[k:]
+                tail *= c.mirror_z
+                tail[:, 2, 2] += ((cfg.restitution_std * vz_in) * (c.tau_h[k:] - t_b)) ** 2
         elif cls is MotionClass.LINEAR:
             x_a = self.kf.x[:6].copy()
             x_a[:3] += dt_a * x_a[3:]
