@@ -108,6 +108,7 @@ def timing(cfg: TrackerConfig, n_tracks: int, seed: int, repeats: int) -> dict:
     With one track each synthetic kind is timed on its own; with 8 the kinds are mixed.
     """
     per_frame: list[float] = []
+    per_kind: dict[str, list[float]] = {}
     for r in range(repeats):
         base = all_tracks(seed + 10 * r)
         groups = ([[tr] for tr in base] if n_tracks == 1
@@ -125,14 +126,20 @@ def timing(cfg: TrackerConfig, n_tracks: int, seed: int, repeats: int) -> dict:
                 trk.predict(t_frame)
                 if i > 0:  # the first frame creates the tracks
                     per_frame.append((time.perf_counter() - t0) * 1e3)
+                    if n_tracks == 1:
+                        per_kind.setdefault(tracks[0].name, []).append(per_frame[-1])
     a = np.asarray(per_frame)
-    return {
+    out = {
         "frames": int(a.size),
         "frame_ms": {"median": round(float(np.median(a)), 4),
                      "p99": round(float(np.percentile(a, 99)), 4)},
         "per_track_ms": {"median": round(float(np.median(a)) / n_tracks, 4),
                          "p99": round(float(np.percentile(a, 99)) / n_tracks, 4)},
     }
+    if per_kind:
+        out["per_kind_median_ms"] = {k: round(float(np.median(v)), 4)
+                                     for k, v in per_kind.items()}
+    return out
 
 
 def machine_reference_us() -> float:
