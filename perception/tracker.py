@@ -10,8 +10,9 @@ from numbers import Integral, Real
 import numpy as np
 
 from perception.config import TrackerConfig
+from perception.kfmath import ModelCache
 from perception.records import Measurement, ObstaclePrediction, TrackerStats, UpdateResult
-from perception.track import ModelCache, Track
+from perception.track import Track
 
 logger = logging.getLogger(__name__)
 

@@ -159,7 +159,8 @@ def test_packaged_default_toml_matches_defaults():
 
 def test_stacked_filter_matrices_are_the_block_functions():
     from perception.classes import cv_transition
-    from perception.track import ModelCache, Track
+    from perception.kfmath import ModelCache
+    from perception.track import Track
 
     cache = ModelCache(TrackerConfig(drag_per_s=(0.1, 0.2, 0.3)))
     track = Track(1, 0.0, np.array([0.0, 0.0, 1.0]), cache)
@@ -181,7 +182,7 @@ def test_stacked_filter_matrices_are_the_block_functions():
 
 def test_horizon_covariance_weights_equal_the_matrix_propagation():
     from perception.classes import cv_transition, horizon_covariance_terms
-    from perception.track import _cov_weights, _pos_cov
+    from perception.kfmath import cov_weights, pos_cov
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(6, 6))
@@ -189,7 +190,7 @@ def test_horizon_covariance_weights_equal_the_matrix_propagation():
     for f in (cv_transition(0.05), drag_transition(0.05, np.array([0.1, 0.2, 0.3]), G)[0]):
         phi, q = horizon_covariance_terms(f, white_noise_q(0.05, 4.0), 40)
         ref = phi[:, :3, :] @ p @ phi[:, :3, :].transpose(0, 2, 1) + q[:, :3, :3]
-        got = _pos_cov(_cov_weights(phi), p, q[:, :3, :3].reshape(41, 9))
+        got = pos_cov(cov_weights(phi), p, q[:, :3, :3].reshape(41, 9))
         np.testing.assert_allclose(got, ref, atol=1e-12)
 
 
