@@ -1,16 +1,27 @@
-"""One obstacle track: two filterpy Kalman filters, gating, class selection, prediction.
+"""One obstacle track: filterpy Kalman filtering, gating, class selection, prediction.
 
-Filters (state [x, y, z, vx, vy, vz], NWU, z up), both updated with every accepted sample:
+Two hypothesis filters on [x, y, z, vx, vy, vz] (NWU, z up), both fed every accepted sample
+(stacked in one filterpy ``KalmanFilter``):
 
-* constant velocity (CV), the reference of the static and linear hypotheses;
+* constant velocity (CV): the reference of the static and linear hypotheses;
 * projectile: exact linear-drag transition with gravity as control input and the floor
-  bounce applied in its prediction, the reference of the projectile hypothesis (a CV
-  filter lags gravity and biases e_traj toward "linear").
+  bounce in its prediction (a CV filter lags gravity and biases e_traj toward "linear").
 
-Classification (eq. 12) back-propagates each hypothesis from the current filtered state to
-the real timestamps of the last M filtered states of its filter (no resampling) and sums
-the position and velocity errors. The window restarts at motion onset (a sample neither
-filter explains), so a throw is judged on post-release samples only.
+Every update uses the real interval since the last accepted sample. A sample outside the
+gate of both filters is refused ("gated"); ``reinit_after`` consecutive, mutually
+consistent gated samples re-initialise the track. A sample with a squared Mahalanobis
+distance above ``maneuver_d2`` re-opens that filter's velocity; when the CV filter cannot
+explain it (and the projectile one cannot either, or the class is not projectile) it is a
+motion onset: the classification window restarts there and the next sample re-opens the
+velocity again (the onset sample saw only part of the motion).
+
+Class selection (eq. 12) at every sample: each hypothesis is back-propagated from its
+filter's current state to the real timestamps of the window's past samples (no
+resampling); e_traj sums the distance to the measured positions (common to all classes)
+and to that filter's past velocities. Static is preferred over linear unless linear is
+better by more than an object at ``static_speed_m_s`` would be; leaving the current class
+needs a margin of ``switch_margin`` per past sample (hysteresis); an onset from rest at a
+throwing speed, confirmed by the next sample, is taken as projectile (release prior).
 """
 
 from __future__ import annotations
