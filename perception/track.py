@@ -356,9 +356,10 @@ class Track:
         else:
             span = self._span  # sum over past samples of |tau_j| + w_j
             # linear contains static: static wins unless linear explains the window better
-            # than an object moving at static_speed_m_s would
-            scores = (errs["static"] - cfg.static_speed_m_s * span, errs["linear"],
-                      errs["projectile"])
+            # than an object moving at static_speed_m_s would, beyond the noise (2 sigma
+            # per past position)
+            allowance = cfg.static_speed_m_s * span + 2.0 * cfg.meas_noise_m * (len(h) - 1)
+            scores = (errs["static"] - allowance, errs["linear"], errs["projectile"])
             best = 0
             if scores[1] < scores[best]:
                 best = 1
