@@ -401,7 +401,8 @@ class Track:
         """Horizon prediction at t_s + j * Ts with the current class."""
         c = self.cache
         cfg = c.cfg
-        dt_a = t_s - self.t_last_s
+        # never extrapolate backwards by more than the timeout (a caller clock error)
+        dt_a = max(t_s - self.t_last_s, -cfg.track_timeout_s)
         cls = self.motion_class
         if cls is MotionClass.PROJECTILE:
             x0 = self.kf.x[6:]

@@ -16,6 +16,8 @@ from perception.track import Track
 
 logger = logging.getLogger(__name__)
 
+_MAX_ABS_POS_M = 1.0e5  # beyond this a coordinate is garbage, not an obstacle
+
 
 class Tracker:
     """Kalman-filter obstacle tracks with trajectory class selection (paper sec. II-E).
@@ -129,7 +131,7 @@ class Tracker:
         return UpdateResult(False, reason, None)
 
     @staticmethod
-    def _validate(meas: object) -> str | None:
+    def _validate(meas: Measurement) -> str | None:
         if type(meas) is not Measurement and not isinstance(meas, Measurement):
             return "bad_type"
         oid = meas.obstacle_id
@@ -148,4 +150,6 @@ class Tracker:
         x, y, z = pos.tolist()
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return "non_finite_position"
+        if max(abs(x), abs(y), abs(z)) > _MAX_ABS_POS_M:
+            return "position_out_of_range"
         return None

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from perception import Measurement, MotionClass, Tracker, TrackerConfig
 from perception import synthetic as syn
@@ -220,3 +222,22 @@ def test_predict_at_or_before_the_last_sample_and_bad_time():
                                atol=0.01)
     with pytest.raises(ValueError, match="t_s"):
         trk.predict(float("nan"))
+
+
+_coord = st.one_of(st.floats(-50, 50), st.sampled_from([math.nan, math.inf, -math.inf, 1e30]))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 3), st.floats(-1.0, 3.0) | st.just(math.nan),
+                          st.lists(_coord, min_size=2, max_size=4)),
+                min_size=1, max_size=60),
+       st.floats(-2.0, 4.0))
+def test_no_input_crashes_the_tracker(samples, t_pred):
+    trk = Tracker()
+    for oid, t, pos in samples:
+        res = trk.update(Measurement(oid, t, np.array(pos)))
+        assert res.accepted or res.reason
+    for p in trk.predict(t_pred):
+        assert np.isfinite(p.pos_m).all() and np.isfinite(p.pos_cov_m2).all()
+        assert np.isfinite(p.clearance_m).all()
+    assert sum(trk.stats.rejected.values()) + trk.stats.accepted == len(samples)
