@@ -346,8 +346,20 @@ def projectile_at(x0: tuple[float, ...], taus: list[float],
     if pz < plane:
         return None
     bx, by, bz = model.drag_per_s
+    iso = bx == by == bz and bx > 0.0
     out = []
     for t in taus:
+        if iso:
+            ez = math.exp(-bz * t)
+            fz = (1.0 - ez) / bz
+            sz = (t - fz) / bz
+            ex = ey = ez
+            fx = fy = fz
+            z = pz + fz * vz - sz * g
+            if z < plane:
+                return None
+            out.append((px + fx * vx, py + fy * vy, z, ex * vx, ey * vy, ez * vz - fz * g))
+            continue
         if bx > 0.0:
             ex = math.exp(-bx * t)
             fx = (1.0 - ex) / bx
