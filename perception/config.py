@@ -79,7 +79,7 @@ class TrackerConfig:
     rest_speed_m_s: float = 0.3
     # class selection
     static_speed_m_s: float = 0.1
-    switch_margin: float = 0.1
+    switch_margin: float = 0.2
     release_speed_m_s: float = 2.0
     # radii and clearance
     default_radius_m: float = 0.4
