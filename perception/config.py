@@ -39,10 +39,13 @@ def _frozen_map(value: Any, name: str, key_type: type) -> Mapping:
 class TrackerConfig:
     """Parameters of the obstacle tracker (frame NWU, z up; SI units).
 
-    Filter: two filterpy Kalman filters per track on [x, y, z, vx, vy, vz], one constant
-    velocity (static and linear hypotheses), one with gravity and linear drag as input and
-    the floor bounce (projectile hypothesis). Process noise is filterpy's piecewise white
-    noise acceleration with the given standard deviations.
+    Filter: two filterpy Kalman filter hypotheses per track on [x, y, z, vx, vy, vz], one
+    constant velocity (static and linear classes), one with gravity and linear drag as
+    input and the floor bounce (projectile class). Process noise is filterpy's piecewise
+    white-noise acceleration with the given standard deviations. ``radius_by_id`` wins over
+    ``radius_by_class`` (latched at the first full-window classification), which wins
+    over ``default_radius_m``; ``cov_inflation_k_sigma > 0`` adds k times the largest
+    predicted position standard deviation to the clearance.
     """
 
     ts_s: float = 0.05
@@ -61,11 +64,13 @@ class TrackerConfig:
     gate_max_m: float = 0.5
     gate_sigma: float = 4.0
     # innovation squared Mahalanobis distance above which a filter treats the sample as a
-    # manoeuvre (velocity covariance reset); both filters at once = motion onset
+    # manoeuvre (velocity covariance reset); the CV filter with the projectile one (or
+    # while not projectile) = motion onset, which restarts the classification window
     maneuver_d2: float = 25.0
     # for the next samples after an onset the velocity re-opens above onset_follow_d2
     onset_follow_d2: float = 0.0
     onset_follow_samples: int = 1
+    # consecutive, mutually consistent gated samples that re-initialise the track
     reinit_after: int = 2
     # physics of the projectile hypothesis
     gravity_m_s2: float = 9.81
@@ -77,7 +82,9 @@ class TrackerConfig:
     restitution_tangential: float = 1.0
     restitution_std: float = 0.1
     rest_speed_m_s: float = 0.3
-    # class selection
+    # class selection: static preferred below static_speed_m_s; leaving the current class
+    # needs switch_margin (m + m/s) per past window sample; an onset from rest faster than
+    # release_speed_m_s (confirmed by the next sample) starts as projectile
     static_speed_m_s: float = 0.1
     switch_margin: float = 0.2
     release_speed_m_s: float = 2.0
