@@ -312,13 +312,13 @@ def projectile_positions(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel
     if len(seg_t) > model.max_bounces + 1 and not resting:
         seg_x[-1] = [*seg_x[-1][:5], 0.0]
         seg_g[-1] = 0.0
-    st = np.asarray(seg_t)
-    sx = np.asarray(seg_x)
-    idx = np.searchsorted(st, tau, side="right") - 1
-    _, phi, psi = phi_psi(tau - st[idx], drag)
-    x_s = sx[idx]
-    out = x_s[:, :3] + phi * x_s[:, 3:]
-    out[:, 2] -= (g * np.asarray(seg_g)[idx]) * psi[:, 2]
+    # one table row per segment: [start offset, state (6), gravity]; one gather per sample
+    table = np.array([[ts, *xs_, gs * g] for ts, xs_, gs in zip(seg_t, seg_x, seg_g,
+                                                              strict=True)])
+    rows = table[np.searchsorted(table[:, 0], tau, side="right") - 1]
+    _, phi, psi = phi_psi(tau - rows[:, 0], drag)
+    out = rows[:, 1:4] + phi * rows[:, 4:7]
+    out[:, 2] -= rows[:, 7] * psi[:, 2]
     np.maximum(out[:, 2], plane, out=out[:, 2])
     return out, first, vz_first
 
