@@ -43,10 +43,10 @@ def phi_psi(tau: np.ndarray, drag: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     v(t) = decay v0 + phi c,  p(t) = p0 + phi v0 + psi c, with decay = exp(-B t),
     phi = (1 - exp(-B t)) / B, psi = (t - phi) / B (t and t^2 / 2 when B = 0).
     """
-    tau = np.asarray(tau, dtype=float).reshape(-1, 1)
-    b = np.asarray(drag, dtype=float).reshape(1, 3)
-    if (b > 0.0).all():
-        decay = np.exp(-tau * b)
+    tau = np.asarray(tau, dtype=float)[:, None]
+    b = np.asarray(drag, dtype=float)
+    if b.min() > 0.0:
+        decay = np.exp(tau * -b)
         phi = (1.0 - decay) / b
         return decay, phi, (tau - phi) / b
     nz = b > 0.0
@@ -59,6 +59,12 @@ def phi_psi(tau: np.ndarray, drag: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
 
 def phi_psi_scalar(dt: float, drag: tuple[float, float, float]) -> tuple[tuple, tuple, tuple]:
     """``phi_psi`` for one offset with plain floats (no array allocation)."""
+    b0, b1, b2 = drag
+    if b0 == b1 == b2 and b0 > 0.0:
+        e = math.exp(-b0 * dt)
+        f = -math.expm1(-b0 * dt) / b0
+        p = (dt - f) / b0
+        return (e, e, e), (f, f, f), (p, p, p)
     dec, ph, ps = [], [], []
     for b in drag:
         if b > 0.0:
@@ -90,15 +96,20 @@ def free_flight(x0: np.ndarray, tau: np.ndarray, gravity_m_s2: float,
     return out
 
 
+def _flight_floats(x: list[float], dt: float, gravity_m_s2: float,
+                   drag: tuple[float, float, float]) -> list[float]:
+    dec, ph, ps = phi_psi_scalar(dt, drag)
+    return [
+        x[0] + ph[0] * x[3], x[1] + ph[1] * x[4], x[2] + ph[2] * x[5] - ps[2] * gravity_m_s2,
+        dec[0] * x[3], dec[1] * x[4], dec[2] * x[5] - ph[2] * gravity_m_s2,
+    ]
+
+
 def free_flight_one(x0: np.ndarray, dt: float, gravity_m_s2: float,
                     drag: tuple[float, float, float]) -> np.ndarray:
     """``free_flight`` for a single offset."""
-    dec, ph, ps = phi_psi_scalar(dt, drag)
-    x = [float(v) for v in x0]
-    return np.array([
-        x[0] + ph[0] * x[3], x[1] + ph[1] * x[4], x[2] + ph[2] * x[5] - ps[2] * gravity_m_s2,
-        dec[0] * x[3], dec[1] * x[4], dec[2] * x[5] - ph[2] * gravity_m_s2,
-    ])
+    return np.array(_flight_floats(x0.tolist() if isinstance(x0, np.ndarray) else list(x0),
+                                   dt, gravity_m_s2, drag))
 
 
 def static_states(x0: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -126,14 +137,22 @@ def _z_and_vz(t: float, z0: float, vz0: float, b: float, g: float) -> tuple[floa
     return z0 + vz0 * t - 0.5 * g * t * t, vz0 - g * t
 
 
-def contact_time(x0: np.ndarray, a: float, c: float, model: ProjectileModel) -> float:
+def contact_time(x0: np.ndarray | list[float], a: float, c: float,
+                 model: ProjectileModel) -> float:
     """Offset in [a, c] (either order) where free flight from x0 meets the bounce plane.
 
     Requires z(a) >= plane > z(c); safeguarded Newton on the exact solution.
     """
     z0, vz0 = float(x0[2]), float(x0[5])
     b, g, plane = float(model.drag_per_s[2]), model.gravity_m_s2, model.plane_z_m
+    # start from the drag-free root on the side of c
+    disc = vz0 * vz0 + 2.0 * g * (z0 - plane)
     t = c
+    if disc >= 0.0:
+        r = (vz0 + math.sqrt(disc)) / g if c > a else (vz0 - math.sqrt(disc)) / g
+        lo, hi = (a, c) if a < c else (c, a)
+        if lo < r < hi:
+            t = r
     for _ in range(40):
         z, vz = _z_and_vz(t, z0, vz0, b, g)
         f = z - plane
@@ -240,57 +259,67 @@ def projectile_positions(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel
                          ) -> tuple[np.ndarray, float | None, float]:
     """Forward projectile positions (n, 3) at ascending ``tau >= 0`` with floor bounces.
 
-    The positions-only twin of ``projectile_states`` for the horizon. Returns the
-    positions, the offset of the first bounce (None if none) and the normal speed at it.
+    The positions-only twin of ``projectile_states`` for the horizon: the bounce chain is
+    found with scalar math, then all positions are evaluated in one vectorised pass.
+    Returns the positions, the offset of the first bounce (None if none) and the normal
+    speed at it. ``coef`` may carry precomputed ``phi_psi(tau, drag)``.
     """
     tau = np.asarray(tau, dtype=float)
-    n = tau.shape[0]
-    out = np.empty((n, 3))
     g, plane = model.gravity_m_s2, model.plane_z_m
     drag = np.asarray(model.drag_per_s, dtype=float)
     x = np.array(x0, dtype=float)
     first: float | None = None
     vz_first = 0.0
-    resting = False
     if x[2] < plane:
         x[2] = plane
         if x[5] < 0.0:
             first, vz_first = 0.0, -float(x[5])
             x = _reflect(x, model, False)
-    if x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s:
-        resting = True
-    t_off = 0.0
-    start = 0
-    for _ in range(model.max_bounces + 1):
-        if start >= n:
+    resting = x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s
+    if not resting and first is None:
+        # z is concave in time: no contact if it is still above the plane at the end
+        z_end, _ = _z_and_vz(float(tau[-1]), float(x[2]), float(x[5]), float(drag[2]), g)
+        if z_end >= plane:
+            _, phi, psi = coef if coef is not None else phi_psi(tau, drag)
+            out = x[:3] + phi * x[3:]
+            out[:, 2] -= g * psi[:, 2]
+            return out, None, 0.0
+    # bounce chain with plain floats: segment start offsets and states; resting segments
+    # carry no gravity
+    t_end = float(tau[-1])
+    xs = x.tolist()
+    seg_t, seg_x, seg_g = [0.0], [xs], [0.0 if resting else 1.0]
+    t = 0.0
+    bz = float(drag[2])
+    drag_t = model.drag_per_s
+    en, et = model.restitution, model.restitution_tangential
+    while not resting and len(seg_t) <= model.max_bounces + 1:
+        z_end, _ = _z_and_vz(t_end - t, xs[2], xs[5], bz, g)
+        if z_end >= plane:
             break
-        _, phi, psi = (coef if coef is not None and start == 0 and t_off == 0.0
-                       else phi_psi(tau[start:] - t_off, drag))
-        seg = out[start:]
-        if resting:
-            seg[:] = x[:3] + phi * x[3:] * (1.0, 1.0, 0.0)
-            seg[:, 2] = plane
-            return out, first, vz_first
-        seg[:] = x[:3] + phi * x[3:]
-        seg[:, 2] -= g * psi[:, 2]
-        below = np.flatnonzero(seg[:, 2] < plane - _EPS_Z)
-        if below.size == 0:
-            return out, first, vz_first
-        i = int(below[0])
-        a = float(tau[start + i - 1] - t_off) if i > 0 else 0.0
-        tc = contact_time(x, a, float(tau[start + i] - t_off), model)
-        xc = free_flight_one(x, tc, g, model.drag_per_s)
+        tc = contact_time(xs, 0.0, t_end - t, model)
+        xc = _flight_floats(xs, tc, g, drag_t)
         if first is None:
-            first, vz_first = t_off + tc, abs(float(xc[5]))
-        x = _reflect(xc, model, False)
-        t_off += tc
-        start += i
-        if abs(x[5]) < model.rest_speed_m_s:
-            resting = True
-    if start < n:
-        _, phi, _ = phi_psi(tau[start:] - t_off, drag)
-        out[start:] = x[:3] + phi * x[3:] * (1.0, 1.0, 0.0)
-        out[start:, 2] = plane
+            first, vz_first = t + tc, abs(xc[5])
+        xs = [xc[0], xc[1], plane, xc[3] * et, xc[4] * et, -xc[5] * en]
+        t += tc
+        resting = abs(xs[5]) < model.rest_speed_m_s
+        if resting:
+            xs[5] = 0.0
+        seg_t.append(t)
+        seg_x.append(xs)
+        seg_g.append(0.0 if resting else 1.0)
+    if len(seg_t) > model.max_bounces + 1 and not resting:
+        seg_x[-1] = [*seg_x[-1][:5], 0.0]
+        seg_g[-1] = 0.0
+    # one table row per segment: [start offset, state (6), gravity]; one gather per sample
+    table = np.array([[ts, *xs_, gs * g] for ts, xs_, gs in zip(seg_t, seg_x, seg_g,
+                                                              strict=True)])
+    rows = table[np.searchsorted(table[:, 0], tau, side="right") - 1]
+    _, phi, psi = phi_psi(tau - rows[:, 0], drag)
+    out = rows[:, 1:4] + phi * rows[:, 4:7]
+    out[:, 2] -= rows[:, 7] * psi[:, 2]
+    np.maximum(out[:, 2], plane, out=out[:, 2])
     return out, first, vz_first
 
 
@@ -317,8 +346,20 @@ def projectile_at(x0: tuple[float, ...], taus: list[float],
     if pz < plane:
         return None
     bx, by, bz = model.drag_per_s
+    iso = bx == by == bz and bx > 0.0
     out = []
     for t in taus:
+        if iso:
+            ez = math.exp(-bz * t)
+            fz = (1.0 - ez) / bz
+            sz = (t - fz) / bz
+            ex = ey = ez
+            fx = fy = fz
+            z = pz + fz * vz - sz * g
+            if z < plane:
+                return None
+            out.append((px + fx * vx, py + fy * vy, z, ex * vx, ey * vy, ez * vz - fz * g))
+            continue
         if bx > 0.0:
             ex = math.exp(-bx * t)
             fx = (1.0 - ex) / bx

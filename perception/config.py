@@ -39,10 +39,13 @@ def _frozen_map(value: Any, name: str, key_type: type) -> Mapping:
 class TrackerConfig:
     """Parameters of the obstacle tracker (frame NWU, z up; SI units).
 
-    Filter: two filterpy Kalman filters per track on [x, y, z, vx, vy, vz], one constant
-    velocity (static and linear hypotheses), one with gravity and linear drag as input and
-    the floor bounce (projectile hypothesis). Process noise is filterpy's piecewise white
-    noise acceleration with the given standard deviations.
+    Filter: two filterpy Kalman filter hypotheses per track on [x, y, z, vx, vy, vz], one
+    constant velocity (static and linear classes), one with gravity and linear drag as
+    input and the floor bounce (projectile class). Process noise is filterpy's piecewise
+    white-noise acceleration with the given standard deviations. ``radius_by_id`` wins over
+    ``radius_by_class`` (latched at the first full-window classification), which wins
+    over ``default_radius_m``; ``cov_inflation_k_sigma > 0`` adds k times the largest
+    predicted position standard deviation to the clearance.
     """
 
     ts_s: float = 0.05
@@ -51,8 +54,8 @@ class TrackerConfig:
     track_timeout_s: float = 0.5
     # measurement and process noise
     meas_noise_m: float = 0.01
-    cv_accel_noise_m_s2: float = 4.0
-    projectile_accel_noise_m_s2: float = 2.0
+    cv_accel_noise_m_s2: float = 2.0
+    projectile_accel_noise_m_s2: float = 4.0
     init_vel_std_m_s: float = 1.0
     onset_vel_std_m_s: float = 8.0
     # gating: an innovation is gated when it exceeds, for both filters,
@@ -61,9 +64,14 @@ class TrackerConfig:
     gate_max_m: float = 0.5
     gate_sigma: float = 4.0
     # innovation squared Mahalanobis distance above which a filter treats the sample as a
-    # manoeuvre (velocity covariance reset); both filters at once = motion onset
-    maneuver_d2: float = 16.0
-    reinit_after: int = 3
+    # manoeuvre (velocity covariance reset); the CV filter with the projectile one (or
+    # while not projectile) = motion onset, which restarts the classification window
+    maneuver_d2: float = 25.0
+    # for the next samples after an onset the velocity re-opens above onset_follow_d2
+    onset_follow_d2: float = 0.0
+    onset_follow_samples: int = 1
+    # consecutive, mutually consistent gated samples that re-initialise the track
+    reinit_after: int = 2
     # physics of the projectile hypothesis
     gravity_m_s2: float = 9.81
     drag_per_s: tuple[float, float, float] = (0.1, 0.1, 0.1)
@@ -74,9 +82,12 @@ class TrackerConfig:
     restitution_tangential: float = 1.0
     restitution_std: float = 0.1
     rest_speed_m_s: float = 0.3
-    # class selection
+    # class selection: static preferred below static_speed_m_s; leaving the current class
+    # needs switch_margin (m + m/s) per past window sample; an onset from rest faster than
+    # release_speed_m_s (confirmed by the next sample) starts as projectile
     static_speed_m_s: float = 0.1
-    switch_margin: float = 0.0
+    switch_margin: float = 0.2
+    release_speed_m_s: float = 2.0
     # radii and clearance
     default_radius_m: float = 0.4
     radius_by_id: Mapping[int, float] = field(default_factory=dict)
@@ -89,7 +100,8 @@ class TrackerConfig:
         positive = (
             "ts_s", "track_timeout_s", "meas_noise_m", "cv_accel_noise_m_s2",
             "projectile_accel_noise_m_s2", "init_vel_std_m_s", "onset_vel_std_m_s",
-            "gate_speed_m_s", "gate_max_m", "gate_sigma", "maneuver_d2", "gravity_m_s2",
+            "gate_speed_m_s", "gate_max_m", "gate_sigma", "maneuver_d2",
+            "gravity_m_s2",
         )
         for name in positive:
             v = getattr(self, name)
@@ -98,8 +110,9 @@ class TrackerConfig:
             ):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         nonneg = (
-            "body_radius_m", "restitution_std", "rest_speed_m_s", "static_speed_m_s",
-            "switch_margin", "default_radius_m", "safety_radius_max_m",
+            "onset_follow_d2", "body_radius_m", "restitution_std", "rest_speed_m_s",
+            "static_speed_m_s",
+            "switch_margin", "release_speed_m_s", "default_radius_m", "safety_radius_max_m",
             "cov_inflation_k_sigma",
         )
         for name in nonneg:
@@ -111,7 +124,7 @@ class TrackerConfig:
         if not isinstance(self.floor_z_m, int | float) or not math.isfinite(self.floor_z_m):
             raise ValueError(f"floor_z_m must be finite, got {self.floor_z_m!r}")
         for name, lo in (("horizon_steps", 1), ("window_m", 2), ("reinit_after", 1),
-                         ("max_tracks", 1)):
+                         ("max_tracks", 1), ("onset_follow_samples", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")

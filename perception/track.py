@@ -1,16 +1,27 @@
-"""One obstacle track: two filterpy Kalman filters, gating, class selection, prediction.
+"""One obstacle track: filterpy Kalman filtering, gating, class selection, prediction.
 
-Filters (state [x, y, z, vx, vy, vz], NWU, z up), both updated with every accepted sample:
+Two hypothesis filters on [x, y, z, vx, vy, vz] (NWU, z up), both fed every accepted sample
+(stacked in one filterpy ``KalmanFilter``):
 
-* constant velocity (CV), the reference of the static and linear hypotheses;
+* constant velocity (CV): the reference of the static and linear hypotheses;
 * projectile: exact linear-drag transition with gravity as control input and the floor
-  bounce applied in its prediction, the reference of the projectile hypothesis (a CV
-  filter lags gravity and biases e_traj toward "linear").
+  bounce in its prediction (a CV filter lags gravity and biases e_traj toward "linear").
 
-Classification (eq. 12) back-propagates each hypothesis from the current filtered state to
-the real timestamps of the last M filtered states of its filter (no resampling) and sums
-the position and velocity errors. The window restarts at motion onset (a sample neither
-filter explains), so a throw is judged on post-release samples only.
+Every update uses the real interval since the last accepted sample. A sample outside the
+gate of both filters is refused ("gated"); ``reinit_after`` consecutive, mutually
+consistent gated samples re-initialise the track. A sample with a squared Mahalanobis
+distance above ``maneuver_d2`` re-opens that filter's velocity; when the CV filter cannot
+explain it (and the projectile one cannot either, or the class is not projectile) it is a
+motion onset: the classification window restarts there and the next sample re-opens the
+velocity again (the onset sample saw only part of the motion).
+
+Class selection (eq. 12) at every sample: each hypothesis is back-propagated from its
+filter's current state to the real timestamps of the window's past samples (no
+resampling); e_traj sums the distance to the measured positions (common to all classes)
+and to that filter's past velocities. Static is preferred over linear unless linear is
+better by more than an object at ``static_speed_m_s`` would be; leaving the current class
+needs a margin of ``switch_margin`` per past sample (hysteresis); an onset from rest at a
+throwing speed, confirmed by the next sample, is taken as projectile (release prior).
 """
 
 from __future__ import annotations
@@ -26,67 +37,19 @@ from perception.classes import (
     ProjectileModel,
     cv_transition,
     drag_transition,
-    horizon_covariance_terms,
-    phi_psi,
+    phi_psi_scalar,
     projectile_at,
     projectile_one,
     projectile_positions,
     projectile_states,
     white_noise_q,
 )
-from perception.config import TrackerConfig
+from perception.kfmath import ModelCache, inv_blocks, pos_cov
 from perception.records import MotionClass, ObstaclePrediction
 
 logger = logging.getLogger(__name__)
 
 _ORDER = (MotionClass.STATIC, MotionClass.LINEAR, MotionClass.PROJECTILE)
-
-
-class ModelCache:
-    """Per-configuration constants shared by all tracks (horizon terms, r_s profile)."""
-
-    def __init__(self, cfg: TrackerConfig) -> None:
-        n = cfg.horizon_steps
-        self.cfg = cfg
-        self.R = np.eye(3) * cfg.meas_noise_m**2
-        self.drag = np.asarray(cfg.drag_per_s, dtype=float)
-        self.var_cv = cfg.cv_accel_noise_m_s2**2
-        self.var_bal = cfg.projectile_accel_noise_m_s2**2
-        self.tau_h = np.arange(n + 1) * cfg.ts_s
-        self.r_s = cfg.safety_radius_max_m * np.arange(n + 1) / n
-        f_cv = cv_transition(cfg.ts_s)
-        phi, q = horizon_covariance_terms(f_cv, white_noise_q(cfg.ts_s, self.var_cv), n)
-        self.phi_cv_pos, self.q_cv_pos = phi[:, :3, :].copy(), q[:, :3, :3].copy()
-        f_b, _ = drag_transition(cfg.ts_s, self.drag, cfg.gravity_m_s2)
-        phi, q = horizon_covariance_terms(f_b, white_noise_q(cfg.ts_s, self.var_bal), n)
-        self.phi_b_pos, self.q_b_pos = phi[:, :3, :].copy(), q[:, :3, :3].copy()
-        self.u_gravity = np.array([0.0, 0.0, -cfg.gravity_m_s2])
-        self.coef_h = phi_psi(self.tau_h, self.drag)
-
-
-def inv3(a: np.ndarray) -> np.ndarray:
-    """Inverse of a 3x3 matrix by cofactors (filterpy's ``inv`` hook; S is tiny)."""
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
-    c00 = a11 * a22 - a12 * a21
-    c01 = a12 * a20 - a10 * a22
-    c02 = a10 * a21 - a11 * a20
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    if det == 0.0 or not math.isfinite(det):
-        return np.linalg.inv(a)
-    r = 1.0 / det
-    return np.array([
-        [c00 * r, (a02 * a21 - a01 * a22) * r, (a01 * a12 - a02 * a11) * r],
-        [c01 * r, (a00 * a22 - a02 * a20) * r, (a02 * a10 - a00 * a12) * r],
-        [c02 * r, (a01 * a20 - a00 * a21) * r, (a00 * a11 - a01 * a10) * r],
-    ])
-
-
-def inv_blocks(a: np.ndarray) -> np.ndarray:
-    """Inverse of the block-diagonal 6x6 innovation covariance (filterpy's ``inv`` hook)."""
-    out = np.zeros((6, 6))
-    out[:3, :3] = inv3(a[:3, :3])
-    out[3:, 3:] = inv3(a[3:, 3:])
-    return out
 
 
 class Track:
@@ -123,7 +86,6 @@ class Track:
         self._f = np.eye(12)
         self._b = np.zeros((12, 3))
         self._q = np.zeros((12, 12))
-        self._z2 = np.zeros(6)
         self._fcv6 = np.eye(6)
         self._fb6 = np.eye(6)
         self._q6 = np.zeros((6, 6))
@@ -134,6 +96,9 @@ class Track:
         self.motion_class = MotionClass.STATIC
         self.class_errors: dict[str, float] = {}
         self.radius_latched_m: float | None = None
+        self._onset_from_rest = False
+        self._window_from_onset = False
+        self._since_onset = 1 << 30
         self.gated_run = 0
         self._gated_t: list[float] = []
         self._gated_z: list[np.ndarray] = []
@@ -174,10 +139,15 @@ class Track:
     def _predict(self, dt: float, x_prev: np.ndarray) -> None:
         c = self.cache
         f, b, q = self._f, self._b, self._q
-        f[:6, :6] = cv_transition(dt, self._fcv6)
-        f[6:, 6:], b[6:] = drag_transition(dt, c.drag, c.cfg.gravity_m_s2, self._fb6, self._b6)
-        q[:6, :6] = white_noise_q(dt, c.var_cv, self._q6)
-        q[6:, 6:] = white_noise_q(dt, c.var_bal, self._q6)
+        # the same matrices as cv_transition, drag_transition and white_noise_q (blocks of
+        # the stacked filter), written with one flat assignment each
+        dec, phi, psi = phi_psi_scalar(dt, c.drag_t)
+        f.flat[c.f_idx] = (dt, dt, dt, *phi, *dec)
+        b.flat[c.b_idx] = (*psi, *phi)
+        d2, d3, d4 = dt * dt, 0.5 * dt**3, 0.25 * dt**4
+        vc, vb = c.var_cv, c.var_bal
+        q.flat[c.q_idx] = ((d4 * vc,) * 3 + (d3 * vc,) * 6 + (d2 * vc,) * 3
+                           + (d4 * vb,) * 3 + (d3 * vb,) * 6 + (d2 * vb,) * 3)
         kf = self.kf
         kf.predict(u=c.u_gravity, B=b, F=f, Q=q)
         plane = self.model.plane_z_m
@@ -189,25 +159,37 @@ class Track:
                 kf.P[6:, 6:] = j @ kf.P[6:, 6:] @ j.T
                 kf.P[11, 11] += (c.cfg.restitution_std * x_prev[11]) ** 2
 
-    def _innovation(self, k: int, z: np.ndarray, dt: float) -> tuple[bool, float]:
-        """(outside the gate, squared Mahalanobis distance) of z against a prior block."""
+    def _innovations(self, z: np.ndarray, dt: float) -> tuple[bool, float, bool, float]:
+        """Gate test and squared Mahalanobis distance of z against both priors.
+
+        Returns (outside_cv, d2_cv, outside_projectile, d2_projectile).
+        """
         cfg = self.cache.cfg
         kf = self.kf
-        y0, y1, y2 = (z - kf.x[k:k + 3]).tolist()
-        (s00, s01, s02), (s10, s11, s12), (s20, s21, s22) = (
-            kf.P[k:k + 3, k:k + 3] + self.cache.R).tolist()
-        allow = min(cfg.gate_speed_m_s * dt, cfg.gate_max_m) + cfg.gate_sigma * math.sqrt(
-            max(s00, s11, s22))
-        dist = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-        c00 = s11 * s22 - s12 * s21
-        c01 = s12 * s20 - s10 * s22
-        c02 = s10 * s21 - s11 * s20
-        det = s00 * c00 + s01 * c01 + s02 * c02
-        # y^T adj(S) y / det(S)
-        q = (y0 * (c00 * y0 + (s02 * s21 - s01 * s22) * y1 + (s01 * s12 - s02 * s11) * y2)
-             + y1 * (c01 * y0 + (s00 * s22 - s02 * s20) * y1 + (s02 * s10 - s00 * s12) * y2)
-             + y2 * (c02 * y0 + (s01 * s20 - s00 * s21) * y1 + (s00 * s11 - s01 * s10) * y2))
-        return dist > allow, q / det if det > 0.0 else math.inf
+        x = kf.x.tolist()
+        zx, zy, zz = z.tolist()
+        blocks = kf.P.ravel()[self.cache.s_idx].tolist()  # the two 3x3 position blocks
+        r = cfg.meas_noise_m**2
+        allow0 = min(cfg.gate_speed_m_s * dt, cfg.gate_max_m)
+        out = []
+        for k in (0, 1):
+            y0, y1, y2 = zx - x[6 * k], zy - x[6 * k + 1], zz - x[6 * k + 2]
+            s00, s01, s02, s10, s11, s12, s20, s21, s22 = blocks[9 * k:9 * k + 9]
+            s00 += r
+            s11 += r
+            s22 += r
+            allow = allow0 + cfg.gate_sigma * math.sqrt(max(s00, s11, s22))
+            c00 = s11 * s22 - s12 * s21
+            c01 = s12 * s20 - s10 * s22
+            c02 = s10 * s21 - s11 * s20
+            det = s00 * c00 + s01 * c01 + s02 * c02
+            # y^T adj(S) y / det(S)
+            q = (y0 * (c00 * y0 + (s02 * s21 - s01 * s22) * y1 + (s01 * s12 - s02 * s11) * y2)
+                 + y1 * (c01 * y0 + (s00 * s22 - s02 * s20) * y1 + (s02 * s10 - s00 * s12) * y2)
+                 + y2 * (c02 * y0 + (s01 * s20 - s00 * s21) * y1 + (s00 * s11 - s01 * s10) * y2))
+            out.append(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2) > allow)
+            out.append(q / det if det > 0.0 else math.inf)
+        return out[0], out[1], out[2], out[3]
 
     def update(self, t_s: float, z: np.ndarray) -> tuple[bool, str | None, str | None]:
         """Fuse one sample (t_s > t_last_s). Returns (accepted, reason, event)."""
@@ -217,11 +199,18 @@ class Track:
         np.copyto(self._save_x, kf.x)
         np.copyto(self._save_p, kf.P)
         self._predict(dt, self._save_x)
-        out_c, d2_c = self._innovation(0, z, dt)
-        out_b, d2_b = self._innovation(6, z, dt)
+        out_c, d2_c, out_b, d2_b = self._innovations(z, dt)
         if out_c and out_b:
             kf.x = self._save_x.copy()
             kf.P = self._save_p.copy()
+            if self._gated_t:
+                # a persistent jump is a run of gated samples consistent with each other
+                dtg = t_s - self._gated_t[-1]
+                step = float(np.linalg.norm(z - self._gated_z[-1]))
+                if step > cfg.gate_speed_m_s * dtg + cfg.gate_sigma * cfg.meas_noise_m * 1.5:
+                    self.gated_run = 0
+                    self._gated_t.clear()
+                    self._gated_z.clear()
             self.gated_run += 1
             self._gated_t.append(t_s)
             self._gated_z.append(z.copy())
@@ -236,21 +225,25 @@ class Track:
             self._gated_z.clear()
         man_c = d2_c > cfg.maneuver_d2
         man_b = d2_b > cfg.maneuver_d2
-        if man_c or man_b:
+        # right after an onset the filters are still catching up (the onset sample saw only
+        # part of the motion): a lower threshold re-opens the velocity, without restarting
+        # the window
+        follow = self._since_onset < cfg.onset_follow_samples
+        self._since_onset += 1
+        infl_c = man_c or (follow and d2_c > cfg.onset_follow_d2)
+        infl_b = man_b or (follow and d2_b > cfg.onset_follow_d2)
+        if infl_c or infl_b:
             # manoeuvre: that filter forgets its velocity before this step
             kf.x = self._save_x.copy()
             kf.P = self._save_p.copy()
             vinf = cfg.onset_vel_std_m_s**2
-            for k, hit in ((3, man_c), (9, man_b)):
+            for k, hit in ((3, infl_c), (9, infl_b)):
                 if hit:
                     kf.P[k, k] += vinf
                     kf.P[k + 1, k + 1] += vinf
                     kf.P[k + 2, k + 2] += vinf
             self._predict(dt, self._save_x)
-        z2 = self._z2
-        z2[:3] = z
-        z2[3:] = z
-        kf.update(z2)
+        kf.update(np.concatenate((z, z)))
         self.t_last_s = t_s
         self.samples += 1
         event = None
@@ -258,9 +251,15 @@ class Track:
         if man_c and (man_b or self.motion_class is not MotionClass.PROJECTILE):
             # motion onset: the window restarts here; this sample's velocity straddles the
             # onset, so only its position counts in e_traj
+            self._onset_from_rest = (self.motion_class is MotionClass.STATIC and (
+                self.samples > cfg.window_m + 1)) or self._onset_from_rest
             self._hist.clear()
+            self._since_onset = 0
+            self._window_from_onset = True
             event = "motion_onset"
             wv = 0.0
+        elif len(self._hist) >= 2:
+            self._onset_from_rest = False
         self._push(t_s, z, wv)
         if self.motion_class is MotionClass.STATIC:
             # an object at rest is not in free flight: the projectile filter restarts from
@@ -272,12 +271,19 @@ class Track:
     def _reinit(self, t_s: float, z: np.ndarray) -> None:
         cfg = self.cache.cfg
         vel = np.zeros(3)
-        if len(self._gated_t) >= 2 and self._gated_t[-1] > self._gated_t[-2]:
-            vel = (self._gated_z[-1] - self._gated_z[-2]) / (self._gated_t[-1] - self._gated_t[-2])
+        if len(self._gated_t) >= 2 and self._gated_t[-1] > self._gated_t[0]:
+            # mean velocity over the run of gated samples
+            vel = (self._gated_z[-1] - self._gated_z[0]) / (self._gated_t[-1] - self._gated_t[0])
             speed = float(np.linalg.norm(vel))
             if speed > cfg.gate_speed_m_s:
                 vel *= cfg.gate_speed_m_s / speed
-        self._set_state(z, vel, cfg.onset_vel_std_m_s)
+        # a run that moves fast (a throw seen through a dropout) restarts like an onset
+        moving = float(np.linalg.norm(vel)) > cfg.release_speed_m_s
+        self._set_state(z, vel, cfg.onset_vel_std_m_s if moving else cfg.init_vel_std_m_s)
+        self._onset_from_rest = moving and self.motion_class is MotionClass.STATIC and (
+            self.samples > cfg.window_m + 1)
+        self._window_from_onset = moving
+        self._since_onset = 0 if moving else 1 << 30
         logger.info("track %d: re-initialised after %d gated samples", self.obstacle_id,
                     self.gated_run)
         self.gated_run = 0
@@ -317,42 +323,62 @@ class Track:
             proj = projectile_states(self.kf.x[6:], np.array(taus), self.model)[0].tolist()
         sq = math.sqrt
         e_s = e_l = e_p = 0.0
+        span = 0.0
         for (_, (zx, zy, zz), (ax, ay, az), (bx, by, bz), w), tau, xp in zip(
                 past, taus, proj, strict=True):
             e_s += sq((zx - pcx) ** 2 + (zy - pcy) ** 2 + (zz - pcz) ** 2)
             e_l += sq((zx - pcx - vcx * tau) ** 2 + (zy - pcy - vcy * tau) ** 2
                       + (zz - pcz - vcz * tau) ** 2)
             e_p += sq((zx - xp[0]) ** 2 + (zy - xp[1]) ** 2 + (zz - xp[2]) ** 2)
+            span += w - tau
             if w > 0.0:
                 e_s += w * sq(ax * ax + ay * ay + az * az)
                 e_l += w * sq((ax - vcx) ** 2 + (ay - vcy) ** 2 + (az - vcz) ** 2)
                 e_p += w * sq((bx - xp[3]) ** 2 + (by - xp[4]) ** 2 + (bz - xp[5]) ** 2)
+        self._span = span
         return {"static": e_s, "linear": e_l, "projectile": e_p}
 
     def _classify(self) -> None:
         cfg = self.cache.cfg
-        n = len(self._hist)
+        h = self._hist
         prev = self.motion_class
         errs = self.window_errors()
         self.class_errors = errs
+        x = self.kf.x
+        vx, vy, vz = self._hist[-1][2]
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if not errs:
-            xc = self.kf.x[:6]
-            speed = math.sqrt(float(xc[3:] @ xc[3:]))
+            # a single sample since (re)start or onset: nothing to compare yet
             new = prev
-            if self.samples > 1 and speed > cfg.static_speed_m_s and prev is MotionClass.STATIC:
+            if (self._window_from_onset and speed > cfg.static_speed_m_s
+                    and prev is MotionClass.STATIC):
                 new = MotionClass.LINEAR
         else:
+            span = self._span  # sum over past samples of |tau_j| + w_j
             # linear contains static: static wins unless linear explains the window better
-            # by more than the static speed per sample
-            scores = (errs["static"] - (n - 1) * cfg.static_speed_m_s, errs["linear"],
-                      errs["projectile"])
-            best = min(range(3), key=lambda i: (scores[i], i))
+            # than an object moving at static_speed_m_s would, beyond the noise (2 sigma
+            # per past position)
+            allowance = cfg.static_speed_m_s * span + 2.0 * cfg.meas_noise_m * (len(h) - 1)
+            scores = (errs["static"] - allowance, errs["linear"], errs["projectile"])
+            best = 0
+            if scores[1] < scores[best]:
+                best = 1
+            if scores[2] < scores[best]:
+                best = 2
             new = _ORDER[best]
             if new is not prev and cfg.switch_margin > 0.0:
+                # hysteresis: leave the current class only for a clearly better one
                 cur = scores[_ORDER.index(prev)]
-                if scores[best] + cfg.switch_margin * (n - 1) >= cur:
+                if scores[best] + cfg.switch_margin * (len(h) - 1) >= cur:
                     new = prev
-            if self.radius_latched_m is None:
+            if (len(h) == 2 and self._onset_from_rest and speed > cfg.release_speed_m_s
+                    and x[2] > self.model.plane_z_m):
+                # prior of a release: an onset from rest that the next sample confirms
+                # (no new onset) at a throwing speed is taken as a throw; the window
+                # (with the hysteresis) decides from there
+                new = MotionClass.PROJECTILE
+            if self.radius_latched_m is None and len(h) == h.maxlen:
+                # latched at the first full-window classification: never flips mid-flight
                 self.radius_latched_m = cfg.radius_by_class.get(new.value,
                                                                cfg.default_radius_m)
         if new is not prev:
@@ -375,7 +401,8 @@ class Track:
         """Horizon prediction at t_s + j * Ts with the current class."""
         c = self.cache
         cfg = c.cfg
-        dt_a = t_s - self.t_last_s
+        # never extrapolate backwards by more than the timeout (a caller clock error)
+        dt_a = max(t_s - self.t_last_s, -cfg.track_timeout_s)
         cls = self.motion_class
         if cls is MotionClass.PROJECTILE:
             x0 = self.kf.x[6:]
@@ -386,12 +413,14 @@ class Track:
             if dt_a > 0.0:
                 f, _ = drag_transition(dt_a, c.drag, cfg.gravity_m_s2, self._fb6, self._b6)
                 p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_bal, self._q6)
-            cov = c.phi_b_pos @ p_a @ c.phi_b_pos.transpose(0, 2, 1) + c.q_b_pos
+            cov = pos_cov(c.w_b, p_a, c.q_b_pos)
             if t_b is not None:
-                after = c.tau_h >= t_b
-                cov[after, 0:2, 2] *= -1.0
-                cov[after, 2, 0:2] *= -1.0
-                cov[after, 2, 2] += (cfg.restitution_std * vz_in * (c.tau_h[after] - t_b)) ** 2
+                # after the bounce z is mirrored (z-x, z-y covariances change sign) and the
+                # restitution uncertainty grows the z variance
+                k = int(np.searchsorted(c.tau_h, t_b))
+                tail = cov[k:]
+                tail *= c.mirror_z
+                tail[:, 2, 2] += ((cfg.restitution_std * vz_in) * (c.tau_h[k:] - t_b)) ** 2
         elif cls is MotionClass.LINEAR:
             x_a = self.kf.x[:6].copy()
             x_a[:3] += dt_a * x_a[3:]
@@ -401,7 +430,7 @@ class Track:
             if dt_a > 0.0:
                 f = cv_transition(dt_a, self._fcv6)
                 p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_cv, self._q6)
-            cov = c.phi_cv_pos @ p_a @ c.phi_cv_pos.transpose(0, 2, 1) + c.q_cv_pos
+            cov = pos_cov(c.w_cv, p_a, c.q_cv_pos)
         else:
             pos = np.repeat(self.kf.x[None, :3], c.tau_h.shape[0], axis=0)
             vel = np.zeros(3)

@@ -10,10 +10,13 @@ from numbers import Integral, Real
 import numpy as np
 
 from perception.config import TrackerConfig
+from perception.kfmath import ModelCache
 from perception.records import Measurement, ObstaclePrediction, TrackerStats, UpdateResult
-from perception.track import ModelCache, Track
+from perception.track import Track
 
 logger = logging.getLogger(__name__)
+
+_MAX_ABS_POS_M = 1.0e5  # beyond this a coordinate is garbage, not an obstacle
 
 
 class Tracker:
@@ -128,22 +131,25 @@ class Tracker:
         return UpdateResult(False, reason, None)
 
     @staticmethod
-    def _validate(meas: object) -> str | None:
-        if not isinstance(meas, Measurement):
+    def _validate(meas: Measurement) -> str | None:
+        if type(meas) is not Measurement and not isinstance(meas, Measurement):
             return "bad_type"
         oid = meas.obstacle_id
-        if isinstance(oid, bool) or not isinstance(oid, Integral):
+        if type(oid) is not int and (isinstance(oid, bool) or not isinstance(oid, Integral)):
             return "bad_id"
         t = meas.t_s
-        if isinstance(t, bool) or not isinstance(t, Real):
+        if type(t) is not float and (isinstance(t, bool) or not isinstance(t, Real)):
             return "bad_time"
-        if not math.isfinite(float(t)):
+        if not math.isfinite(t):
             return "non_finite_time"
         pos = meas.pos_m
         if not isinstance(pos, np.ndarray) or pos.dtype.kind != "f":
             return "bad_position_type"
         if pos.shape != (3,):
             return "bad_shape"
-        if not np.isfinite(pos).all():
+        x, y, z = pos.tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return "non_finite_position"
+        if max(abs(x), abs(y), abs(z)) > _MAX_ABS_POS_M:
+            return "position_out_of_range"
         return None
