@@ -55,20 +55,25 @@ def wrap_pi(angle_rad: float) -> float:
 
 @dataclass(frozen=True)
 class ThrustMap:
-    """throttle = hover_throttle * sqrt(T / g), clipped to [0, 1]."""
+    """throttle = hover_throttle * (T / g)^(1 / exponent), clipped to [0, 1].
+
+    exponent 2 (default) is thrust quadratic in throttle (the paper's set-up);
+    exponent 1 is an autopilot whose throttle is already linear in thrust.
+    """
 
     hover_throttle: float = 0.5
     gravity_m_s2: float = 9.81
+    exponent: float = 2.0
 
     def throttle(self, thrust_m_s2: float) -> float:
         if not math.isfinite(thrust_m_s2):
             raise ValueError(f"thrust_m_s2 must be finite, got {thrust_m_s2!r}")
-        t = max(0.0, thrust_m_s2)
-        return min(1.0, max(0.0, self.hover_throttle * math.sqrt(t / self.gravity_m_s2)))
+        t = max(0.0, thrust_m_s2) / self.gravity_m_s2
+        return min(1.0, max(0.0, self.hover_throttle * t ** (1.0 / self.exponent)))
 
     def thrust(self, throttle: float) -> float:
         """Inverse map, throttle 0..1 to model thrust in m/s^2."""
-        return self.gravity_m_s2 * (max(0.0, throttle) / self.hover_throttle) ** 2
+        return self.gravity_m_s2 * (max(0.0, throttle) / self.hover_throttle) ** self.exponent
 
 
 class HoverThrottleEstimator:
@@ -82,8 +87,10 @@ class HoverThrottleEstimator:
     """
 
     def __init__(self, hover_throttle: float, *, time_constant_s: float, gravity_m_s2: float,
-                 drag_z_per_s: float, minimum: float, maximum: float) -> None:
+                 drag_z_per_s: float, minimum: float, maximum: float,
+                 exponent: float = 2.0) -> None:
         self.hover_throttle = hover_throttle
+        self._exponent = exponent
         self._tau = time_constant_s
         self._g = gravity_m_s2
         self._az = drag_z_per_s
@@ -121,8 +128,8 @@ class HoverThrottleEstimator:
         accel_z = (vz_m_s - prev[1]) / dt
         produced = (accel_z + self._g + self._az * vz_m_s) / tilt_cos
         ratio = min(2.0, max(0.5, produced / commanded_thrust_m_s2))
-        # produced / commanded = (h_est / h_true)^2, so h_true = h_est / sqrt(ratio).
-        target = self.hover_throttle / math.sqrt(ratio)
+        # produced / commanded = (h_est / h_true)^p, so h_true = h_est / ratio^(1/p).
+        target = self.hover_throttle / ratio ** (1.0 / self._exponent)
         alpha = dt / (self._tau + dt)
         est = self.hover_throttle + alpha * (target - self.hover_throttle)
         self.hover_throttle = min(self._max, max(self._min, est))

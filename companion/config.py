@@ -18,6 +18,7 @@ from typing import Any
 MOTION_CLASSES = ("static", "linear", "projectile")
 FAILSAFE_MODES = ("HOLD", "LAND")
 TRACK_CLOCKS = ("vehicle", "foreign")
+THRUST_CURVES = {"quadratic": 2.0, "linear": 1.0}
 
 
 class ConfigError(ValueError):
@@ -60,9 +61,13 @@ class ObstacleConfig:
 
 @dataclass(frozen=True)
 class ThrustConfig:
-    """Map from model thrust (m/s^2) to PX4 throttle: hover * sqrt(T / g)."""
+    """Map from model thrust (m/s^2) to PX4 throttle: hover * (T / g)^(1/p).
+
+    curve "quadratic" (p = 2, thrust quadratic in throttle) or "linear" (p = 1).
+    """
 
     hover_throttle: float = 0.5
+    curve: str = "quadratic"
     estimate_hover: bool = True
     estimator_time_constant_s: float = 1.5
     hover_throttle_min: float = 0.15
@@ -155,6 +160,8 @@ def validate(cfg: CompanionConfig) -> None:
     _finite("obstacles.track_timeout_s", ob.track_timeout_s, minimum=0.0, strict_min=True)
 
     th = cfg.thrust
+    if th.curve not in THRUST_CURVES:
+        raise ConfigError("thrust.curve", f"must be one of {tuple(THRUST_CURVES)}")
     _finite("thrust.hover_throttle", th.hover_throttle, minimum=0.05, maximum=0.95)
     _finite("thrust.estimator_time_constant_s", th.estimator_time_constant_s, minimum=0.1)
     if not 0.0 < th.hover_throttle_min <= th.hover_throttle <= th.hover_throttle_max < 1.0:

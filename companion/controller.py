@@ -21,7 +21,7 @@ from companion.attitude import (
     heading_tilt_from_world,
     world_tilt_from_attitude,
 )
-from companion.config import CompanionConfig
+from companion.config import THRUST_CURVES, CompanionConfig
 from mavlink_io import frames
 from mavlink_io.records import ObstacleMeasurement, VehicleState
 from perception import Measurement, ObstaclePrediction, Tracker, TrackerConfig
@@ -98,7 +98,8 @@ class Controller:
         self._hover = HoverThrottleEstimator(
             th.hover_throttle, time_constant_s=th.estimator_time_constant_s, gravity_m_s2=g,
             drag_z_per_s=self.pcfg.drag_1_s[2], minimum=th.hover_throttle_min,
-            maximum=th.hover_throttle_max)
+            maximum=th.hover_throttle_max, exponent=THRUST_CURVES[th.curve])
+        self._thrust_exponent = THRUST_CURVES[th.curve]
         self._u_min = np.asarray(self.pcfg.u_min, dtype=float)
         self._u_max = np.asarray(self.pcfg.u_max, dtype=float)
         self._u_hover = np.array([g, 0.0, 0.0])
@@ -178,7 +179,8 @@ class Controller:
         phi_h, theta_h = heading_tilt_from_world(float(u[1]), float(u[2]), state.yaw_rad)
         roll, pitch, yaw = frames.planner_euler_to_px4(phi_h, theta_h, self.yaw_nwu_rad)
         q = frames.quat_from_euler_zyx(roll, pitch, yaw)
-        thrust = ThrustMap(self._hover.hover_throttle, self.pcfg.gravity_m_s2).throttle(float(u[0]))
+        thrust = ThrustMap(self._hover.hover_throttle, self.pcfg.gravity_m_s2,
+                           self._thrust_exponent).throttle(float(u[0]))
         return AttitudeCommand(q_wxyz=tuple(float(c) for c in q), thrust_norm=thrust,
                                roll_ned_rad=roll, pitch_ned_rad=pitch, yaw_ned_rad=yaw,
                                hover=hover)

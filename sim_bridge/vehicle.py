@@ -31,6 +31,7 @@ class VehicleParams:
     tau_thrust_s: float = 0.0
     drag_per_s: tuple[float, float, float] = (0.1, 0.1, 0.2)
     hover_throttle: float = 0.5
+    thrust_exponent: float = 2.0
     max_thrust_m_s2: float = 30.0
     physics_rate_hz: float = 200.0
     pos_noise_m: float = 0.002
@@ -54,6 +55,8 @@ class VehicleParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+        if not (math.isfinite(self.thrust_exponent) and 0.5 <= self.thrust_exponent <= 4.0):
+            raise ValueError(f"thrust_exponent must be within 0.5..4, got {self.thrust_exponent!r}")
         if not 0.0 < self.hover_throttle < 1.0:
             raise ValueError(f"hover_throttle must be in (0, 1), got {self.hover_throttle!r}")
         if len(self.drag_per_s) != 3 or any(d < 0 for d in self.drag_per_s):
@@ -91,14 +94,15 @@ class VehicleParams:
 
 
 def thrust_from_throttle(throttle: float, params: VehicleParams) -> float:
-    """Mass-normalised thrust (m/s^2) of a 0..1 throttle: inverse of the quadratic map."""
+    """Mass-normalised thrust (m/s^2) of a 0..1 throttle: g * (throttle / hover)^exponent."""
     ratio = max(0.0, throttle) / params.hover_throttle
-    return min(params.gravity_m_s2 * ratio * ratio, params.max_thrust_m_s2)
+    return min(params.gravity_m_s2 * ratio ** params.thrust_exponent, params.max_thrust_m_s2)
 
 
 def throttle_from_thrust(thrust_m_s2: float, params: VehicleParams) -> float:
     """Throttle 0..1 giving ``thrust_m_s2`` (the map the companion is expected to use)."""
-    return min(1.0, params.hover_throttle * math.sqrt(max(0.0, thrust_m_s2) / params.gravity_m_s2))
+    ratio = max(0.0, thrust_m_s2) / params.gravity_m_s2
+    return min(1.0, params.hover_throttle * ratio ** (1.0 / params.thrust_exponent))
 
 
 @dataclass(frozen=True)

@@ -82,3 +82,18 @@ def test_hover_estimator_learns_from_the_autopilots_own_hover_throttle():
         est.observe_autopilot(0.05 * k, 0.9, 1.0, 1.0)
         est.observe_autopilot(0.05 * k + 0.01, 0.9, 0.0, 0.9)
     assert est.hover_throttle == pytest.approx(0.62, abs=0.005)
+
+
+def test_linear_thrust_curve_and_its_hover_estimate():
+    m = ThrustMap(hover_throttle=0.4, exponent=1.0)
+    assert m.throttle(2 * 9.81) == pytest.approx(0.8)
+    assert m.thrust(0.2) == pytest.approx(9.81 / 2)
+    g, true_h, dt = 9.81, 0.55, 0.05
+    est = HoverThrottleEstimator(0.4, time_constant_s=1.0, gravity_m_s2=g, drag_z_per_s=0.2,
+                                 minimum=0.15, maximum=0.9, exponent=1.0)
+    vz = 0.0
+    for k in range(200):
+        throttle = ThrustMap(est.hover_throttle, g, 1.0).throttle(g)
+        vz += dt * (g * throttle / true_h - g - 0.2 * vz)
+        est.update(dt * (k + 1), vz, 1.0, g)
+    assert est.hover_throttle == pytest.approx(true_h, abs=0.02)

@@ -133,3 +133,9 @@ def test_unknown_demo_scenario_exits_2(capsys):
                                             (["--vehicle", "/nonexistent.toml"], "--vehicle")])
 def test_bad_demo_fault_flags_exit_2(capsys, argv, flag):
     assert flag in _usage_error(capsys, "demo", "hover", *argv)
+
+
+def test_unknown_thrust_curve_is_refused(tmp_path, capsys):
+    p = tmp_path / "c.toml"
+    p.write_text('[thrust]\ncurve = "cubic"\n')
+    assert "thrust.curve" in _usage_error(capsys, "run", "--config", str(p))

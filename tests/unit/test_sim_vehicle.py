@@ -187,3 +187,14 @@ def test_published_rates_are_body_rates():
     s = step_vehicle(s, AttitudeCommand(s.roll_rad, 0.0, 0.0, 0.0, yaw_rate_rad_s=0.5), P, DT)
     assert s.rates_rad_s[1] == pytest.approx(0.5, abs=1e-3)
     assert abs(s.rates_rad_s[2]) < 1e-3
+
+
+def test_thrust_curve_exponent_is_honoured_and_inverted():
+    from sim_bridge.vehicle import VehicleParams, throttle_from_thrust, thrust_from_throttle
+
+    p = VehicleParams(hover_throttle=0.6, thrust_exponent=1.5)
+    assert thrust_from_throttle(0.6, p) == pytest.approx(p.gravity_m_s2)
+    assert thrust_from_throttle(0.3, p) == pytest.approx(p.gravity_m_s2 * 0.5 ** 1.5)
+    assert throttle_from_thrust(thrust_from_throttle(0.45, p), p) == pytest.approx(0.45)
+    with pytest.raises(ValueError, match="thrust_exponent"):
+        VehicleParams(thrust_exponent=0.0)
