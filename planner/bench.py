@@ -24,10 +24,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from planner.backends import DEFAULT_BACKEND, available_backends
+from planner.backends import BACKEND_CLASSES, DEFAULT_BACKEND, available_backends
 from planner.config import PlannerConfig
 from planner.model import rk4_np
 from planner.planner import Planner
+from planner.problem import Problem
 
 logger = logging.getLogger(__name__)
 
@@ -130,7 +131,9 @@ def run(backends: list[str], counts: tuple[int, ...], repeats: int) -> dict:
                  "r_obs_m": R_OBS_M, "deadline_ms": base.deadline_ms, "backends": {}}
     for name in backends:
         t0 = time.perf_counter()
-        planner = Planner(replace(base, backend=name, fallback_backends=()))
+        cfg = replace(base, fallback_backends=())
+        # built directly: optional back-ends (alpaqa_panoc) are not PlannerConfig.backend values
+        planner = Planner(cfg, backends=[BACKEND_CLASSES[name](cfg, Problem(cfg))])
         build_s = time.perf_counter() - t0
         res: dict = {"build_s": round(build_s, 3)}
         for count in counts:

@@ -1,4 +1,8 @@
-"""Solver back-ends behind one interface (planner.backends.base.Backend)."""
+"""Solver back-ends behind one interface (planner.backends.base.Backend).
+
+alpaqa_panoc (PANOC + ALM, the paper's solver) is registered only where the optional
+alpaqa package imports; everything else works without it.
+"""
 
 from __future__ import annotations
 
@@ -20,6 +24,13 @@ BACKEND_CLASSES: dict[str, type[Backend]] = {
     IpoptBackend.name: IpoptBackend,
 }
 
+try:
+    from planner.backends.alpaqa_panoc import AlpaqaPanoc
+except ImportError as exc:  # optional extra, outside the default install
+    logger.debug("alpaqa back-end unavailable: %s", exc)
+else:
+    BACKEND_CLASSES[AlpaqaPanoc.name] = AlpaqaPanoc
+
 
 def available_backends() -> tuple[str, ...]:
     """Back-ends whose solver plugin is installed, default first."""
@@ -28,7 +39,7 @@ def available_backends() -> tuple[str, ...]:
         FatropBackend.name: ca.has_nlpsol("fatrop"),
         IpoptBackend.name: ca.has_nlpsol("ipopt"),
     }
-    return tuple(name for name in BACKEND_CLASSES if have[name])
+    return tuple(name for name in BACKEND_CLASSES if have.get(name, True))
 
 
 __all__ = ["BACKEND_CLASSES", "DEFAULT_BACKEND", "Backend", "BackendResult",
