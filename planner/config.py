@@ -11,7 +11,7 @@ from typing import Any
 
 logger = logging.getLogger(__name__)
 
-BACKENDS = ("auto", "sqp_rti_hpipm", "fatrop", "ipopt")
+BACKENDS = ("auto", "sqp_rti_hpipm", "fatrop", "ipopt", "alpaqa_panoc")
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 
 

@@ -74,6 +74,10 @@ class Planner:
         if backends is None:
             primary = DEFAULT_BACKEND if cfg.backend == "auto" else cfg.backend
             names = [primary] + [b for b in cfg.fallback_backends if b != primary]
+            for b in names:
+                if b not in BACKEND_CLASSES:
+                    raise ValueError(f"backend: {b!r} is not installed (alpaqa_panoc needs the "
+                                     "optional extra: pip install 'dynobs-nmpc[alpaqa]')")
             # a fallback only runs with half the deadline left and is capped to that half
             half = replace(cfg, deadline_ms=FALLBACK_SHARE * cfg.deadline_ms)
             backends = [BACKEND_CLASSES[b](cfg if i == 0 else half, self.problem)

@@ -127,3 +127,13 @@ def test_hover_lqr_gain_stabilises_the_linearised_model():
     b[:8], b[8:] = bx, np.eye(3)
     assert np.max(np.abs(np.linalg.eigvals(a + b @ k))) < 1.0
     assert k[0, 2] < 0 and k[1, 1] > 0 and k[2, 0] < 0  # z, y, x errors: thrust, roll, pitch
+
+
+def test_a_backend_that_is_not_installed_is_a_clear_error(monkeypatch):
+    import planner.planner as pp
+    from planner import Planner, PlannerConfig
+
+    monkeypatch.setattr(pp, "BACKEND_CLASSES", {k: v for k, v in pp.BACKEND_CLASSES.items()
+                                                if k != "alpaqa_panoc"})
+    with pytest.raises(ValueError, match="backend: 'alpaqa_panoc' is not installed"):
+        Planner(PlannerConfig(backend="alpaqa_panoc"))
