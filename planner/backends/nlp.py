@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
+from abc import abstractmethod
 
 import casadi as ca
 import numpy as np
@@ -33,8 +34,9 @@ class _NlpBackend(Backend):
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
 
+    @abstractmethod
     def _options(self) -> dict:
-        raise NotImplementedError
+        """casadi nlpsol options of the plugin."""
 
     def reset(self) -> None:
         self._lam_x = None
