@@ -16,6 +16,7 @@ from mavlink_io import (
     MavlinkLink,
     frames,
 )
+from tests.helpers import wait_until
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -115,15 +116,6 @@ def rig():
     yield client, ap, target
     client.close()
     ap.close()
-
-
-def wait_until(predicate, timeout_s=2.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 def test_state_decoding_in_planner_frame(rig):

@@ -9,6 +9,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_io import LinkUrl, MavlinkLink
+from tests.helpers import wait_until
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -26,15 +27,6 @@ def raw_socket():
     s.bind(("127.0.0.1", 0))
     s.settimeout(2.0)
     return s
-
-
-def wait_until(predicate, timeout_s=2.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 class Collector:

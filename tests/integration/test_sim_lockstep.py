@@ -197,14 +197,7 @@ def test_cli_lockstep_summary_and_separate_tracks_link(tmp_path):
          "--tracks-target", f"127.0.0.1:{tracks.getsockname()[1]}", "--seed", "5",
          "--duration", "2.0", "--summary-json", str(summary_path), "--log", str(log_path)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
-    try:
-        client.fly_lockstep(offboard_after_steps=10, until=lambda: proc.poll() is not None)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        client.close()
-    assert proc.returncode == 0, err
+    out = _fly_until_exit(client, proc, offboard_after_steps=10)
     lines = [line for line in out.splitlines() if line.strip()]
     assert len(lines) == 1
     printed = json.loads(lines[0])
@@ -359,14 +352,7 @@ def test_cli_telemetry_cut_mismatched_vehicle_and_mocap_rate(tmp_path):
          "--telemetry-cut-s", "1.0", "--vehicle", str(vehicle), "--log", str(tmp_path / "t.npz"),
          "--mocap-rate-hz", "50"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
-    try:
-        client.fly_lockstep(offboard_after_steps=5, until=lambda: proc.poll() is not None)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        client.close()
-    assert proc.returncode == 0, err
+    out = _fly_until_exit(client, proc, offboard_after_steps=5)
     summary = json.loads(out.strip())
     engaged_ms = 5 * 50 - 50  # OFFBOARD went in on the 5th answered step
     assert max(client.log.stamps_ms) <= engaged_ms + 1000 + 50
@@ -394,3 +380,17 @@ def test_every_scenario_plays_back_and_the_paper_ones_threaten_a_hovering_vehicl
             assert summary["obstacles"][0]["min_distance_m"] == pytest.approx(1.0, abs=0.05)
             assert summary["radius_violations"] == 0
         assert summary["final_mode"] == "OFFBOARD" and summary["lockstep_timeouts"] == 0
+
+
+def _fly_until_exit(client, proc, *, offboard_after_steps):
+    """Fly the scripted client until the simulator exits; its stdout, after a clean exit."""
+    try:
+        client.fly_lockstep(offboard_after_steps=offboard_after_steps,
+                            until=lambda: proc.poll() is not None)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        client.close()
+    assert proc.returncode == 0, err
+    return out
