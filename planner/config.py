@@ -50,6 +50,9 @@ class PlannerConfig:
     rti_inside_weight_z: float = 3.0
     # Try the equality-constrained QP first (exact when no inequality is active).
     rti_fast_path: bool = True
+    # Variants with at most this many obstacle slots get their linearisation compiled to C
+    # (the system C compiler, cached on disk; interpreted when there is none). 0 = never.
+    rti_codegen_slots: int = 1
     hpipm_mode: str = "speed"
     hpipm_iter_max: int = 50
     hpipm_warm_start: int = 0
@@ -119,6 +122,8 @@ class PlannerConfig:
         for name in ("rti_max_iterations", "hpipm_iter_max", "nlp_max_iter"):
             v = getattr(self, name)
             need(isinstance(v, int) and v >= 1, name, "must be an integer >= 1")
+        need(isinstance(self.rti_codegen_slots, int) and self.rti_codegen_slots >= 0,
+             "rti_codegen_slots", "must be an integer >= 0")
 
     @classmethod
     def from_mapping(cls, data: dict[str, Any]) -> PlannerConfig:

@@ -49,6 +49,12 @@ class Plan:
     backend: str
 
 
+def _finite(a: np.ndarray) -> bool:
+    """Every entry finite: a finite a.a proves it, else every entry is checked."""
+    f = a.ravel()
+    return math.isfinite(f.dot(f)) or bool(np.isfinite(f).all())
+
+
 def _as_array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=float)
@@ -131,7 +137,7 @@ class Planner:
             status = f"fallback:shifted:{reason or 'deadline'}"
         u0 = res.u_traj[0].copy()
         u0_safe = self._guard(u0, u_prev)
-        if np.max(np.abs(u0_safe - u0)) > PROJECTION_TOL:
+        if max(map(abs, (u0_safe - u0).tolist())) > PROJECTION_TOL:
             status += "+u0_projected"
             self.stats["u0_projected"] += 1
             logger.warning("u0 projected into limits (%s): %s -> %s", status, u0, u0_safe)
@@ -177,7 +183,7 @@ class Planner:
         u_prev = _as_array(u_prev, "u_prev", (NU,))
         x_ref = _as_array(x_ref, "x_ref", (NX,))
         for name, a in (("x", x), ("u_prev", u_prev), ("x_ref", x_ref)):
-            if not np.isfinite(a).all():
+            if not _finite(a):
                 raise ValueError(f"{name}: contains NaN or inf")
         obs = np.asarray(obs_pos_m, dtype=float)
         if obs.ndim != 3 or obs.shape[1:] != (n1, 3):
@@ -193,12 +199,13 @@ class Planner:
         if act_raw.dtype != bool and not np.all(np.isin(act_raw, (0, 1))):
             raise ValueError("active: must be booleans (or 0/1)")
         act = act_raw.astype(bool)
-        if act.any():
-            if not np.isfinite(obs[act]).all():
+        if True in act.tolist():
+            if not _finite(obs[act]):
                 raise ValueError("obs_pos_m: NaN or inf in an active slot")
-            if not np.isfinite(clr[act][:, 1:]).all():
+            clr_act = clr[act, 1:]
+            if not _finite(clr_act):
                 raise ValueError("clearance_m: NaN or inf in an active slot")
-            if (clr[act][:, 1:] < 0.0).any():
+            if clr_act.min() < 0.0:
                 raise ValueError("clearance_m: negative clearance in an active slot")
         return x, u_prev, x_ref, obs, clr, act
 
@@ -207,7 +214,7 @@ class Planner:
         cfg = self.cfg
         x = x.copy()
         lim = cfg.max_abs_angle_rad
-        if (np.abs(x[6:8]) > lim).any():
+        if abs(x[6]) > lim or abs(x[7]) > lim:
             self.stats["state_clipped"] += 1
             x[6:8] = np.clip(x[6:8], -lim, lim)
         speed = math.sqrt(float(x[3] * x[3] + x[4] * x[4] + x[5] * x[5]))
@@ -215,7 +222,7 @@ class Planner:
             self.stats["state_clipped"] += 1
             x[3:6] *= cfg.max_speed_m_s / speed
         u_c = np.minimum(np.maximum(u_prev, self._u_min), self._u_max)
-        if (u_c != u_prev).any():
+        if u_c.tolist() != u_prev.tolist():
             self.stats["u_prev_clipped"] += 1
         return x, u_c
 
@@ -224,7 +231,7 @@ class Planner:
         lay = self.layout
         blk = NZ + NW
         old = self._v_prev
-        if old is None or not np.isfinite(old).all():
+        if old is None or not _finite(old):
             z = np.tile(np.concatenate([x, u_prev]), (lay.n + 1, 1))
             w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (lay.n, 1))
             return lay.stack(z, w)
@@ -262,7 +269,7 @@ class Planner:
 
     def _guard(self, u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Project an input into the box and the rate window of u_prev (never NaN)."""
-        if not np.isfinite(u).all():
+        if not _finite(u):
             u = np.where(np.isfinite(u), u, np.asarray(self.cfg.u_ref))
         lo = np.maximum(self._u_min, u_prev - self._dmax)
         hi = np.minimum(self._u_max, u_prev + self._dmax)

@@ -20,6 +20,7 @@ QP's solution and HPIPM is skipped. After a few misses the fast path rests for a
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import replace
 
@@ -27,6 +28,7 @@ import casadi as ca
 import numpy as np
 
 from planner.backends.base import Backend, BackendResult, Buffered
+from planner.backends.codegen import compiled
 from planner.config import PlannerConfig
 from planner.model import NU, NX, euler_ca
 from planner.problem import NW, NZ, Problem
@@ -40,6 +42,11 @@ FAST_TOL = 1e-8  # inequality violation accepted from the fast path
 FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
 FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
+
+
+def _finite(a: np.ndarray) -> bool:
+    """Every entry finite: a finite a.a proves it, else every entry is checked."""
+    return math.isfinite(a.dot(a)) or bool(np.isfinite(a).all())
 
 
 def slot_variants(max_obstacles: int) -> tuple[int, ...]:
@@ -183,6 +190,8 @@ class _Variant:
         ubx = ca.fmin(problem.ubx - v, inf)
         outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
         lin = ca.Function(f"rti_lin_{m}", [v, p], outs)
+        if m <= cfg.rti_codegen_slots:
+            lin = compiled(lin)
         opts = {
             "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
             "inf": inf, "error_on_fail": False, "print_time": False,
@@ -223,6 +232,9 @@ class SqpRtiHpipm(Backend):
             sub = problem if k == cfg.max_obstacles else Problem(replace(cfg, max_obstacles=k))
             self.variants[k] = _Variant(cfg, sub)
         self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
+        self._o_active = 2 * NX + NU + 4 * self.layout.n * self.layout.m
+        self._p_ext = np.zeros(problem.n_p + 2)
+        self._p_ext[-1] = 1.0
         self.qp_failures = 0
         self.fast_solves = 0
         self.feedback_used = 0
@@ -231,16 +243,16 @@ class SqpRtiHpipm(Backend):
 
     def _compact(self, p: np.ndarray) -> tuple[_Variant, np.ndarray]:
         """Pick the smallest variant holding every active slot; pack p for it."""
-        n, m = self.layout.n, self.layout.m
-        o = 2 * NX + NU
-        idx = tuple(np.flatnonzero(p[o + 4 * n * m:] > 0.5).tolist())
+        flags = p[self._o_active:].tolist()
+        idx = tuple(i for i, a in enumerate(flags) if a > 0.5)
         hit = self._gather.get(idx)
         if hit is None:
             hit = self._gather[idx] = self._gather_index(idx)
         var, gather = hit
         if gather is None:
             return var, p
-        return var, np.append(p, (0.0, 1.0))[gather]
+        self._p_ext[: len(p)] = p  # [p, 0, 1]
+        return var, self._p_ext.take(gather)
 
     def _gather_index(self, idx: tuple[int, ...]) -> tuple[_Variant, np.ndarray | None]:
         """Index into [p, 0, 1] that builds the packed parameter vector of a variant."""
@@ -269,7 +281,7 @@ class SqpRtiHpipm(Backend):
         var.lin()
         if self.cfg.rti_fast_path and self._fast_credit > 0:
             dv, viol, res = var.eq()
-            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and np.isfinite(dv).all():
+            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and _finite(dv):
                 self._fast_credit = FAST_RETRY
                 self.fast_solves += 1
                 return v + dv, True, "ok", 1
@@ -338,6 +350,6 @@ class SqpRtiHpipm(Backend):
                             iterations=iters, cost=float(cost[0]),
                             max_clearance_violation_m=max(float(viol[0]), 0.0),
                             max_rate_violation_rad=max(float(rate[0]), 0.0))
-        if not (np.isfinite(res.v).all() and np.isfinite(res.cost)):
+        if not (_finite(res.v) and math.isfinite(res.cost)):
             res.ok, res.reason = False, "nan"
         return res

@@ -1,0 +1,55 @@
+"""C code generation of the linearisation: same numbers, clean fallback without a compiler."""
+
+import casadi as ca
+import numpy as np
+
+from planner.backends import codegen
+
+
+def _function() -> ca.Function:
+    x = ca.SX.sym("x", 3)
+    p = ca.SX.sym("p", 2)
+    return ca.Function("cg_probe", [x, p], [ca.sin(x) * p[0] + p[1], ca.jacobian(x**3, x)])
+
+
+def test_compiled_function_gives_the_same_numbers(tmp_path, monkeypatch):
+    monkeypatch.setenv("PLANNER_CODEGEN_DIR", str(tmp_path))
+    f = _function()
+    g = codegen.compiled(f)
+    assert g is not f  # CI has a C compiler
+    assert list(tmp_path.glob("cg_probe_*.so"))
+    x, p = np.array([0.1, -2.0, 3.0]), np.array([1.5, -0.5])
+    for a, b in zip(f(x, p), g(x, p), strict=True):
+        assert a.sparsity() == b.sparsity()
+        np.testing.assert_array_equal(np.array(a), np.array(b))
+    assert codegen.compiled(f) is not f  # loaded from the cache
+
+
+def test_no_compiler_keeps_the_interpreted_function(tmp_path, monkeypatch):
+    monkeypatch.setenv("PLANNER_CODEGEN_DIR", str(tmp_path))
+    monkeypatch.setattr(codegen, "compiler", lambda: None)
+    f = _function()
+    assert codegen.compiled(f) is f
+    monkeypatch.setattr(codegen, "compiler", lambda: str(tmp_path / "no-such-cc"))
+    assert codegen.compiled(f) is f  # a failing compiler is no error either
+
+
+def test_planner_with_and_without_codegen_agree():
+    from dataclasses import replace
+
+    from planner import Planner, PlannerConfig
+    cfg = PlannerConfig(max_obstacles=1, fallback_backends=())
+    a = Planner(cfg)
+    b = Planner(replace(cfg, rti_codegen_slots=0))
+    assert a.backends[0].variants[1].lin.f.is_a("External")
+    assert not b.backends[0].variants[1].lin.f.is_a("External")
+    n = cfg.horizon_steps
+    x = np.array([0.2, -0.1, 0.9, 0.0, 0.1, 0.0, 0.0, 0.0])
+    ref = np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0])
+    obs = np.tile([1.2, 0.0, 1.0], (1, n + 1, 1))
+    clr = np.full((1, n + 1), 0.5)
+    for act in (np.array([False]), np.array([True])):
+        pa = a.solve(x, np.array(cfg.u_ref), ref, obs, clr, act)
+        pb = b.solve(x, np.array(cfg.u_ref), ref, obs, clr, act)
+        assert pa.status == pb.status == "ok"
+        np.testing.assert_allclose(pa.u_traj, pb.u_traj, atol=1e-9)
