@@ -59,48 +59,68 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
     return tuple(out)
 
 
-def _equality_qp(problem: Problem, jac_sp: ca.Sparsity, hess: ca.DM) -> ca.Function:
+def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM) -> ca.Function:
     """Fast path: the QP with every inequality dropped and the slacks fixed at zero.
 
     One sparse LDL solve of the KKT system (about one interior-point iteration). When its
     solution satisfies every bound and row of the full QP it is the full QP's solution
     (convex QP, zero multipliers on the inactive rows, and the slack bound holds with a
     positive multiplier because the slack's cost gradient is positive).
+    The copies u_{k-1} in z_k are eliminated with their dynamics rows (constant +-1
+    coefficients, so the elimination is exact): the KKT system has 8 of 11 states per stage.
     (a_nz, g, lba, uba, lbx, ubx) -> (dv, max inequality violation, dynamics residual).
     """
     lay = problem.layout
     n, nv, nc = lay.n, lay.n_var, lay.n_con
+    jac_sp = jac.sparsity()
+    per = NZ + lay.ng_stage
     fixed = np.zeros(nv, dtype=bool)
     fixed[:NZ] = True
+    copy = np.zeros(nv, dtype=bool)
     for k in range(n):
         fixed[lay.w_idx(k) + NU] = True
-    free = np.flatnonzero(~fixed).tolist()
+        copy[lay.z_idx(k + 1) + NX: lay.z_idx(k + 1) + NZ] = True
+    free = np.flatnonzero(~fixed & ~copy).tolist()
     fix = np.flatnonzero(fixed).tolist()
-    per = NZ + lay.ng_stage
     dyn = [k * per + i for k in range(n) for i in range(NZ)]
+    dyn_kept = [k * per + i for k in range(n) for i in range(NX)]
     ineq = [k * per + i for k in range(n) for i in range(NZ, per)]
     a_nz = ca.SX.sym("a", jac_sp.nnz())
     g = ca.SX.sym("g", nv)
     lba, uba = ca.SX.sym("lba", nc), ca.SX.sym("uba", nc)
     lbx, ubx = ca.SX.sym("lbx", nv), ca.SX.sym("ubx", nv)
     a = ca.SX(jac_sp, a_nz)
+    y = ca.SX.sym("y", len(free))
+    dv = ca.SX.zeros(nv)
+    dv[fix] = lbx[fix]
+    dv[free] = y
+    for k in range(n):  # row z_{k+1}[8+i] - u_k[i] = 0: the copy from the input it copies
+        for i in range(NU):
+            row, col = k * per + NX + i, lay.z_idx(k + 1) + NX + i
+            r = jac[row, :]
+            terms = dict(zip(r.sparsity().get_col(), r.nonzeros(), strict=True))
+            if not all(e.is_constant() for e in terms.values()) or float(terms.pop(col)) != 1.0 \
+                    or any(copy[c] for c in terms):
+                raise ValueError("rti fast path: unexpected structure of a copy row")
+            dv[col] = lba[row] - sum(float(e) * dv[c] for c, e in terms.items())
     h = ca.SX(hess)
-    a_dyn = a[dyn, :]
-    d_fix = lbx[fix]
+    obj = 0.5 * ca.bilin(h, dv, dv) + ca.dot(g, dv)
+    cons = ca.mtimes(a[dyn_kept, :], dv) - lba[dyn_kept]
+    zero = ca.SX.zeros(len(free))
+    h_red = ca.evalf(ca.hessian(obj, y)[0])
+    a_red = ca.substitute(ca.jacobian(cons, y), y, zero)
     reg = 1e-9
-    kkt = ca.blockcat([[h[free, free] + reg * ca.SX.eye(len(free)), a_dyn[:, free].T],
-                       [a_dyn[:, free], -reg * ca.SX.eye(len(dyn))]])
-    rhs = ca.vertcat(-(g[free] + ca.mtimes(h[free, fix], d_fix)),
-                     lba[dyn] - ca.mtimes(a_dyn[:, fix], d_fix))
+    kkt = ca.blockcat([[ca.SX(h_red) + reg * ca.SX.eye(len(free)), a_red.T],
+                       [a_red, -reg * ca.SX.eye(len(dyn_kept))]])
+    rhs = ca.substitute(ca.vertcat(-ca.gradient(obj, y), -cons), y, zero)
     assemble = ca.Function("eq_kkt", [a_nz, g, lba, lbx], [kkt, rhs])
     sol = ca.SX.sym("sol", kkt.shape[0])
-    dv = ca.SX.zeros(nv)
-    dv[free] = sol[: len(free)]
-    dv[fix] = d_fix
-    av = ca.mtimes(a, dv)
-    viol = ca.mmax(ca.vertcat(lba[ineq] - av[ineq], av[ineq] - uba[ineq], lbx - dv, dv - ubx))
+    dv_sol = ca.substitute(dv, y, sol[: len(free)])
+    av = ca.mtimes(a, dv_sol)
+    viol = ca.mmax(ca.vertcat(lba[ineq] - av[ineq], av[ineq] - uba[ineq], lbx - dv_sol,
+                              dv_sol - ubx))
     res = ca.mmax(ca.fabs(av[dyn] - lba[dyn]))
-    check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv, viol, res])
+    check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv_sol, viol, res])
     ins = [ca.MX.sym(nm, sp.nnz()) for nm, sp in (("a", jac_sp), ("g", g.sparsity()),
                                                   ("lba", lba.sparsity()), ("uba", uba.sparsity()),
                                                   ("lbx", lbx.sparsity()), ("ubx", ubx.sparsity()))]
@@ -216,7 +236,7 @@ class _Variant:
         self.i_x = qp.name_out().index("x")
         self.eval = Buffered(problem.evaluate_function())
         self.feedback = Buffered(_feedback_rollout(cfg, problem, hover_lqr_gain(cfg)))
-        eq = _equality_qp(problem, jac.sparsity(), hess_dm)
+        eq = _equality_qp(problem, jac, hess_dm)
         self.eq = Buffered(eq, {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
 
 
