@@ -59,7 +59,8 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
     return tuple(out)
 
 
-def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM) -> ca.Function:
+def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM
+                 ) -> tuple[ca.Function, ca.Function]:
     """Fast path: the QP with every inequality dropped and the slacks fixed at zero.
 
     One sparse LDL solve of the KKT system (about one interior-point iteration). When its
@@ -68,7 +69,9 @@ def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM) -> ca.Function:
     positive multiplier because the slack's cost gradient is positive).
     The copies u_{k-1} in z_k are eliminated with their dynamics rows (constant +-1
     coefficients, so the elimination is exact): the KKT system has 8 of 11 states per stage.
-    (a_nz, g, lba, uba, lbx, ubx) -> (dv, max inequality violation, dynamics residual).
+    Returns assemble (a_nz, g, lba, lbx) -> (kkt, rhs), to be fused with the linearisation,
+    and solve (kkt, rhs, a_nz, lba, uba, lbx, ubx) -> (dv, max inequality violation,
+    dynamics residual).
     """
     lay = problem.layout
     n, nv, nc = lay.n, lay.n_var, lay.n_con
@@ -121,14 +124,14 @@ def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM) -> ca.Function:
                               dv_sol - ubx))
     res = ca.mmax(ca.fabs(av[dyn] - lba[dyn]))
     check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv_sol, viol, res])
-    ins = [ca.MX.sym(nm, sp.nnz()) for nm, sp in (("a", jac_sp), ("g", g.sparsity()),
-                                                  ("lba", lba.sparsity()), ("uba", uba.sparsity()),
-                                                  ("lbx", lbx.sparsity()), ("ubx", ubx.sparsity()))]
-    k_mx, rhs_mx = assemble(ins[0], ins[1], ins[2], ins[4])
-    x = ca.solve(k_mx, rhs_mx, "ldl")
-    outs = check(x, ins[0], ins[2], ins[3], ins[4], ins[5])
-    return ca.Function("eq_qp", ins, list(outs), ["a", "g", "lba", "uba", "lbx", "ubx"],
-                       ["dv", "viol", "res"])
+    ins = [ca.MX.sym(nm, sp) for nm, sp in (
+        ("kkt", kkt.sparsity()), ("rhs", rhs.sparsity()), ("a", a_nz.sparsity()),
+        ("lba", lba.sparsity()), ("uba", uba.sparsity()), ("lbx", lbx.sparsity()),
+        ("ubx", ubx.sparsity()))]
+    x = ca.solve(ins[0], ins[1], "ldl")
+    outs = check(x, *ins[2:])
+    solve = ca.Function("eq_qp", ins, list(outs), [i.name() for i in ins], ["dv", "viol", "res"])
+    return assemble, solve
 
 
 def hover_lqr_gain(cfg: PlannerConfig) -> np.ndarray:
@@ -209,6 +212,9 @@ class _Variant:
         lbx = ca.fmax(problem.lbx - v, -inf)
         ubx = ca.fmin(problem.ubx - v, inf)
         outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
+        assemble, eq = _equality_qp(problem, jac, hess_dm)
+        # one Function linearises and assembles the fast path's KKT system
+        outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
         lin = ca.Function(f"rti_lin_{m}", [v, p], outs)
         if m <= cfg.rti_codegen_slots:
             lin = compiled(lin)
@@ -225,7 +231,7 @@ class _Variant:
         qp_robust = ca.conic(f"rti_qp_robust_{m}", "hpipm",
                              {"h": hess.sparsity(), "a": jac.sparsity()}, robust_opts)
         self.lin = Buffered(lin)
-        g_a, a_a, lba_a, uba_a, lbx_a, ubx_a = self.lin.outs
+        g_a, a_a, lba_a, uba_a, lbx_a, ubx_a, kkt_a, rhs_a = self.lin.outs
         names = qp.name_in()
         h_arr = np.array(hess_dm.nonzeros(), dtype=float)
         ins = {names.index("h"): h_arr, names.index("g"): g_a, names.index("a"): a_a,
@@ -236,8 +242,8 @@ class _Variant:
         self.i_x = qp.name_out().index("x")
         self.eval = Buffered(problem.evaluate_function())
         self.feedback = Buffered(_feedback_rollout(cfg, problem, hover_lqr_gain(cfg)))
-        eq = _equality_qp(problem, jac, hess_dm)
-        self.eq = Buffered(eq, {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
+        self.eq = Buffered(eq, {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a,
+                                6: ubx_a})
 
 
 class SqpRtiHpipm(Backend):
