@@ -47,6 +47,21 @@ class Buffered:
             self.buf.set_res(i, memoryview(a))
             self.outs.append(a)
 
+    def rebind(self, f: ca.Function) -> None:
+        """Call f instead (same signature) on the same input and output arrays."""
+        for i in range(f.n_in()):
+            if f.nnz_in(i) != self.ins[i].size:
+                raise ValueError(f"Buffered.rebind: input {f.name_in(i)} does not match")
+        for i in range(f.n_out()):
+            if f.nnz_out(i) != self.outs[i].size:
+                raise ValueError(f"Buffered.rebind: output {f.name_out(i)} does not match")
+        self.f = f
+        self.buf, self._trigger = f.buffer()
+        for i, a in enumerate(self.ins):
+            self.buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outs):
+            self.buf.set_res(i, memoryview(a))
+
     def __call__(self) -> list[np.ndarray]:
         if self.rebind_outputs:  # conic plugins drop the result pointers after a call
             for i, a in enumerate(self.outs):

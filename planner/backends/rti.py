@@ -27,8 +27,8 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 
+from planner.backends import codegen
 from planner.backends.base import Backend, BackendResult, Buffered
-from planner.backends.codegen import compiled
 from planner.config import PlannerConfig
 from planner.model import NU, NX, euler_ca
 from planner.problem import NW, NZ, Problem
@@ -70,7 +70,7 @@ def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM
     The copies u_{k-1} in z_k are eliminated with their dynamics rows (constant +-1
     coefficients, so the elimination is exact): the KKT system has 8 of 11 states per stage.
     Returns assemble (a_nz, g, lba, lbx) -> (kkt, rhs), to be fused with the linearisation,
-    and solve (kkt, rhs, a_nz, lba, uba, lbx, ubx) -> (dv, max inequality violation,
+    and check (solution, a_nz, lba, uba, lbx, ubx) -> (dv, max inequality violation,
     dynamics residual).
     """
     lay = problem.layout
@@ -124,14 +124,16 @@ def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM
                               dv_sol - ubx))
     res = ca.mmax(ca.fabs(av[dyn] - lba[dyn]))
     check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv_sol, viol, res])
-    ins = [ca.MX.sym(nm, sp) for nm, sp in (
-        ("kkt", kkt.sparsity()), ("rhs", rhs.sparsity()), ("a", a_nz.sparsity()),
-        ("lba", lba.sparsity()), ("uba", uba.sparsity()), ("lbx", lbx.sparsity()),
-        ("ubx", ubx.sparsity()))]
+    return assemble, check
+
+
+def _fast_solve(check: ca.Function, kkt_sp: ca.Sparsity) -> ca.Function:
+    """(kkt, rhs, a_nz, lba, uba, lbx, ubx) -> (dv, viol, res): LDL solve, then check."""
+    names = ["kkt", "rhs", "a", "lba", "uba", "lbx", "ubx"]
+    ins = [ca.MX.sym("kkt", kkt_sp), ca.MX.sym("rhs", kkt_sp.size1())]
+    ins += [ca.MX.sym(nm, check.sparsity_in(i + 1)) for i, nm in enumerate(names[2:])]
     x = ca.solve(ins[0], ins[1], "ldl")
-    outs = check(x, *ins[2:])
-    solve = ca.Function("eq_qp", ins, list(outs), [i.name() for i in ins], ["dv", "viol", "res"])
-    return assemble, solve
+    return ca.Function("eq_qp", ins, list(check(x, *ins[2:])), names, ["dv", "viol", "res"])
 
 
 def hover_lqr_gain(cfg: PlannerConfig) -> np.ndarray:
@@ -212,12 +214,12 @@ class _Variant:
         lbx = ca.fmax(problem.lbx - v, -inf)
         ubx = ca.fmin(problem.ubx - v, inf)
         outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
-        assemble, eq = _equality_qp(problem, jac, hess_dm)
+        assemble, check = _equality_qp(problem, jac, hess_dm)
         # one Function linearises and assembles the fast path's KKT system
         outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
         lin = ca.Function(f"rti_lin_{m}", [v, p], outs)
-        if m <= cfg.rti_codegen_slots:
-            lin = compiled(lin)
+        # compiled while the other variants are built; interpreted until finish_build()
+        self._compiling = codegen.start(lin) if m <= cfg.rti_codegen_slots else None
         opts = {
             "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
             "inf": inf, "error_on_fail": False, "print_time": False,
@@ -242,8 +244,14 @@ class _Variant:
         self.i_x = qp.name_out().index("x")
         self.eval = Buffered(problem.evaluate_function())
         self.feedback = Buffered(_feedback_rollout(cfg, problem, hover_lqr_gain(cfg)))
-        self.eq = Buffered(eq, {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a,
-                                6: ubx_a})
+        self.eq = Buffered(_fast_solve(check, assemble.sparsity_out(0)),
+                           {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a, 6: ubx_a})
+
+    def finish_build(self) -> None:
+        """Switch to the compiled linearisation once the compiler is done."""
+        if self._compiling is not None:
+            self.lin.rebind(self._compiling.result())
+            self._compiling = None
 
 
 class SqpRtiHpipm(Backend):
@@ -257,6 +265,8 @@ class SqpRtiHpipm(Backend):
         for k in slot_variants(cfg.max_obstacles):
             sub = problem if k == cfg.max_obstacles else Problem(replace(cfg, max_obstacles=k))
             self.variants[k] = _Variant(cfg, sub)
+        for var in self.variants.values():
+            var.finish_build()
         self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
         self._o_active = 2 * NX + NU + 4 * self.layout.n * self.layout.m
         self._p_ext = np.zeros(problem.n_p + 2)

@@ -1,5 +1,7 @@
 """C code generation of the linearisation: same numbers, clean fallback without a compiler."""
 
+import shutil
+
 import casadi as ca
 import numpy as np
 
@@ -31,7 +33,10 @@ def test_no_compiler_keeps_the_interpreted_function(tmp_path, monkeypatch):
     f = _function()
     assert codegen.compiled(f) is f
     monkeypatch.setattr(codegen, "compiler", lambda: str(tmp_path / "no-such-cc"))
-    assert codegen.compiled(f) is f  # a failing compiler is no error either
+    assert codegen.compiled(f) is f  # a missing compiler binary is no error either
+    monkeypatch.setattr(codegen, "compiler", lambda: shutil.which("false"))
+    assert codegen.compiled(f) is f  # nor one that fails
+    assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("tmp*"))
 
 
 def test_planner_with_and_without_codegen_agree():
