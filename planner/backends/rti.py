@@ -219,7 +219,9 @@ class _Variant:
         outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
         lin = ca.Function(f"rti_lin_{m}", [v, p], outs)
         # compiled while the other variants are built; interpreted until finish_build()
-        self._compiling = codegen.start(lin) if m <= cfg.rti_codegen_slots else None
+        ev = problem.evaluate_function()
+        cg = m <= cfg.rti_codegen_slots
+        self._compiling = (codegen.start(lin), codegen.start(ev)) if cg else None
         opts = {
             "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
             "inf": inf, "error_on_fail": False, "print_time": False,
@@ -242,15 +244,17 @@ class _Variant:
         self.qp = Buffered(qp, ins, rebind_outputs=True)
         self.qp_robust = Buffered(qp_robust, ins, rebind_outputs=True)
         self.i_x = qp.name_out().index("x")
-        self.eval = Buffered(problem.evaluate_function())
+        self.eval = Buffered(ev)
         self.feedback = Buffered(_feedback_rollout(cfg, problem, hover_lqr_gain(cfg)))
         self.eq = Buffered(_fast_solve(check, assemble.sparsity_out(0)),
                            {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a, 6: ubx_a})
 
     def finish_build(self) -> None:
-        """Switch to the compiled linearisation once the compiler is done."""
+        """Switch to the compiled linearisation and evaluation once the compiler is done."""
         if self._compiling is not None:
-            self.lin.rebind(self._compiling.result())
+            lin, ev = self._compiling
+            self.lin.rebind(lin.result())
+            self.eval.rebind(ev.result())
             self._compiling = None
 
 
