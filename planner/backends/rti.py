@@ -20,12 +20,14 @@ QP's solution and HPIPM is skipped. After a few misses the fast path rests for a
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import replace
 
 import casadi as ca
 import numpy as np
 
+from planner.backends import codegen
 from planner.backends.base import Backend, BackendResult, Buffered
 from planner.config import PlannerConfig
 from planner.model import NU, NX, euler_ca
@@ -42,6 +44,11 @@ FAST_RETRY = 3  # after this many misses the fast path rests for as many iterati
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 
 
+def _finite(a: np.ndarray) -> bool:
+    """Every entry finite: a finite a.a proves it, else every entry is checked."""
+    return math.isfinite(a.dot(a)) or bool(np.isfinite(a).all())
+
+
 def slot_variants(max_obstacles: int) -> tuple[int, ...]:
     """Slot counts a QP is built for: powers of two below max_obstacles, and max itself."""
     out, k = [], 1
@@ -52,56 +59,81 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
     return tuple(out)
 
 
-def _equality_qp(problem: Problem, jac_sp: ca.Sparsity, hess: ca.DM) -> ca.Function:
+def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM
+                 ) -> tuple[ca.Function, ca.Function]:
     """Fast path: the QP with every inequality dropped and the slacks fixed at zero.
 
     One sparse LDL solve of the KKT system (about one interior-point iteration). When its
     solution satisfies every bound and row of the full QP it is the full QP's solution
     (convex QP, zero multipliers on the inactive rows, and the slack bound holds with a
     positive multiplier because the slack's cost gradient is positive).
-    (a_nz, g, lba, uba, lbx, ubx) -> (dv, max inequality violation, dynamics residual).
+    The copies u_{k-1} in z_k are eliminated with their dynamics rows (constant +-1
+    coefficients, so the elimination is exact): the KKT system has 8 of 11 states per stage.
+    Returns assemble (a_nz, g, lba, lbx) -> (kkt, rhs), to be fused with the linearisation,
+    and check (solution, a_nz, lba, uba, lbx, ubx) -> (dv, max inequality violation,
+    dynamics residual).
     """
     lay = problem.layout
     n, nv, nc = lay.n, lay.n_var, lay.n_con
+    jac_sp = jac.sparsity()
+    per = NZ + lay.ng_stage
     fixed = np.zeros(nv, dtype=bool)
     fixed[:NZ] = True
+    copy = np.zeros(nv, dtype=bool)
     for k in range(n):
         fixed[lay.w_idx(k) + NU] = True
-    free = np.flatnonzero(~fixed).tolist()
+        copy[lay.z_idx(k + 1) + NX: lay.z_idx(k + 1) + NZ] = True
+    free = np.flatnonzero(~fixed & ~copy).tolist()
     fix = np.flatnonzero(fixed).tolist()
-    per = NZ + lay.ng_stage
     dyn = [k * per + i for k in range(n) for i in range(NZ)]
+    dyn_kept = [k * per + i for k in range(n) for i in range(NX)]
     ineq = [k * per + i for k in range(n) for i in range(NZ, per)]
     a_nz = ca.SX.sym("a", jac_sp.nnz())
     g = ca.SX.sym("g", nv)
     lba, uba = ca.SX.sym("lba", nc), ca.SX.sym("uba", nc)
     lbx, ubx = ca.SX.sym("lbx", nv), ca.SX.sym("ubx", nv)
     a = ca.SX(jac_sp, a_nz)
+    y = ca.SX.sym("y", len(free))
+    dv = ca.SX.zeros(nv)
+    dv[fix] = lbx[fix]
+    dv[free] = y
+    for k in range(n):  # row z_{k+1}[8+i] - u_k[i] = 0: the copy from the input it copies
+        for i in range(NU):
+            row, col = k * per + NX + i, lay.z_idx(k + 1) + NX + i
+            r = jac[row, :]
+            terms = dict(zip(r.sparsity().get_col(), r.nonzeros(), strict=True))
+            if not all(e.is_constant() for e in terms.values()) or float(terms.pop(col)) != 1.0 \
+                    or any(copy[c] for c in terms):
+                raise ValueError("rti fast path: unexpected structure of a copy row")
+            dv[col] = lba[row] - sum(float(e) * dv[c] for c, e in terms.items())
     h = ca.SX(hess)
-    a_dyn = a[dyn, :]
-    d_fix = lbx[fix]
+    obj = 0.5 * ca.bilin(h, dv, dv) + ca.dot(g, dv)
+    cons = ca.mtimes(a[dyn_kept, :], dv) - lba[dyn_kept]
+    zero = ca.SX.zeros(len(free))
+    h_red = ca.evalf(ca.hessian(obj, y)[0])
+    a_red = ca.substitute(ca.jacobian(cons, y), y, zero)
     reg = 1e-9
-    kkt = ca.blockcat([[h[free, free] + reg * ca.SX.eye(len(free)), a_dyn[:, free].T],
-                       [a_dyn[:, free], -reg * ca.SX.eye(len(dyn))]])
-    rhs = ca.vertcat(-(g[free] + ca.mtimes(h[free, fix], d_fix)),
-                     lba[dyn] - ca.mtimes(a_dyn[:, fix], d_fix))
+    kkt = ca.blockcat([[ca.SX(h_red) + reg * ca.SX.eye(len(free)), a_red.T],
+                       [a_red, -reg * ca.SX.eye(len(dyn_kept))]])
+    rhs = ca.substitute(ca.vertcat(-ca.gradient(obj, y), -cons), y, zero)
     assemble = ca.Function("eq_kkt", [a_nz, g, lba, lbx], [kkt, rhs])
     sol = ca.SX.sym("sol", kkt.shape[0])
-    dv = ca.SX.zeros(nv)
-    dv[free] = sol[: len(free)]
-    dv[fix] = d_fix
-    av = ca.mtimes(a, dv)
-    viol = ca.mmax(ca.vertcat(lba[ineq] - av[ineq], av[ineq] - uba[ineq], lbx - dv, dv - ubx))
+    dv_sol = ca.substitute(dv, y, sol[: len(free)])
+    av = ca.mtimes(a, dv_sol)
+    viol = ca.mmax(ca.vertcat(lba[ineq] - av[ineq], av[ineq] - uba[ineq], lbx - dv_sol,
+                              dv_sol - ubx))
     res = ca.mmax(ca.fabs(av[dyn] - lba[dyn]))
-    check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv, viol, res])
-    ins = [ca.MX.sym(nm, sp.nnz()) for nm, sp in (("a", jac_sp), ("g", g.sparsity()),
-                                                  ("lba", lba.sparsity()), ("uba", uba.sparsity()),
-                                                  ("lbx", lbx.sparsity()), ("ubx", ubx.sparsity()))]
-    k_mx, rhs_mx = assemble(ins[0], ins[1], ins[2], ins[4])
-    x = ca.solve(k_mx, rhs_mx, "ldl")
-    outs = check(x, ins[0], ins[2], ins[3], ins[4], ins[5])
-    return ca.Function("eq_qp", ins, list(outs), ["a", "g", "lba", "uba", "lbx", "ubx"],
-                       ["dv", "viol", "res"])
+    check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv_sol, viol, res])
+    return assemble, check
+
+
+def _fast_solve(check: ca.Function, kkt_sp: ca.Sparsity) -> ca.Function:
+    """(kkt, rhs, a_nz, lba, uba, lbx, ubx) -> (dv, viol, res): LDL solve, then check."""
+    names = ["kkt", "rhs", "a", "lba", "uba", "lbx", "ubx"]
+    ins = [ca.MX.sym("kkt", kkt_sp), ca.MX.sym("rhs", kkt_sp.size1())]
+    ins += [ca.MX.sym(nm, check.sparsity_in(i + 1)) for i, nm in enumerate(names[2:])]
+    x = ca.solve(ins[0], ins[1], "ldl")
+    return ca.Function("eq_qp", ins, list(check(x, *ins[2:])), names, ["dv", "viol", "res"])
 
 
 def hover_lqr_gain(cfg: PlannerConfig) -> np.ndarray:
@@ -182,7 +214,14 @@ class _Variant:
         lbx = ca.fmax(problem.lbx - v, -inf)
         ubx = ca.fmin(problem.ubx - v, inf)
         outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
+        assemble, check = _equality_qp(problem, jac, hess_dm)
+        # one Function linearises and assembles the fast path's KKT system
+        outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
         lin = ca.Function(f"rti_lin_{m}", [v, p], outs)
+        # compiled while the other variants are built; interpreted until finish_build()
+        ev = problem.evaluate_function()
+        cg = m <= cfg.rti_codegen_slots
+        self._compiling = (codegen.start(lin), codegen.start(ev)) if cg else None
         opts = {
             "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
             "inf": inf, "error_on_fail": False, "print_time": False,
@@ -196,7 +235,7 @@ class _Variant:
         qp_robust = ca.conic(f"rti_qp_robust_{m}", "hpipm",
                              {"h": hess.sparsity(), "a": jac.sparsity()}, robust_opts)
         self.lin = Buffered(lin)
-        g_a, a_a, lba_a, uba_a, lbx_a, ubx_a = self.lin.outs
+        g_a, a_a, lba_a, uba_a, lbx_a, ubx_a, kkt_a, rhs_a = self.lin.outs
         names = qp.name_in()
         h_arr = np.array(hess_dm.nonzeros(), dtype=float)
         ins = {names.index("h"): h_arr, names.index("g"): g_a, names.index("a"): a_a,
@@ -205,10 +244,18 @@ class _Variant:
         self.qp = Buffered(qp, ins, rebind_outputs=True)
         self.qp_robust = Buffered(qp_robust, ins, rebind_outputs=True)
         self.i_x = qp.name_out().index("x")
-        self.eval = Buffered(problem.evaluate_function())
+        self.eval = Buffered(ev)
         self.feedback = Buffered(_feedback_rollout(cfg, problem, hover_lqr_gain(cfg)))
-        eq = _equality_qp(problem, jac.sparsity(), hess_dm)
-        self.eq = Buffered(eq, {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
+        self.eq = Buffered(_fast_solve(check, assemble.sparsity_out(0)),
+                           {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a, 6: ubx_a})
+
+    def finish_build(self) -> None:
+        """Switch to the compiled linearisation and evaluation once the compiler is done."""
+        if self._compiling is not None:
+            lin, ev = self._compiling
+            self.lin.rebind(lin.result())
+            self.eval.rebind(ev.result())
+            self._compiling = None
 
 
 class SqpRtiHpipm(Backend):
@@ -222,7 +269,12 @@ class SqpRtiHpipm(Backend):
         for k in slot_variants(cfg.max_obstacles):
             sub = problem if k == cfg.max_obstacles else Problem(replace(cfg, max_obstacles=k))
             self.variants[k] = _Variant(cfg, sub)
+        for var in self.variants.values():
+            var.finish_build()
         self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
+        self._o_active = 2 * NX + NU + 4 * self.layout.n * self.layout.m
+        self._p_ext = np.zeros(problem.n_p + 2)
+        self._p_ext[-1] = 1.0
         self.qp_failures = 0
         self.fast_solves = 0
         self.feedback_used = 0
@@ -231,16 +283,16 @@ class SqpRtiHpipm(Backend):
 
     def _compact(self, p: np.ndarray) -> tuple[_Variant, np.ndarray]:
         """Pick the smallest variant holding every active slot; pack p for it."""
-        n, m = self.layout.n, self.layout.m
-        o = 2 * NX + NU
-        idx = tuple(np.flatnonzero(p[o + 4 * n * m:] > 0.5).tolist())
+        flags = p[self._o_active:].tolist()
+        idx = tuple(i for i, a in enumerate(flags) if a > 0.5)
         hit = self._gather.get(idx)
         if hit is None:
             hit = self._gather[idx] = self._gather_index(idx)
         var, gather = hit
         if gather is None:
             return var, p
-        return var, np.append(p, (0.0, 1.0))[gather]
+        self._p_ext[: len(p)] = p  # [p, 0, 1]
+        return var, self._p_ext.take(gather)
 
     def _gather_index(self, idx: tuple[int, ...]) -> tuple[_Variant, np.ndarray | None]:
         """Index into [p, 0, 1] that builds the packed parameter vector of a variant."""
@@ -269,7 +321,7 @@ class SqpRtiHpipm(Backend):
         var.lin()
         if self.cfg.rti_fast_path and self._fast_credit > 0:
             dv, viol, res = var.eq()
-            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and np.isfinite(dv).all():
+            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and _finite(dv):
                 self._fast_credit = FAST_RETRY
                 self.fast_solves += 1
                 return v + dv, True, "ok", 1
@@ -338,6 +390,6 @@ class SqpRtiHpipm(Backend):
                             iterations=iters, cost=float(cost[0]),
                             max_clearance_violation_m=max(float(viol[0]), 0.0),
                             max_rate_violation_rad=max(float(rate[0]), 0.0))
-        if not (np.isfinite(res.v).all() and np.isfinite(res.cost)):
+        if not (_finite(res.v) and math.isfinite(res.cost)):
             res.ok, res.reason = False, "nan"
         return res
