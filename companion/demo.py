@@ -88,7 +88,7 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     """Fly one scenario end to end; returns the demo summary (the --json shape)."""
     from companion.controller import Controller
     from companion.flightlog import FlightLog
-    from companion.runner import Runner
+    from companion.runner import LinkError, Runner
     from mavlink_io.autopilot import AutopilotClient
 
     t_wall = time.monotonic()
@@ -125,7 +125,14 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     threading.Thread(target=_watch, name="sim-watch", daemon=True).start()
     runner = Runner(controller, client, log)
     try:
-        result = runner.run(sim_finished=finished)
+        try:
+            result = runner.run(sim_finished=finished)
+        except LinkError as exc:
+            proc.terminate()
+            proc.wait(timeout=10)
+            sim_log.flush()
+            tail = (out_dir / "sim.log").read_text(encoding="utf-8")[-2000:]
+            raise DemoError(f"{exc}; simulator exit code {proc.returncode}:\n{tail}") from None
         if not finished.wait(timeout=sim_grace_s):
             logger.warning("companion stopped (%s) before the simulator; stopping it",
                            result.reason)

@@ -123,9 +123,15 @@ class Runner:
             sim_finished: threading.Event | None = None) -> RunResult:
         stop = stop or threading.Event()
         sf = self.cfg.safety
-        hb = self.client.wait_heartbeat(self.cfg.link.heartbeat_timeout_s)
+        hb = None
+        deadline = time.monotonic() + self.cfg.link.heartbeat_timeout_s
+        while hb is None and time.monotonic() < deadline and not stop.is_set() and not (
+                sim_finished is not None and sim_finished.is_set()):
+            hb = self.client.wait_heartbeat(min(0.5, max(0.0, deadline - time.monotonic())))
         if hb is None:
             self.safety.to(FlightState.STOPPED, "no autopilot heartbeat")
+            if sim_finished is not None and sim_finished.is_set():
+                raise LinkError("the simulator exited before its first heartbeat")
             raise LinkError(f"no autopilot heartbeat within {self.cfg.link.heartbeat_timeout_s} s "
                             f"on {self.cfg.link.connect}")
         state = self.client.wait_state_after(-1, self.cfg.link.heartbeat_timeout_s)

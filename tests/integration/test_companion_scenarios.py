@@ -116,3 +116,13 @@ def test_demo_json_summary_and_plots(tmp_path):
     assert s["scenario"] == "static" and s["collisions"] == 0
     for png in ("paths.png", "distances.png", "solve_time.png", "e_traj.png"):
         assert (tmp_path / png).stat().st_size > 10_000
+
+
+def test_a_simulator_that_cannot_start_is_a_clear_error(tmp_path, shared_planner):
+    from companion.demo import DemoError
+
+    bad = tmp_path / "vehicle.toml"
+    bad.write_text("[dynamics]\nhover_throttle = 7.0\n")
+    with pytest.raises(DemoError, match="exited before its first heartbeat") as exc:
+        _fly("hover", tmp_path, shared_planner, sim_args=("--vehicle", str(bad)))
+    assert "hover_throttle" in str(exc.value)  # the simulator's own reason is passed on
