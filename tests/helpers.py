@@ -11,3 +11,12 @@ def wait_until(predicate, timeout_s=2.0):
             return True
         time.sleep(0.005)
     return False
+
+
+def free_udp_port():
+    """A UDP port on 127.0.0.1 that was free a moment ago (for a peer that binds it itself)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -9,8 +9,8 @@ import time
 import numpy as np
 
 from companion import flightlog
-from companion.demo import free_udp_port
 from companion.safety import FlightState
+from tests.helpers import free_udp_port
 
 
 def test_sigint_asks_for_hold_and_closes_the_log(tmp_path):

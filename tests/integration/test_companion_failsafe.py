@@ -7,10 +7,11 @@ import time
 
 from companion.config import CompanionConfig
 from companion.controller import Controller
-from companion.demo import fly, free_udp_port, load_scenario
+from companion.demo import fly, load_scenario
 from companion.runner import Runner
 from companion.safety import FlightState
 from mavlink_io.autopilot import AutopilotClient
+from tests.helpers import free_udp_port
 
 
 def test_telemetry_loss_stops_commanding_and_asks_for_hold(tmp_path, shared_planner):

@@ -21,6 +21,7 @@ from sim_bridge.scenario import SCENARIO_NAMES, load_scenario
 from sim_bridge.scripted import ScriptedClient, fly_in_process
 from sim_bridge.server import ServerConfig, SimServer
 from sim_bridge.vehicle import VehicleParams
+from tests.helpers import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[2]
 VOLATILE = {"wall_time_s", "link"}  # out_sent counts the wall-clock repeats
@@ -175,13 +176,6 @@ def test_link_faults_are_seeded_and_counted_in_sim_time():
     assert max(np.diff(ca.log.stamps_ms)) > 50
 
 
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
 
 def test_cli_lockstep_summary_and_separate_tracks_link(tmp_path):
     tracks = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -238,7 +232,7 @@ def test_cli_rejects_bad_arguments():
 
 
 def test_cli_exits_with_a_summary_at_the_wall_limit_without_offboard():
-    port = _free_port()
+    port = free_udp_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     t0 = time.monotonic()
     proc = subprocess.run(
@@ -253,7 +247,7 @@ def test_cli_exits_with_a_summary_at_the_wall_limit_without_offboard():
 
 
 def test_a_late_client_gets_the_repeated_telemetry_and_takes_over():
-    port = _free_port()
+    port = free_udp_port()
     with ServerThread("hover", port, duration_s=1.0) as sim:
         time.sleep(0.7)  # nobody listening yet: the first step's telemetry is lost
         client = ScriptedClient(bind_port=port)
