@@ -7,6 +7,8 @@ input u = [T (m/s^2), phi_ref, theta_ref] (rad), R = Ry(theta) Rx(phi).
 from __future__ import annotations
 
 import logging
+import math
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -17,67 +19,145 @@ logger = logging.getLogger(__name__)
 
 NX = 8
 NU = 3
+NTHETA = 7  # model parameters: tau_phi, tau_theta, k_phi, k_theta, drag x, y, z
+
+# Bounds of identified parameters. tau >= 2 Ts keeps forward Euler of the attitude stable
+# (|1 - Ts/tau| < 1) and K, drag >= 0 keep every mode of the model damped, so no estimate
+# inside the box can make the prediction unstable.
+TAU_BOUNDS_S = (0.1, 1.5)
+GAIN_BOUNDS = (0.3, 1.5)
+DRAG_BOUNDS_1_S = (0.0, 1.5)
 
 
-def xdot_np(x: np.ndarray, u: np.ndarray, *, cfg: PlannerConfig) -> np.ndarray:
-    """Continuous-time dynamics (numpy twin)."""
+@dataclass(frozen=True)
+class ModelParams:
+    """The identifiable part of eq. 1: attitude time constants and gains, linear drag."""
+
+    tau_phi_s: float
+    tau_theta_s: float
+    k_phi: float
+    k_theta: float
+    drag_1_s: tuple[float, float, float]
+
+    @classmethod
+    def from_config(cls, cfg: PlannerConfig) -> ModelParams:
+        return cls(cfg.tau_phi_s, cfg.tau_theta_s, cfg.k_phi, cfg.k_theta,
+                   tuple(float(d) for d in cfg.drag_1_s))  # type: ignore[arg-type]
+
+    def as_vector(self) -> np.ndarray:
+        """[tau_phi, tau_theta, k_phi, k_theta, drag x, y, z] (the planner's parameter order)."""
+        return np.array([self.tau_phi_s, self.tau_theta_s, self.k_phi, self.k_theta,
+                         *self.drag_1_s], dtype=float)
+
+    def bounded(self) -> ModelParams:
+        """The same parameters clipped into the stable box (NaN takes the box's middle)."""
+        def clip(v: float, lo_hi: tuple[float, float]) -> float:
+            lo, hi = lo_hi
+            return 0.5 * (lo + hi) if not math.isfinite(v) else min(max(v, lo), hi)
+
+        return ModelParams(clip(self.tau_phi_s, TAU_BOUNDS_S), clip(self.tau_theta_s, TAU_BOUNDS_S),
+                           clip(self.k_phi, GAIN_BOUNDS), clip(self.k_theta, GAIN_BOUNDS),
+                           tuple(clip(d, DRAG_BOUNDS_1_S) for d in self.drag_1_s))  # type: ignore[arg-type]
+
+    def is_bounded(self) -> bool:
+        return self.bounded() == self
+
+
+def xdot_np(x: np.ndarray, u: np.ndarray, *, cfg: PlannerConfig,
+            model: ModelParams | None = None) -> np.ndarray:
+    """Continuous-time dynamics (numpy twin); ``model`` overrides the config's parameters."""
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
+    th = (model or ModelParams.from_config(cfg)).as_vector()
     v = x[3:6]
     phi, theta = x[6], x[7]
     thrust = u[0]
-    drag = np.asarray(cfg.drag_1_s)
     acc = np.array([
         thrust * np.cos(phi) * np.sin(theta),
         -thrust * np.sin(phi),
         thrust * np.cos(phi) * np.cos(theta) - cfg.gravity_m_s2,
-    ]) - drag * v
-    dphi = (cfg.k_phi * u[1] - phi) / cfg.tau_phi_s
-    dtheta = (cfg.k_theta * u[2] - theta) / cfg.tau_theta_s
+    ]) - th[4:7] * v
+    dphi = (th[2] * u[1] - phi) / th[0]
+    dtheta = (th[3] * u[2] - theta) / th[1]
     return np.concatenate([v, acc, [dphi, dtheta]])
 
 
-def xdot_ca(x: ca.SX | ca.MX, u: ca.SX | ca.MX, *, cfg: PlannerConfig) -> ca.SX | ca.MX:
-    """Continuous-time dynamics (casadi twin)."""
+def xdot_ca(x: ca.SX | ca.MX, u: ca.SX | ca.MX, *, cfg: PlannerConfig,
+            theta_model: ca.SX | ca.MX | None = None) -> ca.SX | ca.MX:
+    """Continuous-time dynamics (casadi twin); ``theta_model`` is a symbolic parameter
+    vector in ModelParams.as_vector() order (None: the config's numbers)."""
+    th = theta_model if theta_model is not None else ca.DM(ModelParams.from_config(cfg)
+                                                           .as_vector())
     v = x[3:6]
     phi, theta = x[6], x[7]
     thrust = u[0]
-    ax = thrust * ca.cos(phi) * ca.sin(theta) - cfg.drag_1_s[0] * v[0]
-    ay = -thrust * ca.sin(phi) - cfg.drag_1_s[1] * v[1]
-    az = thrust * ca.cos(phi) * ca.cos(theta) - cfg.gravity_m_s2 - cfg.drag_1_s[2] * v[2]
-    dphi = (cfg.k_phi * u[1] - phi) / cfg.tau_phi_s
-    dtheta = (cfg.k_theta * u[2] - theta) / cfg.tau_theta_s
+    ax = thrust * ca.cos(phi) * ca.sin(theta) - th[4] * v[0]
+    ay = -thrust * ca.sin(phi) - th[5] * v[1]
+    az = thrust * ca.cos(phi) * ca.cos(theta) - cfg.gravity_m_s2 - th[6] * v[2]
+    dphi = (th[2] * u[1] - phi) / th[0]
+    dtheta = (th[3] * u[2] - theta) / th[1]
     return ca.vertcat(v, ax, ay, az, dphi, dtheta)
 
 
-def euler_np(x: np.ndarray, u: np.ndarray, *, cfg: PlannerConfig) -> np.ndarray:
-    """One forward-Euler step of length ts_s (the prediction model zeta)."""
-    return np.asarray(x, dtype=float) + cfg.ts_s * xdot_np(x, u, cfg=cfg)
+def euler_np(x: np.ndarray, u: np.ndarray, *, cfg: PlannerConfig,
+             model: ModelParams | None = None, dt_s: float | None = None) -> np.ndarray:
+    """One forward-Euler step of length dt_s (default ts_s: the prediction model zeta)."""
+    h = cfg.ts_s if dt_s is None else dt_s
+    return np.asarray(x, dtype=float) + h * xdot_np(x, u, cfg=cfg, model=model)
 
 
-def euler_ca(x: ca.SX | ca.MX, u: ca.SX | ca.MX, *, cfg: PlannerConfig) -> ca.SX | ca.MX:
+def euler_ca(x: ca.SX | ca.MX, u: ca.SX | ca.MX, *, cfg: PlannerConfig,
+             theta_model: ca.SX | ca.MX | None = None) -> ca.SX | ca.MX:
     """One forward-Euler step of length ts_s (casadi twin)."""
-    return x + cfg.ts_s * xdot_ca(x, u, cfg=cfg)
+    return x + cfg.ts_s * xdot_ca(x, u, cfg=cfg, theta_model=theta_model)
 
 
-def rk4_np(x: np.ndarray, u: np.ndarray, dt_s: float, *, cfg: PlannerConfig) -> np.ndarray:
+def rk4_np(x: np.ndarray, u: np.ndarray, dt_s: float, *, cfg: PlannerConfig,
+           model: ModelParams | None = None) -> np.ndarray:
     """One classical Runge-Kutta step of length dt_s with u held constant (bench plant)."""
     x = np.asarray(x, dtype=float)
-    k1 = xdot_np(x, u, cfg=cfg)
-    k2 = xdot_np(x + 0.5 * dt_s * k1, u, cfg=cfg)
-    k3 = xdot_np(x + 0.5 * dt_s * k2, u, cfg=cfg)
-    k4 = xdot_np(x + dt_s * k3, u, cfg=cfg)
+    k1 = xdot_np(x, u, cfg=cfg, model=model)
+    k2 = xdot_np(x + 0.5 * dt_s * k1, u, cfg=cfg, model=model)
+    k3 = xdot_np(x + 0.5 * dt_s * k2, u, cfg=cfg, model=model)
+    k4 = xdot_np(x + dt_s * k3, u, cfg=cfg, model=model)
     return x + dt_s / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def rollout_np(x0: np.ndarray, u_traj: np.ndarray, *, cfg: PlannerConfig) -> np.ndarray:
+def rollout_np(x0: np.ndarray, u_traj: np.ndarray, *, cfg: PlannerConfig,
+               model: ModelParams | None = None) -> np.ndarray:
     """Forward-Euler prediction of x_0..x_N from x0 under u_traj[N, 3]."""
     n = u_traj.shape[0]
     xs = np.empty((n + 1, NX))
     xs[0] = x0
     for k in range(n):
-        xs[k + 1] = euler_np(xs[k], u_traj[k], cfg=cfg)
+        xs[k + 1] = euler_np(xs[k], u_traj[k], cfg=cfg, model=model)
     return xs
+
+
+def predict_over_delay(x: np.ndarray, pending: list[tuple[float, np.ndarray]],
+                       delay_s: float, *, cfg: PlannerConfig, model: ModelParams | None = None,
+                       max_step_s: float = 0.01) -> np.ndarray:
+    """State ``delay_s`` after ``x`` under the inputs still on their way to the vehicle.
+
+    ``pending`` lists (start offset s, u) in time order: input u acts from that offset
+    (relative to the time of ``x``) until the next one starts; the first one acts from 0
+    whatever its offset. Integrated with forward Euler in steps of at most ``max_step_s``.
+    """
+    x = np.asarray(x, dtype=float).copy()
+    if delay_s <= 0.0 or not pending:
+        return x
+    t = 0.0
+    for i, (start, u) in enumerate(pending):
+        end = pending[i + 1][0] if i + 1 < len(pending) else delay_s
+        a, b = (t if i == 0 else max(start, t)), min(end, delay_s)
+        if b <= a:
+            continue
+        n = max(1, math.ceil((b - a) / max_step_s - 1e-9))
+        h = (b - a) / n
+        for _ in range(n):
+            x = euler_np(x, u, cfg=cfg, model=model, dt_s=h)
+        t = b
+    return x
 
 
 def euler_function(cfg: PlannerConfig) -> ca.Function:
