@@ -23,7 +23,7 @@ import numpy as np
 
 from planner.backends import BACKEND_CLASSES, DEFAULT_BACKEND, Backend, BackendResult
 from planner.config import PlannerConfig
-from planner.model import NU, NX, euler_np
+from planner.model import NU, NX, ModelParams, euler_np
 from planner.problem import NW, NZ, Problem
 
 logger = logging.getLogger(__name__)
@@ -97,18 +97,29 @@ class Planner:
         self._u_max = np.asarray(cfg.u_max, dtype=float)
         self._dmax = np.array([np.inf, cfg.dphi_max_rad, cfg.dtheta_max_rad])
         self._v_prev: np.ndarray | None = None
+        self._model: ModelParams | None = None
         self._warm_up()
 
     # ------------------------------------------------------------------ public
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
-              obs_pos_m: np.ndarray, clearance_m: np.ndarray, active: np.ndarray) -> Plan:
-        """One control step. Raises ValueError (naming the field) on bad input only."""
+              obs_pos_m: np.ndarray, clearance_m: np.ndarray, active: np.ndarray, *,
+              model: ModelParams | None = None) -> Plan:
+        """One control step. Raises ValueError (naming the field) on bad input only.
+
+        ``model``: identified model parameters (None: the config's). They are clipped into
+        the stable box of planner.model before use, so no estimate can destabilise the
+        prediction; the plan's x_traj is predicted with them.
+        """
         t0 = time.perf_counter()
         x, u_prev, x_ref, obs, clr, act = self._validate(x, u_prev, x_ref, obs_pos_m,
                                                          clearance_m, active)
         x, u_prev = self._sanitise(x, u_prev)
+        if model is not None and not model.is_bounded():
+            self.stats["model_clipped"] += 1
+            model = model.bounded()
+        self._model = model
         c, r, a = self.problem.pack_obstacles(obs, clr, act)
-        p = self.problem.pack(x, u_prev, x_ref, c, r, a)
+        p = self.problem.pack(x, u_prev, x_ref, c, r, a, model)
         guess = self._guess(x, u_prev)
         deadline = self.cfg.deadline_ms
         res: BackendResult | None = None
@@ -258,7 +269,7 @@ class Planner:
         zz = np.empty((lay.n + 1, NZ))
         zz[0] = z[0]
         for k in range(lay.n):
-            zz[k + 1, :NX] = euler_np(zz[k, :NX], u[k], cfg=self.cfg)
+            zz[k + 1, :NX] = euler_np(zz[k, :NX], u[k], cfg=self.cfg, model=self._model)
             zz[k + 1, NX:] = u[k]
         v = lay.stack(zz, w)
         res = self.backends[0].result(v, p, True, "shifted", 0)

@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from planner.config import PlannerConfig
-from planner.model import NU, NX, euler_ca
+from planner.model import NTHETA, NU, NX, ModelParams, euler_ca
 
 logger = logging.getLogger(__name__)
 
@@ -74,8 +74,10 @@ class Layout:
 class Problem:
     """Symbolic NMPC: cost, constraints and their bounds as functions of runtime parameters.
 
-    Parameters (all numeric at solve time): x0[8], u_prev[3], x_ref[8], centres c[N, 3M]
-    and clearances r[N, M] for prediction steps j = 1..N, active[M] in {0, 1}.
+    Parameters (all numeric at solve time): x0[8], u_prev[3], x_ref[8], the model
+    parameters theta[7] (ModelParams.as_vector order, so identified values need no rebuild),
+    centres c[N, 3M] and clearances r[N, M] for prediction steps j = 1..N, active[M] in {0, 1}.
+    ``o_obstacles`` is the offset of c in p; r and active follow it.
     """
 
     def __init__(self, cfg: PlannerConfig) -> None:
@@ -83,8 +85,10 @@ class Problem:
         n, m = cfg.horizon_steps, cfg.max_obstacles
         self.layout = Layout(n, m)
         lay = self.layout
+        self._theta_default = ModelParams.from_config(cfg).as_vector()
         self.v = ca.SX.sym("v", lay.n_var)
-        self.n_p = 2 * NX + NU + n * 4 * m + m
+        self.o_obstacles = 2 * NX + NU + NTHETA
+        self.n_p = self.o_obstacles + n * 4 * m + m
         self.p = ca.SX.sym("p", self.n_p)
         o = 0
         self.x0 = self.p[o: o + NX]
@@ -93,6 +97,8 @@ class Problem:
         o += NU
         self.x_ref = self.p[o: o + NX]
         o += NX
+        self.theta = self.p[o: o + NTHETA]
+        o += NTHETA
         self.c = ca.reshape(self.p[o: o + n * 3 * m], n, 3 * m)
         o += n * 3 * m
         self.r = ca.reshape(self.p[o: o + n * m], n, m)
@@ -121,7 +127,8 @@ class Problem:
             cost += ca.bilin(qx, ex, ex) + ca.bilin(qu, eu, eu) + ca.bilin(qdu, du, du)
             cost += cfg.slack_weight_lin * s + cfg.slack_weight_quad * s * s
             # dynamics first (fatrop / HPIPM stage order): z_{k+1} - F(z_k, w_k) = 0
-            g_parts.append(zs[k + 1] - ca.vertcat(euler_ca(x, u, cfg=cfg), u))
+            x_next = euler_ca(x, u, cfg=cfg, theta_model=self.theta)
+            g_parts.append(zs[k + 1] - ca.vertcat(x_next, u))
             lbg_parts.append(ca.DM.zeros(NZ))
             ubg_parts.append(ca.DM.zeros(NZ))
             # rate limit on phi_ref, theta_ref
@@ -212,7 +219,7 @@ class Problem:
         xs = [x]
         viol = ca.SX(0)
         for k in range(n):
-            x = euler_ca(x, us[k], cfg=cfg)
+            x = euler_ca(x, us[k], cfg=cfg, theta_model=self.theta)
             xs.append(x)
             for i in range(m):
                 d = x[0:3] - self.c[k, 3 * i: 3 * i + 3].T
@@ -230,9 +237,14 @@ class Problem:
             ["v", "p"], ["u", "x", "viol", "rate", "cost"])
 
     def pack(self, x0: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray, c: np.ndarray,
-             r: np.ndarray, act: np.ndarray) -> np.ndarray:
-        """Numeric parameter vector (casadi's column-major order for the matrices)."""
-        return np.concatenate([x0, u_prev, x_ref, c.ravel(order="F"), r.ravel(order="F"), act])
+             r: np.ndarray, act: np.ndarray, model: ModelParams | None = None) -> np.ndarray:
+        """Numeric parameter vector (casadi's column-major order for the matrices).
+
+        ``model`` None: the config's parameters.
+        """
+        theta = self._theta_default if model is None else model.as_vector()
+        return np.concatenate([x0, u_prev, x_ref, theta, c.ravel(order="F"),
+                               r.ravel(order="F"), act])
 
     def pack_obstacles(self, obs_pos_m: np.ndarray, clearance_m: np.ndarray,
                        active: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

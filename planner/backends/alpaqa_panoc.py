@@ -190,7 +190,7 @@ class AlpaqaPanoc(Backend):
             ex, eu, du = x - problem.x_ref, uk - u_ref, uk - up
             cost += ca.bilin(qx, ex, ex) + ca.bilin(qu, eu, eu) + ca.bilin(qdu, du, du)
             rows.append(du[1:3])
-            x = euler_ca(x, uk, cfg=cfg)
+            x = euler_ca(x, uk, cfg=cfg, theta_model=problem.theta)
             for i in range(m):
                 d = x[0:3] - problem.c[k, 3 * i: 3 * i + 3].T
                 dist = ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
@@ -215,7 +215,7 @@ class AlpaqaPanoc(Backend):
         x, up = problem.x0, problem.u_prev
         parts = []
         for k in range(n):
-            x_next = euler_ca(x, us[k], cfg=cfg)
+            x_next = euler_ca(x, us[k], cfg=cfg, theta_model=problem.theta)
             s = ca.SX(0)
             for i in range(m):
                 d = x_next[0:3] - problem.c[k, 3 * i: 3 * i + 3].T

@@ -172,8 +172,9 @@ def hover_lqr_gain(cfg: PlannerConfig) -> np.ndarray:
 
 
 def _feedback_rollout(cfg: PlannerConfig, problem: Problem, gain: np.ndarray) -> ca.Function:
-    """v -> v_fb: inputs u_k + K (z_k - z_k^qp), clipped to the box and the rate window of
-    u_{k-1}, states rolled out with the model from z_0; slacks kept."""
+    """(v, p) -> v_fb: inputs u_k + K (z_k - z_k^qp), clipped to the box and the rate window
+    of u_{k-1}, states rolled out with the model from z_0; slacks kept. K is the LQR gain of
+    the config's model (feedback only has to keep the rollout near the QP's trajectory)."""
     lay = problem.layout
     v = problem.v
     k_dm = ca.DM(gain)
@@ -188,9 +189,9 @@ def _feedback_rollout(cfg: PlannerConfig, problem: Problem, gain: np.ndarray) ->
         hi = ca.fmin(u_max, up + dmax)
         u = ca.fmin(ca.fmax(w_qp[:NU] + ca.mtimes(k_dm, z - z_qp), lo), hi)
         parts += [z, u, w_qp[NU]]
-        z = ca.vertcat(euler_ca(z[:NX], u, cfg=cfg), u)
+        z = ca.vertcat(euler_ca(z[:NX], u, cfg=cfg, theta_model=problem.theta), u)
     parts.append(z)
-    return ca.Function("rti_feedback", [v], [ca.vertcat(*parts)])
+    return ca.Function("rti_feedback", [v, problem.p], [ca.vertcat(*parts)])
 
 
 class _Variant:
@@ -272,7 +273,7 @@ class SqpRtiHpipm(Backend):
         for var in self.variants.values():
             var.finish_build()
         self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
-        self._o_active = 2 * NX + NU + 4 * self.layout.n * self.layout.m
+        self._o_active = problem.o_obstacles + 4 * self.layout.n * self.layout.m
         self._p_ext = np.zeros(problem.n_p + 2)
         self._p_ext[-1] = 1.0
         self.qp_failures = 0
@@ -297,7 +298,7 @@ class SqpRtiHpipm(Backend):
     def _gather_index(self, idx: tuple[int, ...]) -> tuple[_Variant, np.ndarray | None]:
         """Index into [p, 0, 1] that builds the packed parameter vector of a variant."""
         n, m = self.layout.n, self.layout.m
-        o = 2 * NX + NU
+        o = self.problem.o_obstacles
         k = next(s for s in self.variants if s >= len(idx))
         if k == m:
             return self.variants[k], None
@@ -363,6 +364,7 @@ class SqpRtiHpipm(Backend):
             best = self._result(var, v, p_k, qp_iters)
             if best.max_clearance_violation_m > self.cfg.rti_violation_tol_m:
                 var.feedback.ins[0][:] = v
+                var.feedback.ins[1][:] = p_k
                 v_fb = var.feedback()[0]
                 res_fb = self._result(var, v_fb, p_k, qp_iters)
                 if res_fb.max_clearance_violation_m < best.max_clearance_violation_m:

@@ -334,3 +334,41 @@ def test_random_situations_always_give_valid_plans(planner):
         assert_valid(plan, u_prev)
         assert np.isfinite(plan.cost) and np.isfinite(plan.max_clearance_violation_m)
     assert planner.stats["exceptions"] == 0
+
+
+def test_identified_model_is_a_parameter_not_a_rebuild(planner):
+    """The plan's prediction follows the model passed at solve time, same Planner object."""
+    from planner.model import ModelParams, rollout_np
+
+    x = np.array([0.3, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    u_prev = np.array(CFG.u_ref)
+    fast = ModelParams(0.15, 0.15, 0.6, 0.6, (0.4, 0.4, 0.5))
+    plans = {}
+    for name, model in (("config", None), ("fast", fast)):
+        planner.reset()
+        plans[name] = planner.solve(x, u_prev, HOVER_X, *no_obstacles(), model=model)
+        assert_valid(plans[name], u_prev)
+    for name, model in (("config", ModelParams.from_config(CFG)), ("fast", fast)):
+        plan = plans[name]
+        np.testing.assert_allclose(plan.x_traj, rollout_np(x, plan.u_traj, cfg=CFG, model=model),
+                                   atol=1e-8)
+    # a weaker attitude gain asks for more tilt to correct the same offset
+    assert abs(plans["fast"].u_traj[:10, 2]).max() > abs(plans["config"].u_traj[:10, 2]).max()
+
+
+def test_unstable_estimate_is_clipped_into_the_stable_box(planner):
+    from planner.model import TAU_BOUNDS_S, ModelParams
+
+    planner.reset()
+    bad = ModelParams(1e-4, float("nan"), -3.0, 50.0, (-1.0, 0.1, 1e3))
+    x = np.array([0.3, -0.2, 1.2, 0.5, 0.0, 0.0, 0.1, 0.0])
+    u_prev = np.array(CFG.u_ref)
+    for _ in range(20):
+        plan = planner.solve(x, u_prev, HOVER_X, *no_obstacles(), model=bad)
+        assert_valid(plan, u_prev)
+        assert np.abs(plan.x_traj).max() < 50.0  # the prediction stays bounded
+        x = rk4_np(x, plan.u0, CFG.ts_s, cfg=CFG)
+        u_prev = plan.u0
+    assert planner.stats["model_clipped"] >= 20
+    clipped = bad.bounded()
+    assert clipped.tau_phi_s == TAU_BOUNDS_S[0] and clipped.is_bounded()
