@@ -15,9 +15,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from companion.delay import DelayConfig, MarginConfig
+
 MOTION_CLASSES = ("static", "linear", "projectile")
 FAILSAFE_MODES = ("HOLD", "LAND")
 TRACK_CLOCKS = ("vehicle", "foreign")
+CYCLE_CLOCKS = ("wall", "vehicle")
 THRUST_CURVES = {"quadratic": 2.0, "linear": 1.0}
 
 
@@ -40,6 +43,12 @@ class LinkConfig:
     # "foreign" = the tracker's own clock, mapped by a per-system offset.
     tracks_clock: str = "vehicle"
     heartbeat_timeout_s: float = 30.0
+    # "wall": a cycle every Ts on the companion's clock with the newest state (real flight);
+    # "vehicle": a cycle when the autopilot's clock passed the next Ts (lockstep simulation).
+    cycle_clock: str = "wall"
+    # SET_MESSAGE_INTERVAL asked at start (0: ask nothing); what arrives is logged.
+    position_rate_hz: float = 50.0
+    attitude_rate_hz: float = 100.0
 
 
 @dataclass(frozen=True)
@@ -91,6 +100,8 @@ class CompanionConfig:
     obstacles: ObstacleConfig = field(default_factory=ObstacleConfig)
     thrust: ThrustConfig = field(default_factory=ThrustConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    delay: DelayConfig = field(default_factory=DelayConfig)
+    margins: MarginConfig = field(default_factory=MarginConfig)
     planner: Mapping[str, Any] = field(default_factory=dict)
     log_path: str | None = None
     arm: bool = False
@@ -136,6 +147,10 @@ def validate(cfg: CompanionConfig) -> None:
     if lk.tracks_clock not in TRACK_CLOCKS:
         raise ConfigError("link.tracks_clock", f"must be one of {TRACK_CLOCKS}")
     _finite("link.heartbeat_timeout_s", lk.heartbeat_timeout_s, minimum=0.0, strict_min=True)
+    if lk.cycle_clock not in CYCLE_CLOCKS:
+        raise ConfigError("link.cycle_clock", f"must be one of {CYCLE_CLOCKS}")
+    _finite("link.position_rate_hz", lk.position_rate_hz, minimum=0.0, maximum=1000.0)
+    _finite("link.attitude_rate_hz", lk.attitude_rate_hz, minimum=0.0, maximum=1000.0)
 
     ms = cfg.mission
     _point("mission.hold_ned_m", ms.hold_ned_m)
@@ -185,6 +200,8 @@ _SECTIONS: dict[str, type] = {
     "obstacles": ObstacleConfig,
     "thrust": ThrustConfig,
     "safety": SafetyConfig,
+    "delay": DelayConfig,
+    "margins": MarginConfig,
 }
 
 
@@ -213,7 +230,11 @@ def _coerce_section(section: str, cls: type, raw: Any) -> Any:
         elif key == "radius_by_class" and not isinstance(value, dict):
             raise ConfigError(name, "expected a table of class = radius")
         kwargs[key] = value
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # the records' own checks name section.key
+        name, _, reason = str(exc).partition(": ")
+        raise ConfigError(name if reason else section, reason or str(exc)) from None
 
 
 def from_mapping(data: Mapping[str, Any]) -> CompanionConfig:
@@ -231,8 +252,8 @@ def from_mapping(data: Mapping[str, Any]) -> CompanionConfig:
                 raise ConfigError("log", "expected a table with key 'path'")
             kwargs["log_path"] = value.get("path")
         else:
-            raise ConfigError(key, "unknown section; known: link, mission, obstacles, thrust, "
-                                   "safety, planner, log")
+            raise ConfigError(key, "unknown section; known: "
+                                   f"{', '.join(_SECTIONS)}, planner, log")
     return CompanionConfig(**kwargs).validated()
 
 
@@ -253,8 +274,12 @@ def replace(cfg: CompanionConfig, **sections: Mapping[str, Any]) -> CompanionCon
     out = cfg
     for section, changes in sections.items():
         if section in _SECTIONS:
-            out = dataclasses.replace(out, **{section: dataclasses.replace(
-                getattr(out, section), **changes)})
+            try:
+                new = dataclasses.replace(getattr(out, section), **changes)
+            except ValueError as exc:
+                name, _, reason = str(exc).partition(": ")
+                raise ConfigError(name if reason else section, reason or str(exc)) from None
+            out = dataclasses.replace(out, **{section: new})
         else:
             out = dataclasses.replace(out, **{section: changes})
     return out.validated()

@@ -22,10 +22,12 @@ from companion.attitude import (
     world_tilt_from_attitude,
 )
 from companion.config import THRUST_CURVES, CompanionConfig
+from companion.delay import CommandHistory, TrackingError
 from mavlink_io import frames
 from mavlink_io.records import ObstacleMeasurement, VehicleState
 from perception import Measurement, ObstaclePrediction, Tracker, TrackerConfig
 from planner import Plan, Planner, PlannerConfig
+from planner.model import ModelParams, predict_over_delay
 
 logger = logging.getLogger(__name__)
 
@@ -59,6 +61,11 @@ class CycleRecord:
     rejected_measurements: int = 0
     perception_ms: float = 0.0
     notes: tuple[str, ...] = field(default_factory=tuple)
+    delay_s: float = 0.0  # command-to-effect delay compensated this cycle
+    prediction_span_s: float = 0.0  # state stamp -> the time the plan starts at
+    model: ModelParams | None = None  # the model the planner used
+    tracking_error_m: float = 0.0  # RMS of the model's lead-step position error
+    tracking_margin_m: float = 0.0  # the largest clearance added for it
 
 
 def _tracker_config(cfg: CompanionConfig, pcfg: PlannerConfig) -> TrackerConfig:
@@ -81,6 +88,10 @@ def planner_config(cfg: CompanionConfig) -> PlannerConfig:
         return PlannerConfig(**overrides)
     except TypeError as exc:
         raise ValueError(f"planner: {exc}") from None
+
+
+def _finite(a: np.ndarray) -> bool:
+    return bool(np.isfinite(a).all())
 
 
 class Controller:
@@ -111,6 +122,24 @@ class Controller:
         self._waypoints_nwu = [frames.ned_to_nwu(np.asarray(w, dtype=float)) for w in waypoints]
         self._wp_index = 0
         self.yaw_nwu_rad = -cfg.mission.yaw_ned_rad
+        self._history = CommandHistory(keep_s=2.0 + self.pcfg.horizon_steps * self.pcfg.ts_s)
+        self._tracking = TrackingError(cfg.margins, self.pcfg)
+        self._prior_model = ModelParams.from_config(self.pcfg)
+
+    # -- model and delay ---------------------------------------------------------------
+
+    def delay_s(self) -> float:
+        """The command-to-effect delay compensated now (0 when compensation is off)."""
+        dc = self.cfg.delay
+        if not dc.compensate:
+            return 0.0
+        if dc.latency_ms is not None:
+            return dc.latency_ms / 1000.0
+        return dc.initial_latency_ms / 1000.0
+
+    def model(self) -> ModelParams:
+        """The model the planner uses now (the config's until identification says more)."""
+        return self._prior_model
 
     # -- references ------------------------------------------------------------------------
 
@@ -186,20 +215,34 @@ class Controller:
                                hover=hover)
 
     def step(self, state: VehicleState, measurements: Iterable[ObstacleMeasurement] = (), *,
-             in_control: bool = True) -> CycleRecord:
+             in_control: bool = True, cycle_time_s: float | None = None) -> CycleRecord:
         """Run one cycle on a fresh vehicle state; never raises for numerical trouble.
 
         ``in_control`` is False while the autopilot still flies its own mode (before
         OFFBOARD): the command is computed and streamed, but thrust learning then uses
-        the autopilot's own throttle instead of ours.
+        the autopilot's own throttle instead of ours. ``cycle_time_s`` is the autopilot-clock
+        time this cycle stands for (default: the state's stamp); the plan starts from the
+        state predicted to that time plus the command-to-effect delay.
         """
-        time_s = state.time_boot_ms / 1000.0
+        state_time_s = state.time_boot_ms / 1000.0
+        time_s = state_time_s if cycle_time_s is None else max(cycle_time_s, state_time_s)
         t0 = time.perf_counter()
         rejected = self.ingest(measurements)
-        pos = np.asarray(state.pos_nwu_m, dtype=float)
+        pos_meas = np.asarray(state.pos_nwu_m, dtype=float)
         vel = np.asarray(state.vel_nwu_m_s, dtype=float)
         phi_w, theta_w = world_tilt_from_attitude(state.roll_rad, state.pitch_rad, state.yaw_rad)
-        x = np.concatenate([pos, vel, [phi_w, theta_w]])
+        x_meas = np.concatenate([pos_meas, vel, [phi_w, theta_w]])
+        model = self.model()
+        delay = self.delay_s()
+        span = time_s - state_time_s + delay
+        x = x_meas
+        if span > 0.0 and _finite(x_meas):
+            x = predict_over_delay(x_meas, self._history.pending(state_time_s, delay), span,
+                                   cfg=self.pcfg, model=model,
+                                   max_step_s=self.cfg.delay.prediction_step_s)
+        track_err = self._tracking.observe(state_time_s, x_meas, self._history, delay, model) \
+            if _finite(x_meas) else self._tracking.rms_m
+        pos = x[:3]
         dt = 0.0 if self._last_time_s is None else time_s - self._last_time_s
         self._last_time_s = time_s
         tilt_cos = math.cos(phi_w) * math.cos(theta_w)
@@ -209,9 +252,13 @@ class Controller:
             elif state.autopilot_thrust_norm is not None:
                 self._hover.observe_autopilot(time_s, state.autopilot_thrust_norm,
                                               float(vel[2]), tilt_cos)
-        preds = self.tracker.predict(time_s)
+        self.tracker.expire(time_s)
+        t_plan = state_time_s + span  # the time the plan (and the obstacles' horizon) starts
+        preds = tuple(self.tracker.track(k).predict(t_plan) for k in self.tracker.track_ids)
         perception_ms = (time.perf_counter() - t0) * 1000.0
         obs, clr, active, dist = self._obstacle_arrays(preds, pos)
+        margin = self._tracking.margin_profile_m(clr.shape[1])
+        clr[active] += margin
         near = any(float(np.min(np.linalg.norm(p.pos_m - pos, axis=1) - p.clearance_m)) < 1.0
                    for p in preds)
         self._integrate(pos, dt, near)
@@ -219,7 +266,7 @@ class Controller:
         notes: list[str] = []
         plan: Plan | None = None
         try:
-            plan = self.planner.solve(x, self.u_prev, x_ref, obs, clr, active)
+            plan = self.planner.solve(x, self.u_prev, x_ref, obs, clr, active, model=model)
         except ValueError as exc:  # a state the planner refuses (NaN from the wire, ...)
             notes.append(f"planner refused input: {exc}")
             logger.warning("planner refused input: %s", exc)
@@ -233,9 +280,12 @@ class Controller:
             u = np.asarray(plan.u0, dtype=float)
         cmd = self._command(state, u, hover=hover)
         self.u_prev = np.clip(u, self._u_min, self._u_max)
+        self._history.record(time_s, self.u_prev)
         return CycleRecord(time_s=time_s, state=state, x_planner=x, x_ref=x_ref,
                            u_world=self.u_prev.copy(), command=cmd, plan=plan,
                            predictions=tuple(preds), distances_m=dist,
                            hover_throttle=self._hover.hover_throttle, plan_ok=ok,
                            rejected_measurements=rejected, perception_ms=perception_ms,
-                           notes=tuple(notes))
+                           notes=tuple(notes), delay_s=delay, prediction_span_s=span,
+                           model=model, tracking_error_m=track_err,
+                           tracking_margin_m=float(margin[-1]))

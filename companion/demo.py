@@ -95,7 +95,8 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     radii = {**scenario.radii_m, **cfg.obstacles.radius_by_id}
     cfg = cfgmod.replace(cfg, obstacles={"radius_by_id": radii},
                          mission={"hold_ned_m": scenario.hold_ned_m},
-                         link={"connect": "udpin:127.0.0.1:0"})
+                         link={"connect": "udpin:127.0.0.1:0",
+                               "cycle_clock": "wall" if realtime else "vehicle"})
     controller = Controller(cfg, planner=planner)
     client = AutopilotClient.connect(cfg.link.connect)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -165,6 +166,8 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
         "end": result.reason,
         "lockstep": not realtime,
         "log": str(log_path),
+        "cycle_period_ms": percentiles(result.cycle_period_ms),
+        "state_rates_hz": result.state_rates_hz,
     }
     summary["hold_requested_after_s"] = result.hold_requested_after_s
     summary["sim"] = sim

@@ -9,7 +9,9 @@ Codes: ``safety_state`` is FlightState (0 waiting for link, 1 streaming,
 2 projectile, -1 empty slot. Slot K holds the K-th track by id order; its
 predicted positions ``obsK_pJ_{n,e,d}`` are horizon steps J (decimated).
 The sidecar ``<log>.json`` holds the run's config, the safety transitions and
-the code tables.
+the code tables. ``obsK_margin_m`` is the largest uncertainty margin the track added to
+its clearance over the horizon; ``tracking_margin_m`` the one added for the vehicle's own
+tracking error.
 """
 
 from __future__ import annotations
@@ -36,12 +38,17 @@ _BASE = ("time_s", "safety_state", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s",
          "vel_d_m_s", "roll_rad", "pitch_rad", "yaw_rad", "ref_n_m", "ref_e_m", "ref_d_m",
          "cmd_roll_rad", "cmd_pitch_rad", "cmd_yaw_rad", "cmd_throttle", "u_thrust_m_s2",
          "u_phi_rad", "u_theta_rad", "hover_throttle", "solve_ms", "plan_status", "iterations",
-         "clearance_violation_m", "rejected_measurements", "perception_ms")
+         "clearance_violation_m", "rejected_measurements", "perception_ms",
+         # delay compensation: the plan starts prediction_span_ms after the state's stamp,
+         # from x0 (position NED, world-frame tilt of the planner), with this model
+         "delay_ms", "prediction_span_ms", "x0_n_m", "x0_e_m", "x0_d_m", "x0_phi_rad",
+         "x0_theta_rad", "tau_phi_s", "tau_theta_s", "k_phi", "k_theta", "drag_x_1_s",
+         "drag_y_1_s", "drag_z_1_s", "tracking_error_m", "tracking_margin_m")
 
 
 def _slot_columns(k: int, pred_steps: Sequence[int]) -> list[str]:
     cols = [f"obs{k}_id", f"obs{k}_class", f"obs{k}_n_m", f"obs{k}_e_m", f"obs{k}_d_m",
-            f"obs{k}_distance_m", f"obs{k}_radius_m"]
+            f"obs{k}_distance_m", f"obs{k}_radius_m", f"obs{k}_margin_m"]
     cols += [f"obs{k}_e_{c}" for c in CLASS_NAMES]
     for j in pred_steps:
         cols += [f"obs{k}_p{j}_n_m", f"obs{k}_p{j}_e_m", f"obs{k}_p{j}_d_m"]
@@ -90,19 +97,26 @@ class FlightLog:
             -1 if plan is None else plan.iterations,
             math.nan if plan is None else plan.max_clearance_violation_m,
             rec.rejected_measurements, rec.perception_ms,
+            1000.0 * rec.delay_s, 1000.0 * rec.prediction_span_s,
+            *frames.nwu_to_ned(np.asarray(rec.x_planner[:3], dtype=float)),
+            float(rec.x_planner[6]), float(rec.x_planner[7]),
+            *(rec.model.as_vector().tolist() if rec.model is not None else [math.nan] * 7),
+            rec.tracking_error_m, rec.tracking_margin_m,
         ]
         preds = sorted(rec.predictions, key=lambda p: p.obstacle_id)[: self.slots]
         for k in range(self.slots):
             if k < len(preds):
                 p = preds[k]
                 cur = frames.nwu_to_ned(np.asarray(p.pos_m[0], dtype=float))
+                margin = getattr(p, "uncertainty_margin_m", None)
                 row += [p.obstacle_id, CLASS_CODES.get(str(p.motion_class.value), -1), *cur,
-                        rec.distances_m.get(p.obstacle_id, math.nan), p.radius_m]
+                        rec.distances_m.get(p.obstacle_id, math.nan), p.radius_m,
+                        math.nan if margin is None else float(np.max(margin))]
                 row += [float(p.class_errors.get(c, math.nan)) for c in CLASS_NAMES]
                 for j in self.pred_steps:
                     row += list(frames.nwu_to_ned(np.asarray(p.pos_m[j], dtype=float)))
             else:
-                row += [-1, -1] + [math.nan] * (5 + len(CLASS_NAMES) + 3 * len(self.pred_steps))
+                row += [-1, -1] + [math.nan] * (6 + len(CLASS_NAMES) + 3 * len(self.pred_steps))
         self._csv.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in row])
         self._file.flush()
         self.rows += 1

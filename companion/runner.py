@@ -19,6 +19,8 @@ logger = logging.getLogger(__name__)
 
 _DUE_TOLERANCE_S = 0.006
 _OFFBOARD_CONFIRM_S = 3.0  # heartbeats come at 1 Hz
+_POSITION_CATCH_UP_S = 0.05  # vehicle clock: wait this long for the step's position message
+_POSITION_PATTERN_CYCLES = 3  # ... when it came with the step's stamp this many cycles running
 
 
 class LinkError(RuntimeError):
@@ -34,6 +36,8 @@ class RunResult:
     overhead_ms: tuple[float, ...]
     hold_requested_after_s: float | None = None
     transitions: tuple = field(default_factory=tuple)
+    cycle_period_ms: tuple[float, ...] = ()  # autopilot-clock time between cycles
+    state_rates_hz: dict[str, float] = field(default_factory=dict)  # what the autopilot sent
 
 
 class Runner:
@@ -54,6 +58,8 @@ class Runner:
         self._offboard_attempts = 0
         self._offboard_seen = False
         self._hold_after_s: float | None = None
+        self._pos_hits: list[bool] = []
+        self._cycle_times_s: list[float] = []
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -77,7 +83,7 @@ class Runner:
         if problem is not None:
             logger.error("command refused by the safety gate (%s); sending hover", problem)
             cmd = self.ctl.hover_command(state)
-        self.client.send_attitude_target(state.time_boot_ms, cmd.q_wxyz, cmd.thrust_norm)
+        self.client.send_attitude_target(state.newest_ms, cmd.q_wxyz, cmd.thrust_norm)
 
     def _engage(self, state: VehicleState) -> None:
         """After streaming long enough: OFFBOARD, then arm if allowed and needed."""
@@ -117,6 +123,48 @@ class Runner:
             return f"autopilot accepted OFFBOARD but still reports {state.mode}"
         return None
 
+    def _request_rates(self) -> None:
+        """SET_MESSAGE_INTERVAL for the state messages the cycle needs (ACK checked)."""
+        lk = self.cfg.link
+        for name, msg_id, rate in (("LOCAL_POSITION_NED", 32, lk.position_rate_hz),
+                                   ("ATTITUDE_QUATERNION", 31, lk.attitude_rate_hz),
+                                   ("ATTITUDE", 30, lk.attitude_rate_hz)):
+            if rate <= 0.0:
+                continue
+            try:
+                self.client.set_message_interval(msg_id, rate)
+                logger.info("asked for %s at %.0f Hz: accepted", name, rate)
+            except (CommandDenied, CommandTimeout) as exc:
+                logger.warning("asked for %s at %.0f Hz: %s (flying with what it sends)",
+                               name, rate, exc)
+
+    def _next_vehicle_cycle(self, last_ms: int, stale_s: float) -> VehicleState | None:
+        """Vehicle clock (lockstep): the next state newer than last_ms, with the step's
+        position when the autopilot sends one with every step."""
+        new = self.client.wait_state_after(last_ms, stale_s, newest=True)
+        if new is None or new.time_boot_ms >= new.newest_ms:
+            return new
+        recent = self._pos_hits[-_POSITION_PATTERN_CYCLES:]
+        if all(recent):  # the position has come with each step: it is on its way
+            pos = self.client.wait_state_after(new.newest_ms - 1, _POSITION_CATCH_UP_S)
+            if pos is not None:
+                return pos
+        return self.client.latest_state() or new
+
+    def _next_wall_cycle(self, due_mono_s: float, stop: threading.Event
+                         ) -> tuple[VehicleState | None, float]:
+        """Wall clock: sleep to the due time, then the newest state and the autopilot-clock
+        time the cycle stands for (newest stamp plus the time since it arrived)."""
+        wait = due_mono_s - time.monotonic()
+        if wait > 0:
+            stop.wait(wait)
+        state = self.client.latest_state()
+        now = time.monotonic()
+        if state is None:
+            return None, 0.0
+        recv = state.newest_recv_monotonic_s or state.recv_monotonic_s
+        return state, state.newest_ms / 1000.0 + max(0.0, now - recv)
+
     # -- the loop --------------------------------------------------------------------------
 
     def run(self, stop: threading.Event | None = None, *, hold_on_stop: bool = True,
@@ -134,13 +182,17 @@ class Runner:
                 raise LinkError("the simulator exited before its first heartbeat")
             raise LinkError(f"no autopilot heartbeat within {self.cfg.link.heartbeat_timeout_s} s "
                             f"on {self.cfg.link.connect}")
+        self._request_rates()
         state = self.client.wait_state_after(-1, self.cfg.link.heartbeat_timeout_s)
         if state is None:
             raise LinkError("autopilot sends heartbeats but no LOCAL_POSITION_NED")
         self.safety.to(FlightState.STREAMING, "vehicle state received", state.time_boot_ms)
         self._stream_start_s = state.time_boot_ms / 1000.0
+        wall = self.cfg.link.cycle_clock == "wall"
+        ts = self.ctl.pcfg.ts_s
         last_ms = -1
         next_due_s: float | None = None
+        due_mono = time.monotonic()
         reason = "stopped"
         while True:
             if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
@@ -149,7 +201,16 @@ class Runner:
                         sim_finished is not None and sim_finished.is_set()):
                     self._request_failsafe_mode("stop requested")
                 break
-            new = self.client.wait_state_after(last_ms, sf.stale_state_s)
+            if wall:
+                new, cycle_t = self._next_wall_cycle(due_mono, stop)
+                due_mono = max(due_mono + ts, time.monotonic() + 0.2 * ts)
+                if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
+                    continue
+                if new is not None and time.monotonic() - new.recv_monotonic_s > sf.stale_state_s:
+                    new = None
+            else:
+                new = self._next_vehicle_cycle(last_ms, sf.stale_state_s)
+                cycle_t = 0.0 if new is None else new.newest_ms / 1000.0
             if new is None:
                 if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
                     continue
@@ -158,15 +219,21 @@ class Runner:
                 self._hold_after_s = time.monotonic() - state.recv_monotonic_s
                 self._request_failsafe_mode(reason)
                 break
-            state, last_ms = new, new.time_boot_ms
+            state, last_ms = new, new.newest_ms
+            started = time.monotonic() if wall else (
+                state.newest_recv_monotonic_s or state.recv_monotonic_s)
             meas = self.client.drain_obstacles()
-            t = state.time_boot_ms / 1000.0
-            if next_due_s is not None and t + _DUE_TOLERANCE_S < next_due_s:
-                self.ctl.ingest(meas)
-                continue
-            next_due_s = t + self.ctl.pcfg.ts_s if next_due_s is None or \
-                t - next_due_s > self.ctl.pcfg.ts_s else next_due_s + self.ctl.pcfg.ts_s
-            rec = self.ctl.step(state, meas,
+            t = cycle_t
+            if not wall:
+                if next_due_s is not None and t + _DUE_TOLERANCE_S < next_due_s:
+                    self.ctl.ingest(meas)
+                    continue
+                next_due_s = t + ts if next_due_s is None or t - next_due_s > ts \
+                    else next_due_s + ts
+                self._pos_hits.append(state.time_boot_ms >= state.newest_ms)
+                del self._pos_hits[:-_POSITION_PATTERN_CYCLES]
+            self._cycle_times_s.append(t)
+            rec = self.ctl.step(state, meas, cycle_time_s=t,
                                 in_control=self.safety.state == FlightState.OFFBOARD)
             preempted = self._preempted(state)
             if preempted is not None:
@@ -174,7 +241,7 @@ class Runner:
                 reason = preempted
                 break
             self._send(rec, state)
-            elapsed_ms = (time.monotonic() - state.recv_monotonic_s) * 1000.0
+            elapsed_ms = (time.monotonic() - started) * 1000.0
             if rec.plan is not None:
                 self._solve_ms.append(rec.plan.solve_ms)
                 self._overhead_ms.append(max(0.0, elapsed_ms - rec.plan.solve_ms))
@@ -189,8 +256,12 @@ class Runner:
         ended_in = self.safety.state
         if ended_in != FlightState.STOPPED:
             self.safety.to(FlightState.STOPPED, reason, last_ms)
+        periods = tuple(np.round(1000.0 * np.diff(self._cycle_times_s), 2).tolist())
+        rates = self.client.message_rates_hz()
+        logger.info("state messages received (Hz): %s", rates)
         return RunResult(final_state=ended_in, reason=reason, cycles=self._cycles,
                          solve_ms=tuple(self._solve_ms),
                          overhead_ms=tuple(self._overhead_ms),
                          hold_requested_after_s=self._hold_after_s,
-                         transitions=tuple(self.safety.transitions))
+                         transitions=tuple(self.safety.transitions),
+                         cycle_period_ms=periods, state_rates_hz=rates)

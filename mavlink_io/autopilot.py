@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -84,6 +85,7 @@ class AutopilotClient:
         self._heartbeat_monotonic_s: float | None = None
         self._att: tuple[float, float, float] | None = None
         self._att_ms: int | None = None
+        self._rate_stamps: dict[str, tuple[int, int, int]] = {}
         self._have_att_quat = False
         self._state: VehicleState | None = None
         self._obstacles: deque[ObstacleMeasurement] = deque(maxlen=obstacle_queue_len)
@@ -156,10 +158,18 @@ class AutopilotClient:
         with self._cond:
             return self._state
 
-    def wait_state_after(self, time_boot_ms: int, timeout_s: float) -> VehicleState | None:
-        """Block until a state stamped later than ``time_boot_ms`` exists (None on timeout)."""
+    def wait_state_after(self, time_boot_ms: int, timeout_s: float, *,
+                         newest: bool = False) -> VehicleState | None:
+        """Block until a state stamped later than ``time_boot_ms`` exists (None on timeout).
+
+        The stamp is the position's (LOCAL_POSITION_NED); with ``newest`` it is the newer of
+        the position's and the attitude's (a state is refreshed by every attitude message).
+        """
         def newer() -> bool:
-            return self._state is not None and self._state.time_boot_ms > time_boot_ms
+            st = self._state
+            if st is None:
+                return False
+            return (st.newest_ms if newest else st.time_boot_ms) > time_boot_ms
 
         with self._cond:
             self._cond.wait_for(newer, timeout_s)
@@ -422,6 +432,8 @@ class AutopilotClient:
         with self._cond:
             self._have_att_quat = True
             self._att, self._att_ms = euler, int(msg.time_boot_ms)
+            self._note_rate("ATTITUDE_QUATERNION", self._att_ms)
+            self._refresh_attitude()
 
     def _on_attitude(self, msg: mavlink2.MAVLink_message) -> None:
         values = (msg.roll, msg.pitch, msg.yaw)
@@ -429,10 +441,39 @@ class AutopilotClient:
             self._count("ignored_messages")
             return
         with self._cond:
+            self._note_rate("ATTITUDE", int(msg.time_boot_ms))
             if self._have_att_quat:
                 return
             self._att = frames.px4_euler_to_planner(*values)
             self._att_ms = int(msg.time_boot_ms)
+            self._refresh_attitude()
+
+    def _note_rate(self, name: str, stamp_ms: int) -> None:
+        """Count a state message for message_rates_hz (caller holds the lock)."""
+        first, last, n = self._rate_stamps.get(name, (stamp_ms, stamp_ms, 0))
+        if stamp_ms < last:  # the autopilot's clock went back: count afresh
+            first, n = stamp_ms, 0
+        self._rate_stamps[name] = (first, stamp_ms, n + 1)
+
+    def message_rates_hz(self) -> dict[str, float]:
+        """Rates of the state messages received, from their stamps (autopilot clock)."""
+        with self._cond:
+            items = dict(self._rate_stamps)
+        return {k: round((n - 1) * 1000.0 / (last - first), 1)
+                for k, (first, last, n) in items.items() if n > 2 and last > first}
+
+    def _refresh_attitude(self) -> None:
+        """Newest attitude into the current state (caller holds the lock); wakes waiters."""
+        st = self._state
+        if st is None or self._att is None or self._att_ms is None:
+            return
+        roll, pitch, yaw = self._att
+        self._state = dataclasses.replace(st, roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw,
+                                          attitude_time_boot_ms=self._att_ms,
+                                          armed=self._armed, mode=self._mode,
+                                          autopilot_thrust_norm=self._thrust_target,
+                                          newest_recv_monotonic_s=time.monotonic())
+        self._cond.notify_all()
 
     def _on_local_position(self, msg: mavlink2.MAVLink_message) -> None:
         pos = np.array([msg.x, msg.y, msg.z], dtype=float)
@@ -448,8 +489,10 @@ class AutopilotClient:
                 vel_nwu_m_s=frames.ned_to_nwu(vel), roll_rad=roll, pitch_rad=pitch,
                 yaw_rad=yaw, armed=self._armed, mode=self._mode, landed=self._landed,
                 recv_monotonic_s=now, attitude_time_boot_ms=self._att_ms,
+                newest_recv_monotonic_s=now,
                 system_id=msg.get_srcSystem(), autopilot_thrust_norm=self._thrust_target)
             self._state = state
+            self._note_rate("LOCAL_POSITION_NED", state.time_boot_ms)
             self._counts["states"] += 1
             listeners = tuple(self._state_listeners)
             self._cond.notify_all()

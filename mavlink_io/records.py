@@ -42,6 +42,7 @@ class VehicleState:
     attitude_time_boot_ms: int | None = None
     system_id: int = 1
     autopilot_thrust_norm: float | None = None
+    newest_recv_monotonic_s: float | None = None  # receipt of the message behind newest_ms
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pos_nwu_m", _frozen_vec3(self.pos_nwu_m, "pos_nwu_m"))
@@ -51,6 +52,12 @@ class VehicleState:
     def t_s(self) -> float:
         """Stamp in seconds on the autopilot's clock."""
         return self.time_boot_ms / 1000.0
+
+    @property
+    def newest_ms(self) -> int:
+        """The newer of the position's and the attitude's stamp (autopilot clock)."""
+        att = self.attitude_time_boot_ms
+        return self.time_boot_ms if att is None else max(self.time_boot_ms, att)
 
 
 @dataclass(frozen=True, eq=False)
