@@ -108,6 +108,10 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="safety radius at the end of the horizon (m, default 0.2)")
     p.add_argument("--hover-throttle", metavar="H", help="throttle 0..1 that hovers (default 0.5)")
     p.add_argument("--log", metavar="PATH", help="flight log CSV (sidecar PATH.json)")
+    p.add_argument("--delay-ms", metavar="MS",
+                   help="command-to-effect delay to compensate (default: estimated in flight)")
+    p.add_argument("--no-delay-compensation", action="store_true",
+                   help="plan from the measured state, as if commands acted at once")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
 
 
@@ -123,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="autopilot link (default udpin:0.0.0.0:14540, PX4 SITL's)")
     run.add_argument("--tracks", metavar="URL", help="separate obstacle-tracks link")
     run.add_argument("--hold", metavar="N,E,D", help="hold point, PX4 local NED (m)")
+    run.add_argument("--latency-ms", metavar="MS", dest="latency_ms_fixed",
+                     help="same as --delay-ms")
     run.add_argument("--arm", action="store_true",
                      help="arm (and take off) if the vehicle is disarmed; off by default")
     _add_common(run)
@@ -142,6 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="PNG figures from a flight log")
     plot.add_argument("log", metavar="LOG", help="flight log CSV")
     plot.add_argument("--out", metavar="DIR", help="output folder (default: next to the log)")
+    ident = sub.add_parser("identify", help="fit the planner's model to a flight log")
+    ident.add_argument("log", metavar="LOG", help="flight log CSV or PX4 ULog (.ulg)")
+    ident.add_argument("--out", metavar="FILE", help="write the fitted config (TOML) here")
+    ident.add_argument("--json", action="store_true", help="print the report as one JSON object")
     return parser
 
 
@@ -153,7 +163,12 @@ def config_from_args(args: argparse.Namespace) -> CompanionConfig:
         _usage_error(exc.field if exc.field.startswith("--") else f"--config {exc.field}",
                      exc.reason)
     changes: dict[str, dict[str, Any]] = {"obstacles": {}, "mission": {}, "thrust": {},
-                                          "link": {}}
+                                          "link": {}, "delay": {}}
+    delay_ms = getattr(args, "latency_ms_fixed", None) or args.delay_ms
+    if delay_ms is not None:
+        changes["delay"]["latency_ms"] = _number("--delay-ms", delay_ms, allow_zero=True)
+    if args.no_delay_compensation:
+        changes["delay"]["compensate"] = False
     if args.obstacle_radius is not None:
         changes["obstacles"]["default_radius_m"] = _positive("--obstacle-radius",
                                                              args.obstacle_radius)
@@ -180,7 +195,8 @@ def config_from_args(args: argparse.Namespace) -> CompanionConfig:
     if getattr(args, "tracks", None) is not None:
         changes["link"]["tracks"] = args.tracks
     flag_of = {"link.connect": "--connect", "link.tracks": "--tracks",
-               "obstacles.safety_radius_max_m": "--safety-radius-max"}
+               "obstacles.safety_radius_max_m": "--safety-radius-max",
+               "delay.latency_ms": "--delay-ms"}
     try:
         cfg = cfgmod.replace(cfg, **{k: v for k, v in changes.items() if v})
         if getattr(args, "arm", False):
@@ -235,6 +251,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     finally:
         if log is not None:
             log.close(runner.safety.transitions)
+        controller.close()
         client.close()
     logger.warning("stopped after %d cycles: %s", result.cycles, result.reason)
     return 1 if result.final_state == FlightState.FAILSAFE else 0
@@ -269,9 +286,21 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 1
 
 
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from companion.identify import IdentifyError, run
+
+    try:
+        code, text = run(args.log, args.out, args.json)
+    except IdentifyError as exc:
+        _usage_error("LOG", str(exc))
+    sys.stdout.write(f"{text}\n")
+    return code
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    handler = {"run": _cmd_run, "demo": _cmd_demo, "plot": _cmd_plot}[args.command]
+    handler = {"run": _cmd_run, "demo": _cmd_demo, "plot": _cmd_plot,
+               "identify": _cmd_identify}[args.command]
     return handler(args)
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.delay import DelayConfig, MarginConfig
+from companion.identification import IdentificationConfig
 
 MOTION_CLASSES = ("static", "linear", "projectile")
 FAILSAFE_MODES = ("HOLD", "LAND")
@@ -102,6 +103,7 @@ class CompanionConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     delay: DelayConfig = field(default_factory=DelayConfig)
     margins: MarginConfig = field(default_factory=MarginConfig)
+    identification: IdentificationConfig = field(default_factory=IdentificationConfig)
     planner: Mapping[str, Any] = field(default_factory=dict)
     log_path: str | None = None
     arm: bool = False
@@ -202,6 +204,7 @@ _SECTIONS: dict[str, type] = {
     "safety": SafetyConfig,
     "delay": DelayConfig,
     "margins": MarginConfig,
+    "identification": IdentificationConfig,
 }
 
 

@@ -7,6 +7,7 @@ ObstaclePrediction, and the planner's arrays.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -23,6 +24,7 @@ from companion.attitude import (
 )
 from companion.config import THRUST_CURVES, CompanionConfig
 from companion.delay import CommandHistory, TrackingError
+from companion.identification import OnlineIdentifier
 from mavlink_io import frames
 from mavlink_io.records import ObstacleMeasurement, VehicleState
 from perception import Measurement, ObstaclePrediction, Tracker, TrackerConfig
@@ -125,6 +127,17 @@ class Controller:
         self._history = CommandHistory(keep_s=2.0 + self.pcfg.horizon_steps * self.pcfg.ts_s)
         self._tracking = TrackingError(cfg.margins, self.pcfg)
         self._prior_model = ModelParams.from_config(self.pcfg)
+        icfg = dataclasses.replace(cfg.identification,
+                                   thrust_exponent=THRUST_CURVES[th.curve],
+                                   initial_delay_s=cfg.delay.initial_latency_ms / 1000.0)
+        self.identifier = OnlineIdentifier(
+            icfg, self._prior_model, gravity_m_s2=g,
+            wait_for_refit=cfg.link.cycle_clock == "vehicle") if icfg.enabled else None
+
+    def close(self) -> None:
+        """Stop the identification worker."""
+        if self.identifier is not None:
+            self.identifier.close()
 
     # -- model and delay ---------------------------------------------------------------
 
@@ -135,10 +148,14 @@ class Controller:
             return 0.0
         if dc.latency_ms is not None:
             return dc.latency_ms / 1000.0
+        if self.identifier is not None:
+            return self.identifier.estimate().delay_s
         return dc.initial_latency_ms / 1000.0
 
     def model(self) -> ModelParams:
         """The model the planner uses now (the config's until identification says more)."""
+        if self.identifier is not None:
+            return self.identifier.estimate().model
         return self._prior_model
 
     # -- references ------------------------------------------------------------------------
@@ -281,6 +298,8 @@ class Controller:
         cmd = self._command(state, u, hover=hover)
         self.u_prev = np.clip(u, self._u_min, self._u_max)
         self._history.record(time_s, self.u_prev)
+        if self.identifier is not None and in_control and not state.landed:
+            self.identifier.observe(time_s, self.u_prev, phi_w, theta_w, vel, cmd.thrust_norm)
         return CycleRecord(time_s=time_s, state=state, x_planner=x, x_ref=x_ref,
                            u_world=self.u_prev.copy(), command=cmd, plan=plan,
                            predictions=tuple(preds), distances_m=dist,

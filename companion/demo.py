@@ -144,6 +144,7 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
             proc.terminate()
             proc.wait(timeout=10)
         log.close(runner.safety.transitions)
+        controller.close()
         client.close()
         sim_log.close()
     if not summary_path.is_file():

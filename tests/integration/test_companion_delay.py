@@ -1,0 +1,100 @@
+"""Delay compensation flown end to end: the prediction over the delay against the plant."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import config as cfgmod
+from companion import flightlog
+from companion.config import CompanionConfig
+from companion.demo import fly, load_scenario
+from companion.safety import FlightState
+
+VEHICLE = Path(__file__).resolve().parents[1] / "data" / "latency_vehicle.toml"
+
+
+def _vehicle(tmp_path: Path, latency_ms: float) -> Path:
+    text = Path(VEHICLE).read_text(encoding="utf-8").replace(
+        "command_latency_ms = 100.0", f"command_latency_ms = {latency_ms}")
+    out = tmp_path / f"vehicle_{latency_ms:.0f}.toml"
+    out.write_text(text, encoding="utf-8")
+    return out
+
+
+def _waypoint_flight(tmp_path, planner, *, latency_ms: float, delay: dict) -> np.ndarray:
+    cfg = cfgmod.replace(CompanionConfig(), delay=delay,
+                         mission={"waypoints_ned_m": ((0.0, 0.0, -1.0), (0.8, -0.5, -1.3))})
+    s = fly(load_scenario("hover"), cfg, out_dir=tmp_path / f"d{latency_ms:.0f}",
+            planner=planner, sim_args=("--vehicle", str(_vehicle(tmp_path, latency_ms))))
+    log = flightlog.load(s["log"])
+    return log[log["safety_state"] == int(FlightState.OFFBOARD)]
+
+
+def test_prediction_over_the_delay_matches_the_plant(tmp_path, shared_planner):
+    """x0 (the state the plan starts from) is the state the plant reaches a delay later."""
+    log = _waypoint_flight(tmp_path, shared_planner, latency_ms=100.0,
+                           delay={"latency_ms": 100.0})
+    assert np.allclose(log["delay_ms"], 100.0)
+    lag = 2  # 100 ms = two 50 ms cycles in lockstep
+    t = log["time_s"]
+    assert np.allclose(t[lag:] - t[:-lag], 0.1, atol=1e-3)
+    pred = np.stack([log["x0_n_m"], log["x0_e_m"], log["x0_d_m"]], axis=1)[:-lag]
+    meas = np.stack([log["pos_n_m"], log["pos_e_m"], log["pos_d_m"]], axis=1)
+    err = np.linalg.norm(pred - meas[lag:], axis=1)
+    stale = np.linalg.norm(meas[:-lag] - meas[lag:], axis=1)
+    moving = stale > 0.02  # where the vehicle moves, not using the prediction costs a lot
+    assert moving.sum() > 10, "the waypoint leg moves the vehicle"
+    # position noise is 2 mm per axis on both ends of the comparison
+    assert np.max(err) < 0.02 and np.median(err) < 0.006, (np.max(err), np.median(err))
+    assert np.median(err[moving]) < 0.2 * np.median(stale[moving])
+    # world-frame pitch (planner) = -PX4 pitch at yaw 0
+    tilt_err = np.abs(log["x0_theta_rad"][:-lag] + log["pitch_rad"][lag:])
+    assert np.max(tilt_err) < 0.01, np.max(tilt_err)
+
+
+HOVER_LONG = Path(__file__).resolve().parents[1] / "data" / "hover_long.toml"
+MISMATCHED = Path(__file__).resolve().parents[1] / "data" / "mismatched_vehicle.toml"
+WAYPOINTS = ((0.0, 0.0, -1.0), (0.6, 0.0, -1.0), (0.6, -0.6, -1.2), (0.0, -0.6, -1.0),
+             (0.0, 0.0, -1.0), (0.6, 0.0, -1.0), (0.6, -0.6, -1.2), (0.0, -0.6, -1.0))
+
+
+def _offboard(s: dict) -> np.ndarray:
+    log = flightlog.load(s["log"])
+    return log[log["safety_state"] == int(FlightState.OFFBOARD)]
+
+
+@pytest.mark.parametrize("latency_ms", [0.0, 50.0, 100.0, 150.0])
+def test_online_delay_estimate_converges(tmp_path, shared_planner, latency_ms):
+    """Waypoint legs excite the attitude; the logged estimate ends within 20 ms of the truth."""
+    cfg = cfgmod.replace(CompanionConfig(), mission={"waypoints_ned_m": WAYPOINTS,
+                                                     "waypoint_acceptance_m": 0.2})
+    s = fly(load_scenario(str(HOVER_LONG)), cfg, out_dir=tmp_path / "wp", planner=shared_planner,
+            sim_args=("--vehicle", str(_vehicle(tmp_path, latency_ms))))
+    log = _offboard(s)
+    est = log["delay_ms"]
+    assert np.all((est >= 0.0) & (est <= 400.0))  # bounded all along
+    assert abs(est[-1] - latency_ms) <= 20.0, (latency_ms, est[-1])
+    # the matched plant: the identified attitude response is the model's own
+    assert abs(log["tau_phi_s"][-1] - 0.5) < 0.1 and abs(log["k_phi"][-1] - 1.0) < 0.1
+
+
+def test_compensation_removes_the_ringing_of_a_delayed_vehicle(tmp_path, shared_planner):
+    """Mismatched vehicle behind 2 x 150 ms of link: it rings without compensation; with the
+    online estimate (the default) the ringing stops once the delay is identified."""
+    from companion.metrics import ringing_std_rad
+
+    ring, delay = {}, {}
+    for name, changes in (("off", {"compensate": False}), ("online", {})):
+        cfg = cfgmod.replace(CompanionConfig(), delay=changes)
+        s = fly(load_scenario(str(HOVER_LONG)), cfg, out_dir=tmp_path / name,
+                planner=shared_planner,
+                sim_args=("--vehicle", str(MISMATCHED), "--latency-ms", "150"))
+        log = _offboard(s)
+        late = log["time_s"] > log["time_s"][-1] - 5.0
+        ring[name] = ringing_std_rad(log["time_s"][late], log["cmd_roll_rad"][late])[0]
+        delay[name] = log["delay_ms"][-1]
+    # truth: 150 ms each way on the link plus the vehicle's own 40 ms
+    assert abs(delay["online"] - 340.0) <= 20.0, delay
+    assert ring["off"] > 0.05, ring
+    assert ring["online"] < 0.3 * ring["off"], ring

@@ -1,0 +1,118 @@
+"""companion.identification: online refits keep the prior without excitation, stay bounded."""
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.identification import IdentificationConfig, OnlineIdentifier
+from planner.identify import DELAY_BOUNDS_S
+from planner.model import ModelParams
+from tests.unit.test_identify import excitation, plant, stamps
+
+PRIOR = ModelParams(0.5, 0.5, 1.0, 1.0, (0.1, 0.1, 0.2))
+G = 9.81
+
+
+def feed(ident, t, phi_cmd, theta_cmd, phi, theta, vel=None):
+    vel = np.zeros((t.size, 3)) if vel is None else vel
+    for k in range(t.size):
+        ident.observe(t[k], (G, phi_cmd[k], theta_cmd[k]), phi[k], theta[k], vel[k], 0.5)
+
+
+def test_before_any_data_the_estimate_is_the_prior():
+    ident = OnlineIdentifier(IdentificationConfig(initial_delay_s=0.08), PRIOR)
+    est = ident.estimate()
+    assert est.model == PRIOR and est.delay_s == 0.08
+    assert est.updates == 0 and est.age_s == math.inf
+    assert not any(est.attitude_identified) and not est.delay_identified
+
+
+def test_hover_without_excitation_keeps_the_prior_and_stays_bounded():
+    t = stamps(40.0, seed=1)
+    rng = np.random.default_rng(1)
+    noise = lambda: 1e-3 * rng.normal(size=t.size)  # noqa: E731
+    ident = OnlineIdentifier(IdentificationConfig(), PRIOR)
+    feed(ident, t, noise(), noise(), noise(), noise(), 0.01 * rng.normal(size=(t.size, 3)))
+    est = ident.estimate()
+    assert est.refits >= 20
+    assert est.model.tau_phi_s == PRIOR.tau_phi_s and est.model.k_theta == PRIOR.k_theta
+    assert est.model.drag_1_s == PRIOR.drag_1_s
+    assert est.delay_s == 0.0 and not est.delay_identified
+    assert est.model.is_bounded()
+    assert "excitation" in est.reason
+
+
+def test_online_fit_converges_to_the_plant():
+    t = stamps(45.0, seed=2)
+    phi_cmd, theta_cmd = excitation(t, seed=2), excitation(t, seed=3)
+    phi = plant(t, phi_cmd, delay_s=0.12, tau_s=0.2, gain=0.8, seed=2)
+    theta = plant(t, theta_cmd, delay_s=0.12, tau_s=0.3, gain=0.6, seed=3)
+    ident = OnlineIdentifier(IdentificationConfig(smoothing_s=2.0), PRIOR)
+    feed(ident, t, phi_cmd, theta_cmd, phi, theta)
+    est = ident.estimate()
+    assert est.attitude_identified == (True, True) and est.delay_identified
+    assert est.delay_s == pytest.approx(0.12, abs=0.02)
+    assert est.model.tau_phi_s == pytest.approx(0.2, rel=0.2)
+    assert est.model.tau_theta_s == pytest.approx(0.3, rel=0.2)
+    assert est.model.k_phi == pytest.approx(0.8, rel=0.1)
+    assert est.model.k_theta == pytest.approx(0.6, rel=0.1)
+    assert est.updates >= 20 and est.age_s < 2.0
+    assert all(r > 0.9 for r in est.r2)
+    assert est.last_refit_ms < 200.0
+
+
+def test_a_plant_outside_the_bounds_is_rejected_and_the_model_stays_stable():
+    t = stamps(30.0, seed=4)
+    cmd = excitation(t, seed=4)
+    fast = plant(t, cmd, delay_s=0.05, tau_s=0.02, gain=3.0, seed=4)
+    ident = OnlineIdentifier(IdentificationConfig(), PRIOR)
+    feed(ident, t, cmd, cmd, fast, fast)
+    est = ident.estimate()
+    assert est.model.is_bounded()
+    assert not any(est.attitude_identified) and "outside" in est.reason
+    assert DELAY_BOUNDS_S[0] <= est.delay_s <= DELAY_BOUNDS_S[1]
+
+
+def test_a_prior_outside_the_bounds_is_clipped():
+    ident = OnlineIdentifier(IdentificationConfig(), ModelParams(0.01, 9.0, 5.0, -1.0,
+                                                                 (3.0, -1.0, math.nan)))
+    assert ident.estimate().model.is_bounded()
+
+
+def test_a_time_gap_restarts_the_window():
+    t = stamps(12.0, seed=6)
+    cmd = excitation(t, seed=6)
+    meas = plant(t, cmd, delay_s=0.1, seed=6)
+    ident = OnlineIdentifier(IdentificationConfig(), PRIOR)
+    feed(ident, t, cmd, cmd, meas, meas)
+    refits = ident.estimate().refits
+    later = t + t[-1] + 5.0
+    n = int(np.searchsorted(t, 0.8 * IdentificationConfig().min_window_s))
+    feed(ident, later[:n], cmd[:n], cmd[:n], meas[:n], meas[:n])
+    assert ident.estimate().refits == refits  # < min_window_s of data since the gap
+
+
+def test_non_finite_samples_are_ignored():
+    ident = OnlineIdentifier(IdentificationConfig(), PRIOR)
+    ident.observe(0.0, (math.nan, 0.0, 0.0), 0.0, 0.0, (0.0, 0.0, 0.0), 0.5)
+    ident.observe(0.05, (G, 0.0, 0.0), math.inf, 0.0, (0.0, 0.0, 0.0), 0.5)
+    assert ident.estimate().model == PRIOR
+
+
+def test_disabled_identifier_returns_the_prior():
+    t = stamps(20.0, seed=7)
+    cmd = excitation(t, seed=7)
+    meas = plant(t, cmd, delay_s=0.1, seed=7)
+    ident = OnlineIdentifier(IdentificationConfig(enabled=False), PRIOR)
+    feed(ident, t, cmd, cmd, meas, meas)
+    assert ident.estimate().model == PRIOR and ident.estimate().refits == 0
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("window_s", 2.0), ("update_period_s", 0.0), ("min_r2", 1.5), ("smoothing_s", -1.0),
+    ("initial_delay_s", 0.9), ("min_excitation_rad", math.nan), ("enabled", 1),
+    ("thrust_exponent", 3.0)])
+def test_config_errors_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        IdentificationConfig(**{field: value})
