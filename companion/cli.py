@@ -141,8 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", metavar="DIR", help="where the log and plots go (default runs/)")
     demo.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     demo.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
-    demo.add_argument("--vehicle", metavar="FILE", help="simulator vehicle TOML (mismatch tests)")
-    demo.add_argument("--latency-ms", metavar="X", help="simulator command latency")
+    demo.add_argument("--vehicle", metavar="FILE",
+                      help="simulator vehicle: a preset (px4_sih) or a TOML file")
+    demo.add_argument("--latency-ms", metavar="X",
+                      help="simulator link latency, each direction (ms)")
     demo.add_argument("--loss", metavar="P", help="simulator packet loss probability")
     _add_common(demo)
     plot = sub.add_parser("plot", help="PNG figures from a flight log")

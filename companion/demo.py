@@ -198,8 +198,10 @@ def run_demo(args: argparse.Namespace, cfg: CompanionConfig) -> int:
     out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
     sim_args: list[str] = []
     if args.vehicle:
-        if not Path(args.vehicle).is_file():
-            raise DemoError(f"file not found: {args.vehicle}", "--vehicle")
+        from sim_bridge.vehicle import preset_names
+        if args.vehicle not in preset_names() and not Path(args.vehicle).is_file():
+            raise DemoError(f"neither a file nor a preset ({', '.join(preset_names())}): "
+                            f"{args.vehicle}", "--vehicle")
         sim_args += ["--vehicle", args.vehicle]
     for flag, value, hi in (("--latency-ms", args.latency_ms, 1000.0), ("--loss", args.loss, 0.9)):
         if value is None:

@@ -14,7 +14,7 @@ from pathlib import Path
 from sim_bridge.link import FaultConfig, parse_hostport
 from sim_bridge.scenario import load_scenario
 from sim_bridge.server import ServerConfig, SimServer
-from sim_bridge.vehicle import VehicleParams
+from sim_bridge.vehicle import VehicleParams, preset_names
 
 logger = logging.getLogger(__name__)
 
@@ -39,12 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target", default="127.0.0.1:14540", help="HOST:PORT to send to")
     p.add_argument("--tracks-target", default=None,
                    help="HOST:PORT for obstacle tracks (default: on the autopilot link)")
-    p.add_argument("--vehicle", type=Path, default=None, help="vehicle parameters (TOML)")
+    p.add_argument("--vehicle", default=None,
+                   help=f"vehicle preset ({', '.join(preset_names())}) or a TOML file")
     p.add_argument("--telemetry-cut-s", type=float, default=None,
                    help="stop telemetry this many sim seconds after OFFBOARD")
     p.add_argument("--lockstep-timeout-s", type=float, default=5.0)
     p.add_argument("--telemetry-rate-hz", type=float, default=50.0,
-                   help="vehicle telemetry rate in real-time mode")
+                   help="vehicle telemetry rate in real-time mode (where the vehicle "
+                        "sets none)")
     p.add_argument("--max-wall-s", type=float, default=300.0,
                    help="give up (and write the summary) after this much wall time; 0: never")
     p.add_argument("--mocap-rate-hz", type=float, default=None,
@@ -72,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             overrides["mocap_noise_m"] = args.mocap_noise_m
         if overrides:
             scenario = dataclasses.replace(scenario, **overrides)
-        params = VehicleParams.from_toml(args.vehicle)
+        params = VehicleParams.load(args.vehicle)
         faults = FaultConfig(loss=args.loss, latency_ms=args.latency_ms,
                              jitter_ms=args.jitter_ms)
         config = ServerConfig(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Mapping
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -24,24 +25,42 @@ MSG_AUTOPILOT_VERSION = 148
 MSG_HOME_POSITION = 242
 MSG_EXTENDED_SYS_STATE = 245
 VEHICLE_STREAMS = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_LOCAL_POSITION_NED,
-                   MSG_ATTITUDE_TARGET)
+                   MSG_ATTITUDE_TARGET)  # the order they go out in when due together
+# In lockstep these go out at every step end, stamped t_k (the handshake), whatever their rate.
+HANDSHAKE_STREAMS = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE)
 OBSTACLE_HEARTBEAT = "obstacle_heartbeat"
 MOCAP = "mocap"
 
 
 class StreamSchedule:
-    """Periodic outputs on the simulated clock (microseconds); 0 disables a stream."""
+    """Periodic outputs on the simulated clock (microseconds); 0 disables a stream.
+
+    Vehicle messages go at ``telemetry_rate_hz`` unless ``vehicle_rates_hz`` gives a
+    message its own rate (0: none). In lockstep a vehicle message without its own
+    rate goes out once per control step (:meth:`per_step`), and so do the handshake
+    messages, whatever their rate; SET_MESSAGE_INTERVAL does not change those.
+    """
 
     def __init__(self, *, telemetry_rate_hz: float, mocap_rate_hz: float, lockstep: bool,
-                 min_period_us: int) -> None:
+                 min_period_us: int, vehicle_rates_hz: Mapping[int, float] | None = None
+                 ) -> None:
         self.defaults_us: dict[object, int] = {
             MSG_HEARTBEAT: 1_000_000, MSG_SYS_STATUS: 1_000_000,
             MSG_EXTENDED_SYS_STATE: 200_000, MSG_GLOBAL_POSITION_INT: 100_000,
             MSG_HOME_POSITION: 1_000_000, OBSTACLE_HEARTBEAT: 1_000_000,
             MOCAP: round(1e6 / mocap_rate_hz),
         }
-        if not lockstep:  # in lockstep the vehicle group goes out once per control step
-            self.defaults_us[MSG_ATTITUDE_QUATERNION] = round(1e6 / telemetry_rate_hz)
+        rates = dict(vehicle_rates_hz or {})
+        unknown = set(rates) - set(VEHICLE_STREAMS)
+        if unknown:
+            raise ValueError(f"vehicle_rates_hz: not vehicle streams: {sorted(unknown)}")
+        for mid in VEHICLE_STREAMS:
+            rate = rates.get(mid, 0.0)
+            if not (math.isfinite(rate) and rate >= 0):
+                raise ValueError(f"vehicle_rates_hz[{mid}] must be >= 0, got {rate!r}")
+            if lockstep and (mid in HANDSHAKE_STREAMS or rate == 0):
+                continue  # once per control step instead
+            self.defaults_us[mid] = max(round(1e6 / (rate or telemetry_rate_hz)), min_period_us)
         self.lockstep = lockstep
         self.min_period_us = min_period_us
         self.periods_us = dict(self.defaults_us)
@@ -62,6 +81,19 @@ class StreamSchedule:
         self._update_earliest()
         return out
 
+    def per_step(self) -> tuple[int, ...]:
+        """Vehicle messages sent at each lockstep step end (empty in real time)."""
+        if not self.lockstep:
+            return ()
+        return tuple(m for m in VEHICLE_STREAMS
+                     if m in HANDSHAKE_STREAMS or m not in self.periods_us)
+
+    @property
+    def handshake_msg_id(self) -> int:
+        """The last state message of a lockstep step: its stamp t_k asks for an answer."""
+        return MSG_LOCAL_POSITION_NED if MSG_LOCAL_POSITION_NED in self.per_step() \
+            else MSG_ATTITUDE
+
     def _update_earliest(self) -> None:
         active = [self._next_due[k] for k, p in self.periods_us.items() if p > 0]
         self._earliest_us = min(active) if active else 2**62
@@ -70,9 +102,8 @@ class StreamSchedule:
         """MAV_CMD_SET_MESSAGE_INTERVAL: -1 disables, 0 restores the default."""
         if not (math.isfinite(msg_id_f) and math.isfinite(interval_us_f)):
             return MAV_RESULT_UNSUPPORTED
-        mid = int(msg_id_f)
-        key: object = MSG_ATTITUDE_QUATERNION if mid in VEHICLE_STREAMS else mid
-        if key == MSG_ATTITUDE_QUATERNION and self.lockstep:
+        key: object = int(msg_id_f)
+        if key in self.per_step():
             return MAV_RESULT_ACCEPTED  # fixed by the lockstep handshake
         if key not in self.defaults_us:
             return MAV_RESULT_UNSUPPORTED
@@ -85,6 +116,8 @@ class StreamSchedule:
             self.periods_us[key] = max(interval, self.min_period_us)
         self._next_due[key] = t_us
         self._update_earliest()
+        logger.debug("message %s interval %d us -> period %d us", key, interval,
+                     self.periods_us[key])
         return MAV_RESULT_ACCEPTED
 
 

@@ -1,8 +1,9 @@
 """A small scripted MAVLink client: hover controller for benchmarks and tests.
 
 It plays the companion's part of the lockstep handshake over its own UDP
-socket: stream setpoints, switch to OFFBOARD, answer each new vehicle stamp
-with a SET_ATTITUDE_TARGET stamped with it.
+socket: stream setpoints, switch to OFFBOARD, answer each new stamp of the
+pacing message (the step's last state message: LOCAL_POSITION_NED, or ATTITUDE
+when the position has its own rate) with a SET_ATTITUDE_TARGET stamped with it.
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ _UNUSED_MSG_IDS = frozenset((
 
 @dataclass
 class ClientLog:
-    stamps_ms: list[int] = field(default_factory=list)
+    stamps_ms: list[int] = field(default_factory=list)  # of the pacing message
     pos_ned_m: list[tuple[float, float, float]] = field(default_factory=list)
+    pos_stamps_ms: list[int] = field(default_factory=list)
     acks: list[tuple[int, int]] = field(default_factory=list)
     modes: list[int] = field(default_factory=list)
     obstacle_samples: int = 0
@@ -41,7 +43,8 @@ class ScriptedClient:
 
     def __init__(self, sim_addr: tuple[str, int] | None = None, *, bind_port: int = 0,
                  hold_ned_m=(0.0, 0.0, -1.0), hover_throttle: float = 0.5,
-                 gravity_m_s2: float = 9.81) -> None:
+                 gravity_m_s2: float = 9.81,
+                 pace_msg_id: int = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", bind_port))
         self.sim_addr = sim_addr
@@ -53,6 +56,9 @@ class ScriptedClient:
         self.g = gravity_m_s2
         self.log = ClientLog()
         self.last_stamp_ms = -1
+        self.last_pos_stamp_ms = -1
+        self.pace_msg_id = pace_msg_id
+        self._skip_ids = _UNUSED_MSG_IDS - {pace_msg_id}
         self.pos = np.zeros(3)
         self.vel = np.zeros(3)
         self.custom_mode = 0
@@ -74,7 +80,7 @@ class ScriptedClient:
         self.mav.seq = (self.mav.seq + 1) % 256
 
     def poll(self, timeout_s: float) -> bool:
-        """Read until a new vehicle position stamp arrived (True) or ``timeout_s`` passed."""
+        """Read until a new pacing stamp arrived (True) or ``timeout_s`` passed."""
         new = False
         deadline = time.monotonic() + max(0.0, timeout_s)
         while True:
@@ -93,7 +99,7 @@ class ScriptedClient:
                 if data[5] != 1 and data[7] == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
                     self.log.obstacle_samples += 1
                     continue
-                if data[7] in _UNUSED_MSG_IDS:
+                if data[7] in self._skip_ids:
                     continue
             for m in self.parser.parse_buffer(data) or []:
                 new |= self._on(m)
@@ -103,24 +109,29 @@ class ScriptedClient:
         if self.keep_trace:
             self.trace.append((m.get_srcSystem(), m.get_srcComponent(), mid,
                                int(getattr(m, "time_boot_ms", -1))))
+        new = False
         if mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             if m.get_srcSystem() != 1:
                 self.log.obstacle_samples += 1
                 return False
-            if m.time_boot_ms > self.last_stamp_ms:
-                self.last_stamp_ms = m.time_boot_ms
+            if m.time_boot_ms > self.last_pos_stamp_ms:
+                self.last_pos_stamp_ms = m.time_boot_ms
                 self.pos = np.array([m.x, m.y, m.z])
                 self.vel = np.array([m.vx, m.vy, m.vz])
-                self.log.stamps_ms.append(m.time_boot_ms)
+                self.log.pos_stamps_ms.append(m.time_boot_ms)
                 self.log.pos_ned_m.append((m.x, m.y, m.z))
-                return True
-        elif mid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT and m.get_srcSystem() == 1:
+        if mid == self.pace_msg_id and m.get_srcSystem() == 1 \
+                and m.time_boot_ms > self.last_stamp_ms:
+            self.last_stamp_ms = m.time_boot_ms
+            self.log.stamps_ms.append(m.time_boot_ms)
+            new = True
+        if mid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT and m.get_srcSystem() == 1:
             self.custom_mode = m.custom_mode
             self.log.modes.append(m.custom_mode)
         elif mid == mavlink2.MAVLINK_MSG_ID_COMMAND_ACK:
             self._acks[m.command] = m.result
             self.log.acks.append((m.command, m.result))
-        return False
+        return new
 
     def setpoint(self) -> tuple[tuple[float, ...], float]:
         """PD hover controller -> (q, throttle)."""
@@ -198,6 +209,7 @@ def fly_in_process(scenario: str = "projectile", *, seed: int = 0,
                    trace: bool = False, **config_kwargs) -> tuple[dict, ScriptedClient]:
     """Lockstep run with the server in a thread of this process and the scripted client.
 
+    The client paces on ATTITUDE when the vehicle gives the position its own rate.
     Returns the server's summary and the client (with its log).
     """
     import threading
@@ -207,13 +219,16 @@ def fly_in_process(scenario: str = "projectile", *, seed: int = 0,
     from sim_bridge.server import ServerConfig, SimServer
     from sim_bridge.vehicle import VehicleParams
 
-    client = ScriptedClient()
+    params = params or VehicleParams.from_toml()
+    client = ScriptedClient(
+        pace_msg_id=mavlink2.MAVLINK_MSG_ID_ATTITUDE if params.local_position_rate_hz > 0
+        else mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
     client.keep_trace = trace
     faults = faults or FaultConfig()
     cfg = ServerConfig(bind=("127.0.0.1", 0), target=("127.0.0.1", client.port),
                        lockstep=True, seed=seed, out_faults=faults, in_faults=faults,
                        **config_kwargs)
-    server = SimServer(load_scenario(scenario), params or VehicleParams.from_toml(), cfg)
+    server = SimServer(load_scenario(scenario), params, cfg)
     out: dict = {}
     thread = threading.Thread(target=lambda: out.update(server.run()), daemon=True)
     thread.start()

@@ -14,6 +14,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sim_bridge.autopilot import MAV_RESULT_UNSUPPORTED
 from sim_bridge.commands import (
     MOCAP,
+    MSG_ATTITUDE,
+    MSG_ATTITUDE_QUATERNION,
+    MSG_ATTITUDE_TARGET,
     MSG_EXTENDED_SYS_STATE,
     MSG_GLOBAL_POSITION_INT,
     MSG_HEARTBEAT,
@@ -99,12 +102,17 @@ class SimServer:
         self._inbound: list[tuple[int, int, object, Address]] = []
         self._in_seq = 0
         dt_us = self.core.dt_us
-        self.schedule = StreamSchedule(telemetry_rate_hz=config.telemetry_rate_hz,
-                                       mocap_rate_hz=scenario.mocap_rate_hz,
-                                       lockstep=config.lockstep, min_period_us=dt_us)
+        self.schedule = StreamSchedule(
+            telemetry_rate_hz=config.telemetry_rate_hz, mocap_rate_hz=scenario.mocap_rate_hz,
+            lockstep=config.lockstep, min_period_us=dt_us, vehicle_rates_hz={
+                MSG_ATTITUDE_QUATERNION: params.attitude_rate_hz,
+                MSG_ATTITUDE: params.attitude_rate_hz,
+                MSG_LOCAL_POSITION_NED: params.local_position_rate_hz})
         self._answered = False
         self._setpoint_seen = False
-        self._last_vehicle_batch: list[bytes] = []
+        self._last_vehicle_frames: dict[int, bytes] = {}  # newest sent, per message id
+        self._sample_t_us = -1
+        self._sample: tuple = ()
         self._delivered_stamp_ms = -1
         self._awaited_stamp_ms = -1
         self.lockstep_timeouts = 0
@@ -140,17 +148,19 @@ class SimServer:
             self.out.push(self.core.t_us, self.sock, data, tuple(self.peers))
 
     def _flush(self) -> None:
+        handshake = self.schedule.handshake_msg_id
+        frames = self._last_vehicle_frames
         for sock, data, addrs in self.out.pop_due(self.core.t_us):
             send_datagram(sock, data, addrs, self.stats)
             if sock is not self.sock or len(data) < 10 or data[5] != 1 or data[8] or data[9]:
                 continue
-            if data[7] == MSG_LOCAL_POSITION_NED:
+            mid = data[7]
+            if mid == handshake:  # time_boot_ms is the first payload field
                 stamp = int.from_bytes(data[10:14], "little")
                 self._delivered_stamp_ms = max(self._delivered_stamp_ms, stamp)
-            if data[7] in VEHICLE_STREAMS:
-                self._last_vehicle_batch.append(data)
-        if len(self._last_vehicle_batch) > 8:
-            del self._last_vehicle_batch[:-8]
+            if mid in VEHICLE_STREAMS:
+                frames.pop(mid, None)
+                frames[mid] = data  # keeps the order they went out in
 
     def _reply(self, data: bytes, addr: Address) -> None:
         """Command answers: sent at once (lockstep) or after the link delay (real time)."""
@@ -164,20 +174,38 @@ class SimServer:
         else:
             self.out.push(self.core.t_us, self.sock, data, (addr,))
 
-    def _emit_vehicle(self) -> None:
+    def _emit_vehicle(self, msg_ids) -> None:
+        """The vehicle messages ``msg_ids`` (sent in VEHICLE_STREAMS order), one sample."""
         if self._telemetry_cut():
+            self._last_vehicle_frames.clear()
             return
         core = self.core
+        if self._sample_t_us != core.t_us:  # one measurement per instant, shared
+            self._sample = core.measured_vehicle()
+            self._sample_t_us = core.t_us
+        pos, vel, rpy, rates = self._sample
         t_ms = core.time_boot_ms
-        pos, vel, rpy, rates = core.measured_vehicle()
-        self._enqueue(self.enc.attitude_quaternion(t_ms, rpy, rates))
-        self._enqueue(self.enc.attitude(t_ms, rpy, rates))
-        self._enqueue(self.enc.local_position(t_ms, pos, vel))
-        self._enqueue(self.enc.attitude_target(t_ms, core.autopilot))
+        for mid in VEHICLE_STREAMS:
+            if mid not in msg_ids:
+                continue
+            if mid == MSG_ATTITUDE_QUATERNION:
+                self._enqueue(self.enc.attitude_quaternion(t_ms, rpy, rates))
+            elif mid == MSG_ATTITUDE:
+                self._enqueue(self.enc.attitude(t_ms, rpy, rates))
+            elif mid == MSG_LOCAL_POSITION_NED:
+                self._enqueue(self.enc.local_position(t_ms, pos, vel))
+            elif mid == MSG_ATTITUDE_TARGET:
+                self._enqueue(self.enc.attitude_target(t_ms, core.autopilot))
 
     def _emit_periodic(self) -> None:
+        vehicle = []
         for key in self.schedule.due(self.core.t_us):
-            self._emit_stream(key)
+            if key in VEHICLE_STREAMS:
+                vehicle.append(key)
+            else:
+                self._emit_stream(key)
+        if vehicle:
+            self._emit_vehicle(vehicle)
 
     def _emit_stream(self, key: object) -> None:
         core = self.core
@@ -204,8 +232,6 @@ class SimServer:
             t_ms = core.time_boot_ms
             for i, enc in enumerate(self.obs_enc):
                 self._enqueue(enc.local_position(t_ms, core.measured_obstacle(i)), tracks=True)
-        elif key in VEHICLE_STREAMS:
-            self._emit_vehicle()  # one sample for the whole vehicle group
 
     def _substep(self) -> None:
         self.core.substep()
@@ -333,7 +359,7 @@ class SimServer:
         """Re-send the heartbeat and the newest vehicle telemetry (no faults applied)."""
         send_datagram(self.sock, self.enc.heartbeat(self.core.autopilot), tuple(self.peers),
                       self.stats)
-        for data in self._last_vehicle_batch[-4:]:
+        for data in list(self._last_vehicle_frames.values()):
             send_datagram(self.sock, data, tuple(self.peers), self.stats)
 
     def _wait_answer(self, wait_s: float, *, repeat: bool, any_setpoint: bool = False) -> bool:
@@ -361,7 +387,7 @@ class SimServer:
         n_sub = max(1, round(cfg.control_period_s * 1e6 / core.dt_us))
         step_wall = n_sub * core.dt_us * 1e-6
         self._emit_periodic()
-        self._emit_vehicle()
+        self._emit_vehicle(self.schedule.per_step())
         self._flush()
         free_run = False
         last_step_wall = time.monotonic()
@@ -399,8 +425,7 @@ class SimServer:
             for _ in range(n_sub):
                 self._substep()
                 self._process_inbound_due()
-            self._emit_vehicle()
-            self._last_vehicle_batch = []
+            self._emit_vehicle(self.schedule.per_step())
             self._flush()
 
     # ---------------------------------------------------------------- summary

@@ -1,4 +1,5 @@
-"""Quadrotor plant: first-order attitude response, thrust curve, drag, ground."""
+"""Quadrotor plant: attitude response (first-order lag or PX4-like cascade), thrust curve,
+drag, ground."""
 
 from __future__ import annotations
 
@@ -15,6 +16,9 @@ import numpy as np
 from sim_bridge.rotation import wrap_pi
 
 logger = logging.getLogger(__name__)
+
+ATTITUDE_MODELS = ("first_order", "cascaded")
+PRESETS_DIR = "presets"  # packaged vehicle presets, sim_bridge/presets/<name>.toml
 
 
 @dataclass(frozen=True)
@@ -34,6 +38,15 @@ class VehicleParams:
     thrust_exponent: float = 2.0
     max_thrust_m_s2: float = 30.0
     physics_rate_hz: float = 200.0
+    attitude_model: str = "first_order"
+    att_p_per_s: float = 6.5
+    max_rate_rad_s: float = 3.8
+    rate_p_per_s: float = 20.0
+    rate_d: float = 0.0
+    tau_torque_s: float = 0.03
+    max_ang_acc_rad_s2: float = 200.0
+    attitude_rate_hz: float = 0.0
+    local_position_rate_hz: float = 0.0
     pos_noise_m: float = 0.002
     vel_noise_m_s: float = 0.01
     att_noise_rad: float = 0.001
@@ -65,6 +78,31 @@ class VehicleParams:
                      "command_latency_ms"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("attitude_rate_hz", "local_position_rate_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0 (0: the server's rate), "
+                                 f"got {value!r}")
+        if self.attitude_model not in ATTITUDE_MODELS:
+            raise ValueError(f"attitude_model must be one of {ATTITUDE_MODELS}, "
+                             f"got {self.attitude_model!r}")
+        self._check_cascade()
+
+    def _check_cascade(self) -> None:
+        for name in ("att_p_per_s", "max_rate_rad_s", "rate_p_per_s", "tau_torque_s",
+                     "max_ang_acc_rad_s2"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+        if not (math.isfinite(self.rate_d) and 0.0 <= self.rate_d <= 10.0):
+            raise ValueError(f"rate_d must be within 0..10, got {self.rate_d!r}")
+        if self.attitude_model == "cascaded":
+            radius = cascade_spectral_radius(self, 1.0 / self.physics_rate_hz)
+            if not radius < 1.0:
+                raise ValueError(
+                    f"att_p_per_s / rate_p_per_s / rate_d / tau_torque_s: the cascaded attitude "
+                    f"loop is unstable at physics_rate_hz={self.physics_rate_hz} "
+                    f"(spectral radius {radius:.3f})")
 
     @property
     def physics_dt_us(self) -> int:
@@ -77,6 +115,33 @@ class VehicleParams:
             text = (resources.files("sim_bridge") / "vehicle.toml").read_text()
         else:
             text = Path(path).read_text()
+        return cls.from_toml_text(text)
+
+    @classmethod
+    def from_preset(cls, name: str) -> VehicleParams:
+        """A packaged preset by name (``sim_bridge/presets/<name>.toml``)."""
+        names = preset_names()
+        if name not in names:
+            raise ValueError(f"unknown vehicle preset {name!r} (presets: {', '.join(names)})")
+        return cls.from_toml_text(_presets().joinpath(f"{name}.toml").read_text())
+
+    @classmethod
+    def load(cls, spec: str | Path | None) -> VehicleParams:
+        """``spec``: None (packaged defaults), a preset name or a TOML file path."""
+        if spec is None:
+            return cls.from_toml()
+        text = str(spec)
+        if text in preset_names():
+            return cls.from_preset(text)
+        path = Path(text)
+        if not path.is_file():
+            raise ValueError(f"vehicle: {text!r} is neither a preset "
+                             f"({', '.join(preset_names())}) nor a file")
+        return cls.from_toml(path)
+
+    @classmethod
+    def from_toml_text(cls, text: str) -> VehicleParams:
+        """Parse TOML text (sections are flattened)."""
         raw = tomllib.loads(text)
         flat: dict[str, object] = {}
         for key, value in raw.items():
@@ -91,6 +156,38 @@ class VehicleParams:
         if "drag_per_s" in flat:
             flat["drag_per_s"] = tuple(float(v) for v in flat["drag_per_s"])  # type: ignore[union-attr]
         return cls(**flat)  # type: ignore[arg-type]
+
+
+def _presets():
+    return resources.files("sim_bridge").joinpath(PRESETS_DIR)
+
+
+def preset_names() -> tuple[str, ...]:
+    """Names of the packaged vehicle presets."""
+    files = _presets().iterdir()
+    return tuple(sorted(f.name[:-5] for f in files if f.name.endswith(".toml")))
+
+
+def cascade_axis_step(angle_rad: float, rate_rad_s: float, acc_rad_s2: float,
+                      target_rad: float, params: VehicleParams,
+                      dt_s: float) -> tuple[float, float, float]:
+    """One step of PX4's cascade on one tilt axis: attitude P (rate-limited) -> rate P/D
+    -> angular acceleration through a first-order torque lag. Returns (angle, rate, acc)."""
+    lim = params.max_rate_rad_s
+    rate_sp = min(lim, max(-lim, params.att_p_per_s * (target_rad - angle_rad)))
+    acc_cmd = params.rate_p_per_s * (rate_sp - rate_rad_s) - params.rate_d * acc_rad_s2
+    acc_lim = params.max_ang_acc_rad_s2
+    acc_cmd = min(acc_lim, max(-acc_lim, acc_cmd))
+    acc = acc_rad_s2 + (1.0 - math.exp(-dt_s / params.tau_torque_s)) * (acc_cmd - acc_rad_s2)
+    rate = rate_rad_s + dt_s * acc
+    return angle_rad + dt_s * rate, rate, acc
+
+
+def cascade_spectral_radius(params: VehicleParams, dt_s: float) -> float:
+    """Largest |eigenvalue| of the unsaturated :func:`cascade_axis_step` (< 1: stable)."""
+    eps = 1e-9  # small enough to stay clear of the rate and acceleration limits
+    cols = [cascade_axis_step(*(eps * unit).tolist(), 0.0, params, dt_s) for unit in np.eye(3)]
+    return float(np.max(np.abs(np.linalg.eigvals(np.array(cols).T / eps))))
 
 
 def thrust_from_throttle(throttle: float, params: VehicleParams) -> float:
@@ -129,12 +226,18 @@ class VehicleState:
     on_ground: bool = False
     rates_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # body FRD
     acc_ned_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # Cascaded attitude model: Euler rates and angular accelerations of roll and pitch.
+    roll_rate_rad_s: float = 0.0
+    pitch_rate_rad_s: float = 0.0
+    roll_acc_rad_s2: float = 0.0
+    pitch_acc_rad_s2: float = 0.0
 
     def copy(self) -> VehicleState:
         return VehicleState(
             self.pos_ned_m.copy(), self.vel_ned_m_s.copy(), self.roll_rad, self.pitch_rad,
             self.yaw_rad, self.thrust_m_s2, self.on_ground, self.rates_rad_s.copy(),
-            self.acc_ned_m_s2.copy(),
+            self.acc_ned_m_s2.copy(), self.roll_rate_rad_s, self.pitch_rate_rad_s,
+            self.roll_acc_rad_s2, self.pitch_acc_rad_s2,
         )
 
 
@@ -150,14 +253,24 @@ def step_vehicle(
         thrust = state.thrust_m_s2 + alpha * (thrust_ref - state.thrust_m_s2)
     else:
         thrust = thrust_ref
-    roll_rate = (params.gain_roll * command.roll_rad - state.roll_rad) / params.tau_roll_s
-    pitch_rate = (params.gain_pitch * command.pitch_rad - state.pitch_rad) / params.tau_pitch_s
+    roll_ref = params.gain_roll * command.roll_rad
+    pitch_ref = params.gain_pitch * command.pitch_rad
+    if params.attitude_model == "cascaded":
+        roll, roll_rate, roll_acc = cascade_axis_step(
+            state.roll_rad, state.roll_rate_rad_s, state.roll_acc_rad_s2, roll_ref, params, dt_s)
+        pitch, pitch_rate, pitch_acc = cascade_axis_step(
+            state.pitch_rad, state.pitch_rate_rad_s, state.pitch_acc_rad_s2, pitch_ref, params,
+            dt_s)
+    else:
+        roll_rate = (roll_ref - state.roll_rad) / params.tau_roll_s
+        pitch_rate = (pitch_ref - state.pitch_rad) / params.tau_pitch_s
+        roll = state.roll_rad + dt_s * roll_rate
+        pitch = state.pitch_rad + dt_s * pitch_rate
+        roll_acc = pitch_acc = 0.0
     if command.yaw_rate_rad_s is not None:
         yaw_rate = command.yaw_rate_rad_s
     else:
         yaw_rate = wrap_pi(command.yaw_rad - state.yaw_rad) / params.tau_yaw_s
-    roll = state.roll_rad + dt_s * roll_rate
-    pitch = state.pitch_rad + dt_s * pitch_rate
     yaw = wrap_pi(state.yaw_rad + dt_s * yaw_rate)
 
     # Thrust acceleration along -body z, in NED (scalar math: this is the hot loop).
@@ -180,7 +293,7 @@ def step_vehicle(
         vx = vy = vz = ax = ay = az = 0.0
         on_ground = True
         roll = pitch = 0.0
-        roll_rate = pitch_rate = 0.0
+        roll_rate = pitch_rate = roll_acc = pitch_acc = 0.0
     pos = np.array((px, py, pz))
     vel = np.array((vx, vy, vz))
     acc = np.array((ax, ay, az))
@@ -190,4 +303,5 @@ def step_vehicle(
         pitch_rate * cr + yaw_rate * sr * cp,
         -pitch_rate * sr + yaw_rate * cr * cp,
     ))
-    return VehicleState(pos, vel, roll, pitch, yaw, thrust, on_ground, body_rates, acc)
+    return VehicleState(pos, vel, roll, pitch, yaw, thrust, on_ground, body_rates, acc,
+                        roll_rate, pitch_rate, roll_acc, pitch_acc)

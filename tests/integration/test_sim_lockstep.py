@@ -388,3 +388,48 @@ def _fly_until_exit(client, proc, *, offboard_after_steps):
         client.close()
     assert proc.returncode == 0, err
     return out
+
+
+def test_px4_preset_lockstep_paces_on_attitude_with_position_on_its_own_rate():
+    params = VehicleParams.from_preset("px4_sih")
+    summary, c = fly_in_process("hover", seed=5, duration_s=2.0, trace=True, params=params,
+                                client_kwargs={"offboard_after_steps": 5})
+    assert summary["offboard_engaged"] and summary["lockstep_timeouts"] == 0
+    assert summary["free_run_steps"] == 0 and summary["frames"]["setpoints_rejected"] == 0
+    assert c.pace_msg_id == mavlink2.MAVLINK_MSG_ID_ATTITUDE
+    assert set(np.diff(c.log.stamps_ms)) == {50}  # one handshake per 50 ms step
+    att = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+    att_q = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+    lpn = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    vehicle = [(m, t) for s, _, m, t in c.trace if s == 1 and m in (att, att_q, lpn)]
+    att_stamps = [t for m, t in vehicle if m == att]
+    assert att_stamps == [t for m, t in vehicle if m == att_q]  # the pair, once per step
+    pos_stamps = [t for m, t in vehicle if m == lpn]
+    span_s = (pos_stamps[-1] - pos_stamps[0]) / 1000.0
+    assert (len(pos_stamps) - 1) / span_s == pytest.approx(30.0, abs=1.0)
+    assert set(np.diff(pos_stamps)) <= {30, 35}
+    # Positions carry their own stamps; at every other handshake the newest is older.
+    newest_pos, older = -1, 0
+    for m, t in vehicle:
+        if m == lpn:
+            newest_pos = t
+        elif m == att:
+            assert newest_pos <= t  # nothing from the future
+            older += newest_pos < t
+    assert older >= len(att_stamps) // 2 - 1 and older > 10
+    x, y, z = summary["final_pos_ned_m"]
+    assert math.hypot(x, y) < 0.2 and abs(z + 1.0) < 0.3
+
+
+def test_cli_vehicle_takes_a_preset_name_or_a_file(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, "-m", "sim_bridge", "--vehicle", "px4_si"],
+                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=30)
+    assert proc.returncode == 2 and "px4_si" in proc.stderr and "px4_sih" in proc.stderr
+    port = free_udp_port()
+    proc = subprocess.run(
+        [sys.executable, "-m", "sim_bridge", "--bind", "127.0.0.1:0", "--target",
+         f"127.0.0.1:{port}", "--max-wall-s", "0.5", "--lockstep", "--vehicle", "px4_sih"],
+        capture_output=True, text=True, env=env, cwd=ROOT, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip())["final_mode"] == "AUTO.LOITER"

@@ -198,3 +198,102 @@ def test_thrust_curve_exponent_is_honoured_and_inverted():
     assert throttle_from_thrust(thrust_from_throttle(0.45, p), p) == pytest.approx(0.45)
     with pytest.raises(ValueError, match="thrust_exponent"):
         VehicleParams(thrust_exponent=0.0)
+
+
+# ---------------------------------------------------------------- cascaded attitude model
+CASCADE = VehicleParams.from_preset("px4_sih")
+
+
+def step_response(params, target=0.2, seconds=2.0):
+    s = hover_state(z=-100.0)
+    out = []
+    for _ in range(round(seconds / DT)):
+        s = step_vehicle(s, AttitudeCommand(target, 0.0, 0.0, P.gravity_m_s2), params, DT)
+        out.append(s.roll_rad / target)
+    return np.array(out), s
+
+
+def crossing_s(y, level):
+    return (int(np.argmax(y >= level)) + 1) * DT
+
+
+def test_cascaded_step_is_second_order_well_damped_with_unit_gain():
+    y, s = step_response(CASCADE)
+    t10, t50, t90 = (crossing_s(y, v) for v in (0.1, 0.5, 0.9))
+    overshoot = y.max() - 1.0
+    assert y[-1] == pytest.approx(1.0, abs=1e-3)  # unit gain at steady state
+    assert 0.0 <= overshoot < 0.05
+    assert 0.12 < t50 < 0.25 and 0.2 < t90 - t10 < 0.45
+    # Second order: it starts with zero slope (S-shaped), unlike the first-order lag,
+    # which has covered 1 - exp(-dt/tau) after one step.
+    assert y[0] < 0.002 < 1 - math.exp(-DT / P.tau_roll_s)
+    curvature = np.diff(y, 2)
+    assert curvature[:10].min() > 0 and curvature[60:].max() < 1e-6
+    first, _ = step_response(P)
+    assert first[0] == pytest.approx(DT / P.tau_roll_s, rel=1e-6)
+    assert np.diff(first, 2).max() <= 1e-12  # first order: concave from the start
+    assert s.roll_rate_rad_s == pytest.approx(0.0, abs=1e-4)
+
+
+def test_cascaded_gain_scales_the_steady_state():
+    import dataclasses
+
+    params = dataclasses.replace(CASCADE, gain_roll=0.8)
+    y, _ = step_response(params, seconds=3.0)
+    assert y[-1] == pytest.approx(0.8, abs=1e-3)
+
+
+def test_cascaded_rate_limit_bounds_large_steps():
+    import dataclasses
+
+    def peak_rate(params):
+        y, _ = step_response(params, target=2.0, seconds=1.5)
+        assert y[-1] == pytest.approx(1.0, abs=0.01)
+        return float(np.max(np.diff(y) * 2.0 / DT))
+
+    unlimited = peak_rate(dataclasses.replace(CASCADE, max_rate_rad_s=100.0))
+    limited = peak_rate(CASCADE)
+    assert unlimited > 1.3 * CASCADE.max_rate_rad_s
+    assert 0.8 * CASCADE.max_rate_rad_s < limited <= CASCADE.max_rate_rad_s * 1.001
+
+
+@pytest.mark.parametrize("roll", [3.0, -3.0, 1e3])
+def test_cascaded_extreme_commands_stay_finite(roll):
+    s = hover_state(z=-1e6)
+    for i in range(round(5.0 / DT)):
+        sign = 1.0 if (i // 20) % 2 == 0 else -1.0  # bang-bang at 5 Hz
+        cmd = AttitudeCommand(sign * roll, -sign * 1.5, 0.0, CASCADE.max_thrust_m_s2 * 2)
+        s = step_vehicle(s, cmd, CASCADE, DT)
+        assert abs(s.roll_rate_rad_s) <= CASCADE.max_rate_rad_s * 1.2
+        assert abs(s.roll_acc_rad_s2) <= CASCADE.max_ang_acc_rad_s2 + 1e-9
+    values = [s.roll_rad, s.pitch_rad, s.pitch_rate_rad_s, *s.pos_ned_m, *s.vel_ned_m_s]
+    assert all(math.isfinite(v) for v in values)
+
+
+def test_cascaded_ground_contact_resets_the_loop_state():
+    s = hover_state(z=-0.01)
+    s = step_vehicle(s, AttitudeCommand(0.3, 0.3, 0.0, 0.0), CASCADE, DT)
+    for _ in range(100):
+        s = step_vehicle(s, AttitudeCommand(0.3, 0.3, 0.0, 0.0), CASCADE, DT)
+    assert s.on_ground and s.roll_rad == 0.0 and s.roll_rate_rad_s == 0.0
+    assert s.pitch_acc_rad_s2 == 0.0
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("attitude_model", "second_order"), ("att_p_per_s", 0.0), ("rate_p_per_s", math.nan),
+    ("tau_torque_s", -0.01), ("max_rate_rad_s", math.inf), ("max_ang_acc_rad_s2", 0.0),
+    ("rate_d", -1.0), ("attitude_rate_hz", -1.0), ("local_position_rate_hz", math.nan),
+])
+def test_cascade_and_telemetry_params_are_validated(field, value):
+    with pytest.raises(ValueError, match=field):
+        VehicleParams(**{field: value})
+
+
+def test_an_unstable_discretisation_is_refused():
+    with pytest.raises(ValueError, match=r"rate_p_per_s.*unstable"):
+        VehicleParams(attitude_model="cascaded", rate_p_per_s=5000.0, tau_torque_s=0.01)
+    # The same gains are fine for the first-order model, which does not use them ...
+    VehicleParams(rate_p_per_s=5000.0, tau_torque_s=0.01)
+    # ... and with a fast enough physics loop.
+    VehicleParams(attitude_model="cascaded", rate_p_per_s=5000.0, tau_torque_s=0.01,
+                  physics_rate_hz=2000.0)
