@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from companion.delay import DelayConfig, MarginConfig
+from companion.delay import DelayConfig, EstimatorConfig, MarginConfig
 from companion.identification import IdentificationConfig
 
 MOTION_CLASSES = ("static", "linear", "projectile")
@@ -103,6 +103,7 @@ class CompanionConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     delay: DelayConfig = field(default_factory=DelayConfig)
     margins: MarginConfig = field(default_factory=MarginConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     identification: IdentificationConfig = field(default_factory=IdentificationConfig)
     planner: Mapping[str, Any] = field(default_factory=dict)
     log_path: str | None = None
@@ -204,6 +205,7 @@ _SECTIONS: dict[str, type] = {
     "safety": SafetyConfig,
     "delay": DelayConfig,
     "margins": MarginConfig,
+    "estimator": EstimatorConfig,
     "identification": IdentificationConfig,
 }
 

@@ -23,7 +23,7 @@ from companion.attitude import (
     world_tilt_from_attitude,
 )
 from companion.config import THRUST_CURVES, CompanionConfig
-from companion.delay import CommandHistory, TrackingError
+from companion.delay import CommandHistory, StateObserver, TrackingError
 from companion.identification import OnlineIdentifier
 from mavlink_io import frames
 from mavlink_io.records import ObstacleMeasurement, VehicleState
@@ -126,6 +126,7 @@ class Controller:
         self.yaw_nwu_rad = -cfg.mission.yaw_ned_rad
         self._history = CommandHistory(keep_s=2.0 + self.pcfg.horizon_steps * self.pcfg.ts_s)
         self._tracking = TrackingError(cfg.margins, self.pcfg)
+        self._observer = StateObserver(cfg.estimator, self.pcfg)
         self._prior_model = ModelParams.from_config(self.pcfg)
         icfg = dataclasses.replace(cfg.identification,
                                    thrust_exponent=THRUST_CURVES[th.curve],
@@ -252,6 +253,8 @@ class Controller:
         model = self.model()
         delay = self.delay_s()
         span = time_s - state_time_s + delay
+        if _finite(x_meas):
+            x_meas = self._observer.update(state_time_s, x_meas, self._history, delay, model)
         x = x_meas
         if span > 0.0 and _finite(x_meas):
             x = predict_over_delay(x_meas, self._history.pending(state_time_s, delay), span,

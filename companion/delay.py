@@ -74,6 +74,71 @@ class MarginConfig:
                 raise ValueError(f"margins.{name}: must be a number in [{lo}, {hi}], got {v!r}")
 
 
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Fixed-gain observer on the measured state: x = x_model + gain (x_meas - x_model),
+    x_model the previous estimate predicted over the cycle under the inputs sent. A gain of
+    1 uses the measurement as it is; smaller gains trade noise for lag. A jump beyond
+    ``reset_m`` / ``reset_m_s`` (or a gap in time) takes the measurement as it is."""
+
+    enabled: bool = True
+    position_gain: float = 0.6
+    velocity_gain: float = 0.35
+    attitude_gain: float = 1.0
+    reset_m: float = 0.5
+    reset_m_s: float = 2.0
+    max_gap_s: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in ("position_gain", "velocity_gain", "attitude_gain"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not 0.05 <= v <= 1.0:
+                raise ValueError(f"estimator.{name}: must be a number in [0.05, 1], got {v!r}")
+        for name in ("reset_m", "reset_m_s", "max_gap_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                    or v <= 0.0:
+                raise ValueError(f"estimator.{name}: must be a finite number > 0, got {v!r}")
+
+
+class StateObserver:
+    """The fixed-gain observer of EstimatorConfig (planner state, NWU)."""
+
+    def __init__(self, cfg: EstimatorConfig, pcfg: PlannerConfig) -> None:
+        self.cfg = cfg
+        self.pcfg = pcfg
+        self._gain = np.array([cfg.position_gain] * 3 + [cfg.velocity_gain] * 3
+                              + [cfg.attitude_gain] * 2)
+        self._t: float | None = None
+        self._x: np.ndarray | None = None
+        self.resets = 0
+
+    def update(self, t_s: float, x_meas: np.ndarray, history: CommandHistory, delay_s: float,
+               model: ModelParams | None) -> np.ndarray:
+        """The estimate at t_s from the measurement taken then."""
+        cfg = self.cfg
+        if not cfg.enabled:
+            return x_meas
+        x = x_meas
+        if self._x is not None and self._t is not None and 0.0 < t_s - self._t <= cfg.max_gap_s:
+            prior = predict_over_delay(self._x, history.pending(self._t, delay_s), t_s - self._t,
+                                       cfg=self.pcfg, model=model, max_step_s=self.pcfg.ts_s)
+            innov = x_meas - prior
+            if float(np.linalg.norm(innov[:3])) <= cfg.reset_m and \
+                    float(np.linalg.norm(innov[3:6])) <= cfg.reset_m_s and _finite(prior):
+                x = prior + self._gain * innov
+            else:
+                self.resets += 1
+        elif self._t is not None and t_s == self._t and self._x is not None:
+            return self._x
+        self._t, self._x = t_s, x
+        return x
+
+
+def _finite(a: np.ndarray) -> bool:
+    return bool(np.isfinite(a).all())
+
+
 class CommandHistory:
     """Inputs sent, with the cycle time each was computed for (planner world frame)."""
 
