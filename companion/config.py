@@ -67,6 +67,10 @@ class ObstacleConfig:
     radius_by_class: Mapping[str, float] = field(default_factory=dict)
     safety_radius_max_m: float = 0.2
     track_timeout_s: float = 0.5
+    # clearance grows by k_class sigma of each track's predicted position (perception's
+    # calibrated k per class), capped; false: r_obs + r_s only
+    uncertainty_margins: bool = True
+    uncertainty_margin_max_m: float = 0.4
 
 
 @dataclass(frozen=True)
@@ -176,6 +180,10 @@ def validate(cfg: CompanionConfig) -> None:
         _finite(f"obstacles.radius_by_class[{cls}]", r, minimum=0.0, strict_min=True)
     _finite("obstacles.safety_radius_max_m", ob.safety_radius_max_m, minimum=0.0, maximum=2.0)
     _finite("obstacles.track_timeout_s", ob.track_timeout_s, minimum=0.0, strict_min=True)
+    if not isinstance(ob.uncertainty_margins, bool):
+        raise ConfigError("obstacles.uncertainty_margins", "must be true or false")
+    _finite("obstacles.uncertainty_margin_max_m", ob.uncertainty_margin_max_m, minimum=0.0,
+            maximum=2.0)
 
     th = cfg.thrust
     if th.curve not in THRUST_CURVES:

@@ -22,7 +22,7 @@ from companion.attitude import (
     heading_tilt_from_world,
     world_tilt_from_attitude,
 )
-from companion.config import THRUST_CURVES, CompanionConfig
+from companion.config import MOTION_CLASSES, THRUST_CURVES, CompanionConfig
 from companion.delay import CommandHistory, StateObserver, TrackingError
 from companion.identification import OnlineIdentifier
 from mavlink_io import frames
@@ -80,6 +80,9 @@ def _tracker_config(cfg: CompanionConfig, pcfg: PlannerConfig) -> TrackerConfig:
         radius_by_class=dict(ob.radius_by_class),
         safety_radius_max_m=ob.safety_radius_max_m,
         track_timeout_s=ob.track_timeout_s,
+        cov_margin_max_m=ob.uncertainty_margin_max_m,
+        **({} if ob.uncertainty_margins else
+           {"cov_inflation_k_sigma_by_class": dict.fromkeys(MOTION_CLASSES, 0.0)}),
     )
 
 

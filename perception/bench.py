@@ -10,6 +10,11 @@ Seeded synthetic tracks (``perception.synthetic``: quadratic-drag truth, irregul
   against the truth, median and max over samples after the first M (ball tracks: from
   release on, while the truth lasts), and the max once M samples have passed since the
   release (or the track start): ``max_settled``;
+* ``inflight``: balls first detected in flight at 100 Hz (``synthetic.inflight_ball``, both
+  throws, each phase: ascending, apex, descending, right before and right after a bounce):
+  samples from the first detection to the first projectile class; walkers first seen
+  mid-walk at 100 Hz and at 30 Hz (``synthetic.pedestrian_midwalk``): tracks with any
+  projectile sample and such samples;
 * ``timing_ms``: update + classify + predict per track and per frame for 1 and 8 tracks
   (one frame = one sample of every track, then one ``predict`` of all), median and p99;
 * ``tracker``: gated / re-initialised counts.
@@ -30,7 +35,14 @@ import numpy as np
 
 from perception.config import TrackerConfig
 from perception.records import Measurement, MotionClass
-from perception.synthetic import SyntheticTrack, all_tracks
+from perception.synthetic import (
+    INFLIGHT_PHASES,
+    THROWS_V0,
+    SyntheticTrack,
+    all_tracks,
+    inflight_ball,
+    pedestrian_midwalk,
+)
 from perception.tracker import Tracker
 
 logger = logging.getLogger(__name__)
@@ -99,6 +111,42 @@ def run_track(tr: SyntheticTrack, cfg: TrackerConfig) -> dict:
     return {"class": out, "pred": pe,
             "tracker": {"gated": st.gated, "reinitialised": st.reinitialised,
                         "motion_onsets": st.motion_onsets}}
+
+
+def _classes(tr: SyntheticTrack, cfg: TrackerConfig) -> list[MotionClass | None]:
+    trk = Tracker(cfg)
+    out: list[MotionClass | None] = []
+    for t, p in zip(tr.t_s, tr.pos_m, strict=True):
+        trk.update(Measurement(tr.obstacle_id, float(t), p))
+        track = trk.track(tr.obstacle_id)
+        out.append(track.motion_class if track is not None else None)
+    return out
+
+
+def inflight(cfg: TrackerConfig, seeds: int, seed: int) -> dict:
+    """Samples to projectile of in-flight-first balls; projectile samples of walkers."""
+    out: dict = {}
+    for phase in INFLIGHT_PHASES:
+        stp: list[int | None] = []
+        for s in range(seeds):
+            for v0 in THROWS_V0:
+                cls = _classes(inflight_ball(seed + 100 * s, phase=phase, v0=v0), cfg)
+                stp.append(next((k + 1 for k, c in enumerate(cls)
+                                 if c is MotionClass.PROJECTILE), None))
+        ok = [v for v in stp if v is not None]
+        out[phase] = {"median": float(np.median(ok)) if ok else None,
+                      "max": int(max(ok)) if ok else None,
+                      "never": int(sum(1 for v in stp if v is None)),
+                      "within_4": int(sum(1 for v in ok if v <= 4)), "tracks": len(stp)}
+    for rate in (100.0, 30.0):
+        n_proj = []
+        for s in range(5 * seeds):
+            tr = pedestrian_midwalk(seed + 100 * s, rate_hz=rate)
+            n_proj.append(sum(1 for c in _classes(tr, cfg) if c is MotionClass.PROJECTILE))
+        out[f"pedestrian_midwalk_{rate:g}hz"] = {"tracks": len(n_proj),
+                     "tracks_with_projectile": int(sum(1 for v in n_proj if v)),
+                     "projectile_samples": int(sum(n_proj))}
+    return out
 
 
 def timing(cfg: TrackerConfig, n_tracks: int, seed: int, repeats: int) -> dict:
@@ -206,6 +254,7 @@ def run(seeds: int = 20, seed: int = 0, timing_repeats: int = 5,
         "horizon_steps": cfg.horizon_steps,
         "classification": classification,
         "prediction_error_m": prediction,
+        "inflight": inflight(cfg, seeds, seed),
         "timing_ms": {"tracks_1": timing(cfg, 1, seed, timing_repeats),
                       "tracks_8": timing(cfg, 8, seed, timing_repeats),
                       "target_per_track_ms": 0.2,

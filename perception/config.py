@@ -14,6 +14,8 @@ from typing import Any
 logger = logging.getLogger(__name__)
 
 _CLASS_NAMES = ("static", "linear", "projectile")
+# k of the uncertainty margin per class (calibration: python -m perception.calibration)
+_K_SIGMA_DEFAULT = {"static": 3.1, "linear": 2.3, "projectile": 0.9}
 
 
 def _frozen_map(value: Any, name: str, key_type: type) -> Mapping:
@@ -44,8 +46,10 @@ class TrackerConfig:
     input and the floor bounce (projectile class). Process noise is filterpy's piecewise
     white-noise acceleration with the given standard deviations. ``radius_by_id`` wins over
     ``radius_by_class`` (latched at the first full-window classification), which wins
-    over ``default_radius_m``; ``cov_inflation_k_sigma > 0`` adds k times the largest
-    predicted position standard deviation to the clearance.
+    over ``default_radius_m``. The clearance at horizon step j is
+    radius + r_s(j) + min(k_class * sigma_j, ``cov_margin_max_m``), sigma_j the predicted
+    position standard deviation (``perception.margins``), k_class from
+    ``cov_inflation_k_sigma_by_class`` (all three classes; 0 = no margin).
     """
 
     ts_s: float = 0.05
@@ -88,12 +92,19 @@ class TrackerConfig:
     static_speed_m_s: float = 0.1
     switch_margin: float = 0.2
     release_speed_m_s: float = 2.0
+    # a fresh track whose fitted speed minus inflight_speed_sigma standard deviations
+    # exceeds release_speed_m_s is taken as a throw first seen in flight
+    inflight_speed_sigma: float = 3.0
+    # samples of a new track fitted by least squares to start it moving (perception.fresh)
+    fresh_samples: int = 12
     # radii and clearance
     default_radius_m: float = 0.4
     radius_by_id: Mapping[int, float] = field(default_factory=dict)
     radius_by_class: Mapping[str, float] = field(default_factory=dict)
     safety_radius_max_m: float = 0.2
-    cov_inflation_k_sigma: float = 0.0
+    cov_inflation_k_sigma_by_class: Mapping[str, float] = field(
+        default_factory=lambda: dict(_K_SIGMA_DEFAULT))
+    cov_margin_max_m: float = 0.4
     max_tracks: int = 64
 
     def __post_init__(self) -> None:
@@ -112,8 +123,8 @@ class TrackerConfig:
         nonneg = (
             "onset_follow_d2", "body_radius_m", "restitution_std", "rest_speed_m_s",
             "static_speed_m_s",
-            "switch_margin", "release_speed_m_s", "default_radius_m", "safety_radius_max_m",
-            "cov_inflation_k_sigma",
+            "switch_margin", "release_speed_m_s", "inflight_speed_sigma", "default_radius_m",
+            "safety_radius_max_m", "cov_margin_max_m",
         )
         for name in nonneg:
             v = getattr(self, name)
@@ -124,7 +135,8 @@ class TrackerConfig:
         if not isinstance(self.floor_z_m, int | float) or not math.isfinite(self.floor_z_m):
             raise ValueError(f"floor_z_m must be finite, got {self.floor_z_m!r}")
         for name, lo in (("horizon_steps", 1), ("window_m", 2), ("reinit_after", 1),
-                         ("max_tracks", 1), ("onset_follow_samples", 0)):
+                         ("max_tracks", 1), ("onset_follow_samples", 0),
+                         ("fresh_samples", 2)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
@@ -148,6 +160,12 @@ class TrackerConfig:
         if bad:
             raise ValueError(f"radius_by_class: unknown class(es) {bad}; use {_CLASS_NAMES}")
         object.__setattr__(self, "radius_by_class", by_class)
+        k_by_class = _frozen_map(self.cov_inflation_k_sigma_by_class,
+                                 "cov_inflation_k_sigma_by_class", str)
+        if set(k_by_class) != set(_CLASS_NAMES):
+            raise ValueError(f"cov_inflation_k_sigma_by_class must give exactly {_CLASS_NAMES}, "
+                             f"got {sorted(k_by_class)}")
+        object.__setattr__(self, "cov_inflation_k_sigma_by_class", k_by_class)
 
     @classmethod
     def from_toml(cls, path: str | Path) -> TrackerConfig:
@@ -161,6 +179,9 @@ class TrackerConfig:
         """Build from a plain mapping; unknown keys raise ValueError naming them."""
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - names)
+        if "cov_inflation_k_sigma" in unknown:
+            raise ValueError("cov_inflation_k_sigma was replaced by "
+                             "cov_inflation_k_sigma_by_class (static, linear, projectile)")
         if unknown:
             raise ValueError(f"unknown tracker config key(s): {unknown}")
         kwargs = dict(data)

@@ -15,6 +15,7 @@ from perception.classes import (
     white_noise_q,
 )
 from perception.config import TrackerConfig
+from perception.records import MotionClass
 
 logger = logging.getLogger(__name__)
 
@@ -31,6 +32,9 @@ class ModelCache:
         self.var_bal = cfg.projectile_accel_noise_m_s2**2
         self.tau_h = np.arange(n + 1) * cfg.ts_s
         self.r_s = cfg.safety_radius_max_m * np.arange(n + 1) / n
+        self.k_sigma = {c: cfg.cov_inflation_k_sigma_by_class[c.value] for c in MotionClass}
+        self.zero_margin = np.zeros(n + 1)
+        self.zero_margin.setflags(write=False)
         f_cv = cv_transition(cfg.ts_s)
         phi, q = horizon_covariance_terms(f_cv, white_noise_q(cfg.ts_s, self.var_cv), n)
         self.w_cv, self.q_cv_pos = cov_weights(phi), q[:, :3, :3].reshape(n + 1, 9).copy()

@@ -69,12 +69,17 @@ class ObstaclePrediction:
     pos_m: np.ndarray  # (N+1, 3)
     vel_m_s: np.ndarray  # (3,) at t_s, of the model used
     radius_m: float
-    clearance_m: np.ndarray  # (N+1,) radius + r_s (+ k-sigma inflation if configured)
+    clearance_m: np.ndarray  # (N+1,) radius + r_s + uncertainty_margin_m
     pos_cov_m2: np.ndarray  # (N+1, 3, 3)
     class_errors: Mapping[str, float] = field(default_factory=dict)
+    # (N+1,) the part of the clearance from the covariance: min(k_class sigma_j, cap)
+    uncertainty_margin_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in ("pos_m", "vel_m_s", "clearance_m", "pos_cov_m2"):
+        if self.uncertainty_margin_m is None:
+            object.__setattr__(self, "uncertainty_margin_m",
+                               np.zeros(np.shape(self.clearance_m)))
+        for name in ("pos_m", "vel_m_s", "clearance_m", "pos_cov_m2", "uncertainty_margin_m"):
             a = getattr(self, name)
             if isinstance(a, np.ndarray) and a.flags.writeable:
                 a.setflags(write=False)

@@ -170,3 +170,61 @@ def all_tracks(seed: int = 0) -> list[SyntheticTrack]:
     return [static_object(seed), pedestrian(seed + 1), thrown_ball(seed + 2),
             thrown_ball(seed + 3, oid=103, v0=(3.0, 0.3, 2.0), hold_s=0.5, bounce_once=True),
             jump_track(seed + 4)]
+
+
+# phases of a throw at which a ball is first detected (in-flight-first tracks)
+INFLIGHT_PHASES = ("ascending", "apex", "descending", "pre_bounce", "post_bounce")
+# the two throws of the benchmark set (fast and high; slow and flat)
+THROWS_V0 = ((4.0, 0.5, 4.5), (3.0, 0.3, 2.0))
+
+
+def inflight_ball(seed: int = 0, oid: int = 105, phase: str = "ascending",
+                  v0: tuple[float, float, float] = THROWS_V0[0], noise_m: float = 0.005,
+                  rate_hz: float = 100.0, duration_s: float = 0.5) -> SyntheticTrack:
+    """A ball first detected in flight (no samples at rest) at one ``phase`` of the throw.
+
+    Phases: ``ascending`` (0.05-0.1 s after release), ``apex`` (+-10 ms around the top),
+    ``descending`` (half way from the top to the floor), ``pre_bounce`` (15-35 ms before
+    the first floor contact) and ``post_bounce`` (5-25 ms after it). Samples at a steady
+    ``rate_hz`` for ``duration_s`` (or until just before the second contact).
+    ``release_s`` is the first detection, so samples-to-projectile count from there.
+    """
+    if phase not in INFLIGHT_PHASES:
+        raise ValueError(f"phase must be one of {INFLIGHT_PHASES}, got {phase!r}")
+    rng = np.random.default_rng(seed)
+    p0 = np.array([0.0, 0.0, 1.2])
+    ts, pos, bounces = ball_truth(p0, np.asarray(v0, float), 0.0, 4.0)
+    t_apex = float(ts[np.argmax(pos[: np.searchsorted(ts, bounces[0]), 2])])
+    u = rng.uniform
+    t_first = {
+        "ascending": u(0.05, 0.1),
+        "apex": t_apex + u(-0.01, 0.01),
+        "descending": 0.5 * (t_apex + bounces[0]) + u(-0.01, 0.01),
+        "pre_bounce": bounces[0] - u(0.015, 0.035),
+        "post_bounce": bounces[0] + u(0.005, 0.025),
+    }[phase]
+    t_stop = min(t_first + duration_s, bounces[1] - 0.02 if len(bounces) > 1 else 4.0)
+    t = sample_times(rng, t_first, t_stop, rate_lo_hz=rate_hz, rate_hi_hz=rate_hz,
+                     dropout_prob=0.0)
+    t = t - t[0] + t_first
+    return _finish(f"inflight_{phase}", oid, rng, ts, pos, t, noise_m,
+                   lambda _t: MotionClass.PROJECTILE, release_s=float(t[0]),
+                   bounce_s=tuple(b for b in bounces if t[0] <= b <= t_stop))
+
+
+def pedestrian_midwalk(seed: int = 0, oid: int = 106, noise_m: float = 0.01,
+                       rate_hz: float = 100.0, duration_s: float = 3.0) -> SyntheticTrack:
+    """A walker (0.8-1.8 m/s, any heading, 2 cm step bob) first detected mid-walk."""
+    rng = np.random.default_rng(seed)
+    speed = rng.uniform(0.8, 1.8)
+    head = rng.uniform(0.0, 2.0 * np.pi)
+    t_first = rng.uniform(1.0, 3.0)
+    ts = np.arange(0.0, t_first + duration_s + 1e-3, 1e-3)
+    pos = np.empty((ts.shape[0], 3))
+    pos[:, 0] = speed * np.cos(head) * ts
+    pos[:, 1] = speed * np.sin(head) * ts
+    pos[:, 2] = 1.0 + 0.02 * np.sin(2 * np.pi * 2.0 * ts + rng.uniform(0.0, 2 * np.pi))
+    t = sample_times(rng, t_first, t_first + duration_s, rate_lo_hz=rate_hz,
+                     rate_hi_hz=rate_hz, dropout_prob=0.0)
+    return _finish("pedestrian_midwalk", oid, rng, ts, pos, t, noise_m,
+                   lambda _t: MotionClass.LINEAR)

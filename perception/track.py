@@ -44,7 +44,9 @@ from perception.classes import (
     projectile_states,
     white_noise_q,
 )
+from perception.fresh import FreshFit, fit_fresh
 from perception.kfmath import ModelCache, inv_blocks, pos_cov
+from perception.margins import uncertainty_margin_m
 from perception.records import MotionClass, ObstaclePrediction
 
 logger = logging.getLogger(__name__)
@@ -99,6 +101,11 @@ class Track:
         self._onset_from_rest = False
         self._window_from_onset = False
         self._since_onset = 1 << 30
+        self._moving_start = False  # started from the least-squares fit of its first samples
+        # raw samples of a fresh track (see perception.fresh); None once it is not fresh
+        self._fresh: list[tuple[float, tuple[float, float, float]]] | None = [
+            (t_s, tuple(pos_m.tolist()))]
+        self._prior: MotionClass | None = None  # class decided by a prior at this sample
         self.gated_run = 0
         self._gated_t: list[float] = []
         self._gated_z: list[np.ndarray] = []
@@ -223,6 +230,17 @@ class Track:
             self.gated_run = 0
             self._gated_t.clear()
             self._gated_z.clear()
+        if self._fresh is not None:
+            self._fresh.append((t_s, tuple(z.tolist())))
+            started = self._fresh_start(t_s)
+            if len(self._fresh) >= cfg.fresh_samples:
+                self._fresh = None
+            if started:
+                # first seen moving: the fit of its samples replaces the filter update
+                self.t_last_s = t_s
+                self.samples += 1
+                self._push(t_s, z, 1.0)
+                return True, None, "moving_start"
         man_c = d2_c > cfg.maneuver_d2
         man_b = d2_b > cfg.maneuver_d2
         # right after an onset the filters are still catching up (the onset sample saw only
@@ -254,6 +272,7 @@ class Track:
             self._onset_from_rest = (self.motion_class is MotionClass.STATIC and (
                 self.samples > cfg.window_m + 1)) or self._onset_from_rest
             self._hist.clear()
+            self._fresh = None
             self._since_onset = 0
             self._window_from_onset = True
             event = "motion_onset"
@@ -284,6 +303,7 @@ class Track:
             self.samples > cfg.window_m + 1)
         self._window_from_onset = moving
         self._since_onset = 0 if moving else 1 << 30
+        self._fresh = None
         logger.info("track %d: re-initialised after %d gated samples", self.obstacle_id,
                     self.gated_run)
         self.gated_run = 0
@@ -293,6 +313,44 @@ class Track:
         self.samples += 1
         self._hist.clear()
         self._push(t_s, z, 0.0)
+
+    def _fresh_start(self, t_s: float) -> bool:
+        """Fit of a fresh track (see ``perception.fresh``); True when it restarts the filters.
+
+        Sets the class prior: a throw in flight when the fitted speed is above the release
+        speed by ``inflight_speed_sigma`` standard deviations, else linear (once).
+        """
+        cfg = self.cache.cfg
+        fresh = self._fresh
+        fit = fit_fresh([r[0] for r in fresh], [r[1] for r in fresh], cfg.meas_noise_m,
+                        cfg.gravity_m_s2)
+        if fit is None or fit.speed_d2() <= cfg.maneuver_d2:
+            return False
+        throw = (fit.speed_m_s - cfg.inflight_speed_sigma * fit.speed_std_m_s
+                 > cfg.release_speed_m_s and fit.pos_proj[2] > self.model.plane_z_m)
+        if throw and self.motion_class is not MotionClass.PROJECTILE:
+            self._prior = MotionClass.PROJECTILE
+        if self._moving_start:
+            return False
+        if self._prior is None and self.motion_class is MotionClass.STATIC:
+            self._prior = MotionClass.LINEAR
+        self._start_from_fit(fit, t_s)
+        return True
+
+    def _start_from_fit(self, fit: FreshFit, t_s: float) -> None:
+        """Both filters and the window's past velocities from the fresh-track fit."""
+        self.kf.x = np.array([*fit.pos_cv, *fit.vel_cv, *fit.pos_proj, *fit.vel_proj])
+        block = np.kron(np.array([[fit.var_pos_m2, fit.cov_pv], [fit.cov_pv, fit.var_vel_m2_s2]]),
+                        np.eye(3))
+        self.kf.P = np.kron(np.eye(2), block)
+        past = list(self._hist)
+        self._hist.clear()
+        vel_cv = list(fit.vel_cv)
+        for t, zz, _, _, _ in past:
+            self._hist.append((t, zz, vel_cv, list(fit.projectile_velocity_at(t - t_s)), 0.0))
+        self._moving_start = True
+        logger.debug("track %d: first seen moving at %.2f m/s", self.obstacle_id,
+                     fit.speed_m_s)
 
     # ------------------------------------------------------------------ classification
 
@@ -363,7 +421,9 @@ class Track:
             best = 0
             if scores[1] < scores[best]:
                 best = 1
-            if scores[2] < scores[best]:
+            # a fresh track not yet started from its fit becomes projectile only by the
+            # in-flight prior: its velocities are still the start-from-rest transient
+            if scores[2] < scores[best] and (self._fresh is None or self._moving_start):
                 best = 2
             new = _ORDER[best]
             if new is not prev and cfg.switch_margin > 0.0:
@@ -377,6 +437,9 @@ class Track:
                 # (no new onset) at a throwing speed is taken as a throw; the window
                 # (with the hysteresis) decides from there
                 new = MotionClass.PROJECTILE
+            if self._prior is not None:
+                new = self._prior
+                self._prior = None
             if self.radius_latched_m is None and len(h) == h.maxlen:
                 # latched at the first full-window classification: never flips mid-flight
                 self.radius_latched_m = cfg.radius_by_class.get(new.value,
@@ -436,12 +499,19 @@ class Track:
             vel = np.zeros(3)
             cov = np.repeat(self.kf.P[None, :3, :3], c.tau_h.shape[0], axis=0)
         radius = self.radius_m()
-        clearance = radius + c.r_s
-        if cfg.cov_inflation_k_sigma > 0.0:
-            sig = np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, -1], 0.0))
-            clearance = clearance + cfg.cov_inflation_k_sigma * sig
+        k_sigma = c.k_sigma[cls]
+        if k_sigma <= 0.0:
+            margin = c.zero_margin
+        elif cls is MotionClass.STATIC:  # the same covariance at every step
+            margin = np.repeat(uncertainty_margin_m(cov[:1], k_sigma, cfg.cov_margin_max_m),
+                               cov.shape[0])
+        else:
+            margin = uncertainty_margin_m(cov, k_sigma, cfg.cov_margin_max_m)
+        clearance = c.r_s + margin
+        clearance += radius
         return ObstaclePrediction(
             obstacle_id=self.obstacle_id, t_s=t_s, motion_class=cls,
             pos_m=np.ascontiguousarray(pos), vel_m_s=vel, radius_m=radius,
             clearance_m=clearance, pos_cov_m2=cov, class_errors=self.class_errors,
+            uncertainty_margin_m=margin,
         )

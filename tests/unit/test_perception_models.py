@@ -121,7 +121,7 @@ def test_config_defaults_are_the_paper_values():
     cfg = TrackerConfig()
     assert (cfg.ts_s, cfg.horizon_steps, cfg.window_m) == (0.05, 40, 5)
     assert cfg.safety_radius_max_m == 0.2 and cfg.default_radius_m == 0.4
-    assert cfg.floor_z_m == 0.0 and cfg.cov_inflation_k_sigma == 0.0
+    assert cfg.floor_z_m == 0.0 and cfg.cov_margin_max_m > 0.0
     assert cfg.bounce_plane_z_m(7) == pytest.approx(cfg.floor_z_m + cfg.body_radius_m)
 
 
@@ -129,6 +129,9 @@ def test_config_defaults_are_the_paper_values():
     ("ts_s", 0.0), ("window_m", 1), ("meas_noise_m", float("nan")), ("restitution", 1.5),
     ("drag_per_s", (0.1, 0.1)), ("radius_by_id", {1: -0.1}), ("horizon_steps", 2.5),
     ("radius_by_class", {"bouncy": 0.3}), ("gate_sigma", -1.0),
+    ("cov_inflation_k_sigma_by_class", {"static": 1.0, "linear": 1.0}),
+    ("cov_inflation_k_sigma_by_class", {"static": 1.0, "linear": -1.0, "projectile": 1.0}),
+    ("cov_margin_max_m", -0.1), ("inflight_speed_sigma", float("inf")), ("fresh_samples", 1),
 ])
 def test_config_rejects_bad_values_naming_the_field(field, value):
     name = field.split("_by_")[0] if field.startswith("radius_by") else field

@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 from perception import Measurement, MotionClass, Tracker, TrackerConfig
 from perception import synthetic as syn
 
+NO_MARGIN = {"static": 0.0, "linear": 0.0, "projectile": 0.0}
+
 
 def feed(trk: Tracker, tr: syn.SyntheticTrack):
     """Yield (index, result, track) per sample."""
@@ -174,7 +176,8 @@ def test_filter_uses_the_actual_sample_interval():
 
 
 def test_prediction_record_clearance_covariance_and_radii():
-    cfg = TrackerConfig(radius_by_id={9: 0.25}, radius_by_class={"linear": 0.6})
+    cfg = TrackerConfig(radius_by_id={9: 0.25}, radius_by_class={"linear": 0.6},
+                        cov_inflation_k_sigma_by_class=NO_MARGIN)
     trk = Tracker(cfg)
     for k in range(40):
         t = 0.02 * k
@@ -193,11 +196,15 @@ def test_prediction_record_clearance_covariance_and_radii():
     assert set(p8.class_errors) == {"static", "linear", "projectile"}
     with pytest.raises(ValueError):
         p8.pos_m[0, 0] = 1.0  # read-only record arrays
-    inflated = Tracker(TrackerConfig(cov_inflation_k_sigma=3.0, radius_by_class={"linear": 0.6}))
+    assert not p8.uncertainty_margin_m.any()
+    inflated = Tracker(TrackerConfig(radius_by_class={"linear": 0.6}, cov_margin_max_m=10.0,
+                                     cov_inflation_k_sigma_by_class={
+                                         "static": 0.0, "linear": 3.0, "projectile": 0.0}))
     for k in range(40):
         inflated.update(Measurement(8, 0.02 * k, np.array([1.2 * 0.02 * k, 0.0, 1.0])))
     q8 = inflated.predict(0.8)[0]
     sig = np.sqrt(np.linalg.eigvalsh(q8.pos_cov_m2)[:, -1])
+    np.testing.assert_allclose(q8.uncertainty_margin_m, 3.0 * sig, rtol=1e-9)
     np.testing.assert_allclose(q8.clearance_m, p8.clearance_m + 3.0 * sig)
 
 
