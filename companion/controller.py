@@ -130,7 +130,9 @@ class Controller:
         self._history = CommandHistory(keep_s=2.0 + self.pcfg.horizon_steps * self.pcfg.ts_s)
         self._tracking = TrackingError(cfg.margins, self.pcfg)
         self._observer = StateObserver(cfg.estimator, self.pcfg)
-        self._prior_model = ModelParams.from_config(self.pcfg)
+        # the config's model (an identified vehicle) even when the planner object is shared:
+        # the model is a runtime parameter of the planner
+        self._prior_model = ModelParams.from_config(planner_config(cfg)).bounded()
         icfg = dataclasses.replace(cfg.identification,
                                    thrust_exponent=THRUST_CURVES[th.curve],
                                    initial_delay_s=cfg.delay.initial_latency_ms / 1000.0)

@@ -16,11 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner import PlannerConfig
+from planner.identify import DELAY_BOUNDS_S
 from planner.model import ModelParams, predict_over_delay
 
 logger = logging.getLogger(__name__)
 
-MAX_LATENCY_MS = 400.0  # the largest delay any estimate or setting may claim
+MAX_LATENCY_MS = 1000.0 * DELAY_BOUNDS_S[1]  # the largest delay any estimate or setting claims
 
 
 @dataclass(frozen=True)

@@ -205,7 +205,8 @@ def config_values(ident: ModelIdentification) -> dict[str, dict[str, Any]]:
                     "k_phi": round(m.k_phi, 4), "k_theta": round(m.k_theta, 4),
                     "drag_1_s": [round(d, 4) for d in m.drag_1_s]},
         "thrust": thrust,
-        "delay": {"latency_ms": round(1e3 * ident.delay_s, 1)},
+        # the start of the online estimate, which keeps refining it in flight
+        "delay": {"initial_latency_ms": round(1e3 * ident.delay_s, 1)},
     }
 
 

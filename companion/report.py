@@ -41,8 +41,14 @@ BASE_CHANGES: dict[str, dict[str, Any]] = {
     "delay": {"compensate": False},
     "identification": {"enabled": False},
     "margins": {"tracking": False},
+    "estimator": {"enabled": False},
     "obstacles": {"uncertainty_margins": False},
 }
+# The identification flight "new" starts from: legs that excite roll and pitch (NED, m).
+IDENT_WAYPOINTS_NED_M = ((0.0, 0.0, -1.0), (0.6, 0.0, -1.0), (0.6, -0.6, -1.2),
+                         (0.0, -0.6, -1.0), (0.0, 0.0, -1.0), (0.6, 0.0, -1.0),
+                         (0.6, -0.6, -1.2), (0.0, -0.6, -1.0))
+HOVER_LONG = TESTS_DATA / "hover_long.toml"
 
 
 @dataclass(frozen=True)
@@ -62,17 +68,39 @@ def _vehicle_args(vehicle: str) -> tuple[str, ...]:
     return ("--vehicle", vehicle)
 
 
-def config_for(variant: str, base_cfg: CompanionConfig | None = None) -> CompanionConfig:
-    cfg = base_cfg or CompanionConfig()
+def config_for(variant: str, prior: dict[str, Any] | None = None) -> CompanionConfig:
+    """"new": the defaults started from an identification flight's ``prior``; "base": the
+    parts of the vehicle issue switched off."""
+    cfg = CompanionConfig()
     if variant == "new":
+        if prior:
+            cfg = cfgmod.replace(cfg, planner=prior["planner"],
+                                 delay={"initial_latency_ms": prior["latency_ms"]})
         return cfg
     return cfgmod.replace(cfg, **BASE_CHANGES)
 
 
-def fly_case(case: Case, out_dir: Path, planner: Any = None) -> dict[str, Any]:
+def identification_flight(vehicle: str, latency_ms: float, seed: int, out_dir: Path,
+                          planner: Any = None) -> dict[str, Any]:
+    """Fly the waypoint legs with online identification; the priors it ends with."""
+    cfg = cfgmod.replace(CompanionConfig(), mission={"waypoints_ned_m": IDENT_WAYPOINTS_NED_M,
+                                                     "waypoint_acceptance_m": 0.2})
+    sim_args = (*_vehicle_args(vehicle), "--latency-ms", str(latency_ms))
+    s = fly(load_scenario(str(HOVER_LONG)), cfg, out_dir=out_dir, seed=seed,
+            sim_args=sim_args, planner=planner)
+    last = flightlog.load(s["log"])[-1]
+    return {"latency_ms": round(float(last["delay_ms"]), 1),
+            "planner": {"tau_phi_s": float(last["tau_phi_s"]),
+                        "tau_theta_s": float(last["tau_theta_s"]),
+                        "k_phi": float(last["k_phi"]), "k_theta": float(last["k_theta"]),
+                        "drag_1_s": [float(last[f"drag_{a}_1_s"]) for a in "xyz"]}}
+
+
+def fly_case(case: Case, out_dir: Path, planner: Any = None,
+             prior: dict[str, Any] | None = None) -> dict[str, Any]:
     """One flight; the numbers of the report for it."""
     sim_args = (*_vehicle_args(case.vehicle), "--latency-ms", str(case.latency_ms))
-    s = fly(load_scenario(case.scenario), config_for(case.variant), out_dir=out_dir,
+    s = fly(load_scenario(case.scenario), config_for(case.variant, prior), out_dir=out_dir,
             seed=case.seed, sim_args=sim_args, planner=planner)
     log = flightlog.load(s["log"])
     off = log[log["safety_state"] == int(FlightState.OFFBOARD)]
@@ -113,8 +141,8 @@ def cases(seeds: tuple[int, ...], px4_preset: str | None) -> list[Case]:
                 if px4_preset:
                     out.append(Case(sc, px4_preset, 0.0, variant, seed))
             for veh in ("model", "mismatched", *([px4_preset] if px4_preset else [])):
-                out.append(Case(str(TESTS_DATA / "hover_long.toml"), veh,
-                                100.0 if veh == "mismatched" else 0.0, variant, seed))
+                out.append(Case(str(HOVER_LONG), veh, 100.0 if veh == "mismatched" else 0.0,
+                                variant, seed))
     return out
 
 
@@ -175,11 +203,20 @@ def main(argv: list[str] | None = None) -> int:
     from companion.controller import Controller
     planner = Controller(CompanionConfig()).planner  # built once, shared (reset per flight)
     rows = []
+    priors: dict[tuple[str, float, int], dict[str, Any]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for i, case in enumerate(todo):
-            rows.append(fly_case(case, Path(tmp) / str(i), planner))
+            prior = None
+            if case.variant == "new":
+                key = (case.vehicle, case.latency_ms, case.seed)
+                if key not in priors:
+                    priors[key] = identification_flight(*key, Path(tmp) / f"id{i}", planner)
+                prior = priors[key]
+            rows.append(fly_case(case, Path(tmp) / str(i), planner, prior))
             logger.info("%d/%d %s", i + 1, len(todo), case)
-    result = {"summary": summarise(rows), "rows": rows}
+    result = {"summary": summarise(rows), "rows": rows,
+              "priors": [{"vehicle": k[0], "latency_ms": k[1], "seed": k[2], **v}
+                         for k, v in priors.items()]}
     if args.json:
         sys.stdout.write(json.dumps(result) + "\n")
     else:

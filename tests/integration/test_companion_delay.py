@@ -9,6 +9,7 @@ from companion import config as cfgmod
 from companion import flightlog
 from companion.config import CompanionConfig
 from companion.demo import fly, load_scenario
+from companion.report import IDENT_WAYPOINTS_NED_M
 from companion.safety import FlightState
 
 VEHICLE = Path(__file__).resolve().parents[1] / "data" / "latency_vehicle.toml"
@@ -55,8 +56,6 @@ def test_prediction_over_the_delay_matches_the_plant(tmp_path, shared_planner):
 
 HOVER_LONG = Path(__file__).resolve().parents[1] / "data" / "hover_long.toml"
 MISMATCHED = Path(__file__).resolve().parents[1] / "data" / "mismatched_vehicle.toml"
-WAYPOINTS = ((0.0, 0.0, -1.0), (0.6, 0.0, -1.0), (0.6, -0.6, -1.2), (0.0, -0.6, -1.0),
-             (0.0, 0.0, -1.0), (0.6, 0.0, -1.0), (0.6, -0.6, -1.2), (0.0, -0.6, -1.0))
 
 
 def _offboard(s: dict) -> np.ndarray:
@@ -67,7 +66,7 @@ def _offboard(s: dict) -> np.ndarray:
 @pytest.mark.parametrize("latency_ms", [0.0, 50.0, 100.0, 150.0])
 def test_online_delay_estimate_converges(tmp_path, shared_planner, latency_ms):
     """Waypoint legs excite the attitude; the logged estimate ends within 20 ms of the truth."""
-    cfg = cfgmod.replace(CompanionConfig(), mission={"waypoints_ned_m": WAYPOINTS,
+    cfg = cfgmod.replace(CompanionConfig(), mission={"waypoints_ned_m": IDENT_WAYPOINTS_NED_M,
                                                      "waypoint_acceptance_m": 0.2})
     s = fly(load_scenario(str(HOVER_LONG)), cfg, out_dir=tmp_path / "wp", planner=shared_planner,
             sim_args=("--vehicle", str(_vehicle(tmp_path, latency_ms))))

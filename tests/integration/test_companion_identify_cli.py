@@ -31,7 +31,7 @@ def test_px4_log_excerpt_gives_a_config_the_companion_loads(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "roll" in res.stdout and "delay" in res.stdout
     doc = tomllib.loads(out.read_text())
-    assert 80.0 <= doc["delay"]["latency_ms"] <= 200.0  # PX4 SITL: about 0.12 s
+    assert 80.0 <= doc["delay"]["initial_latency_ms"] <= 200.0  # PX4 SITL: about 0.12 s
     assert 0.3 <= doc["planner"]["k_phi"] <= 1.5
     assert 0.45 <= doc["thrust"]["hover_throttle"] <= 0.55
     # companion.config has no [delay] section yet: load the rest.
@@ -42,7 +42,7 @@ def test_px4_log_excerpt_gives_a_config_the_companion_loads(tmp_path):
     assert tuple(pcfg.drag_1_s) == tuple(doc["planner"]["drag_1_s"])
     assert cfg.thrust.hover_throttle == doc["thrust"]["hover_throttle"]
     if "delay" in {f.name for f in dataclasses.fields(cfgmod.CompanionConfig)}:
-        assert cfgmod.load(out).delay.latency_ms == doc["delay"]["latency_ms"]
+        assert cfgmod.load(out).delay.initial_latency_ms == doc["delay"]["initial_latency_ms"]
 
 
 def test_json_report(tmp_path):
@@ -146,7 +146,7 @@ def test_ulog_identify_recovers_the_delay(tmp_path):
     res = identify(path, "--json")
     assert res.returncode == 0, res.stderr
     rep = json.loads(res.stdout)
-    assert rep["config"]["delay"]["latency_ms"] == pytest.approx(100.0, abs=20.0)
+    assert rep["config"]["delay"]["initial_latency_ms"] == pytest.approx(100.0, abs=20.0)
     assert rep["config"]["planner"]["k_phi"] == pytest.approx(0.8, rel=0.1)
 
 
