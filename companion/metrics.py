@@ -16,6 +16,8 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
+RINGING_CUT_HZ = 0.3  # a hold's own motion lies below this; the command above it is ringing
+
 OFFBOARD_STATE = 2  # companion/flightlog.py's safety_state code for OFFBOARD
 DEFAULT_GRID_HZ = 100.0
 HOLD_BAND_HZ = (0.2, 1.5)  # where a plain hold moves the attitude
@@ -72,7 +74,7 @@ def band_filter(x: np.ndarray, rate_hz: float, lo_hz: float = 0.0,
     return np.fft.irfft(spec, x.size)
 
 
-def ringing_std_rad(t_s, x, f_cut_hz: float = 0.3, *,
+def ringing_std_rad(t_s, x, f_cut_hz: float = RINGING_CUT_HZ, *,
                     rate_hz: float = DEFAULT_GRID_HZ) -> Ringing:
     """Std of the part of ``x`` above ``f_cut_hz`` and its dominant period (s)."""
     _, (u,) = uniform_grid(t_s, x, rate_hz=rate_hz)

@@ -1,14 +1,18 @@
-"""PNG figures of a flight log, like the paper's: paths, distances, solve time, e_traj."""
+"""PNG figures of a flight log, like the paper's: paths, distances, solve time, e_traj; and
+the attitude command against the response (ringing, delay, identified model)."""
 
 from __future__ import annotations
 
 import json
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from companion.flightlog import CLASS_NAMES, load
+from companion.metrics import RINGING_CUT_HZ, ringing_std_rad
+from companion.safety import FlightState
 
 logger = logging.getLogger(__name__)
 
@@ -34,7 +38,8 @@ def _avoidance_start(data: np.ndarray, k: int, radius: float) -> int | None:
 
 
 def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
-    """Write paths.png, distances.png, solve_time.png, e_traj.png; return their paths."""
+    """Write paths.png, distances.png, solve_time.png, e_traj.png, attitude.png; return
+    their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -108,7 +113,36 @@ def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
     if slots:
         ax.legend(fontsize=7)
     written.append(_save(fig, out_dir / "e_traj.png"))
+    written.append(_attitude_figure(plt, data, t, out_dir))
     return written
+
+
+def _attitude_figure(plt: Any, data: np.ndarray, t: np.ndarray, out_dir: Path) -> Path:
+    """Commanded against measured roll and pitch in OFFBOARD, with the command's ringing
+    (std above RINGING_CUT_HZ) and the delay and model the planner flew."""
+    off = data["safety_state"] == int(FlightState.OFFBOARD)
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    for ax, (cmd, meas, name) in zip(axes[:2], (("cmd_roll_rad", "roll_rad", "roll"),
+                                                ("cmd_pitch_rad", "pitch_rad", "pitch")),
+                                     strict=True):
+        ax.plot(t, data[cmd], "-", lw=1, label=f"commanded {name}")
+        ax.plot(t, data[meas], "-", lw=1, label=f"measured {name}")
+        ring = (ringing_std_rad(t[off], data[cmd][off], RINGING_CUT_HZ).std_rad
+                if off.sum() > 8 else float("nan"))
+        ax.set_ylabel(f"{name} (rad, NED)")
+        ax.set_title(f"commanded {name}: std above {RINGING_CUT_HZ} Hz in OFFBOARD "
+                     f"{ring:.4f} rad", fontsize=9)
+        ax.grid(True)
+        ax.legend(fontsize=7, loc="upper right")
+    ax = axes[2]
+    ax.plot(t, data["delay_ms"], label="delay compensated (ms)")
+    ax.plot(t, 1000.0 * data["tau_phi_s"], label="tau_phi (ms)")
+    ax.plot(t, 1000.0 * data["tau_theta_s"], label="tau_theta (ms)")
+    ax.plot(t, 1000.0 * data["tracking_margin_m"], label="tracking margin (mm)")
+    ax.set_xlabel("time (s)")
+    ax.grid(True)
+    ax.legend(fontsize=7, loc="upper right")
+    return _save(fig, out_dir / "attitude.png")
 
 
 def _save(fig: object, path: Path) -> Path:

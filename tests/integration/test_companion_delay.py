@@ -97,3 +97,13 @@ def test_compensation_removes_the_ringing_of_a_delayed_vehicle(tmp_path, shared_
     assert abs(delay["online"] - 340.0) <= 20.0, delay
     assert ring["off"] > 0.05, ring
     assert ring["online"] < 0.3 * ring["off"], ring
+
+
+@pytest.mark.parametrize("name", ["projectile", "bounce", "multiple", "pedestrian", "static"])
+def test_every_scenario_keeps_r_obs_with_150_ms_of_latency(name, tmp_path, shared_planner):
+    """Defaults only: the delay is unknown at the start and estimated in flight."""
+    s = fly(load_scenario(name), CompanionConfig(), out_dir=tmp_path / name,
+            planner=shared_planner, sim_args=("--vehicle", str(_vehicle(tmp_path, 150.0))))
+    assert s["collisions"] == 0 and s["radius_violations"] == 0, s["obstacles"]
+    for o in s["obstacles"]:
+        assert o["min_distance_m"] >= o["r_obs_m"], o
