@@ -183,6 +183,7 @@ class Runner:
             raise LinkError(f"no autopilot heartbeat within {self.cfg.link.heartbeat_timeout_s} s "
                             f"on {self.cfg.link.connect}")
         self._request_rates()
+        reboots = self.client.reboots
         state = self.client.wait_state_after(-1, self.cfg.link.heartbeat_timeout_s)
         if state is None:
             raise LinkError("autopilot sends heartbeats but no LOCAL_POSITION_NED")
@@ -218,6 +219,11 @@ class Runner:
                 self.safety.to(FlightState.FAILSAFE, reason, last_ms)
                 self._hold_after_s = time.monotonic() - state.recv_monotonic_s
                 self._request_failsafe_mode(reason)
+                break
+            if self.client.reboots != reboots:
+                reason = ("autopilot rebooted (its clock went back to "
+                          f"{new.time_boot_ms} ms): stopped commanding")
+                logger.error("%s", reason)
                 break
             state, last_ms = new, new.newest_ms
             started = time.monotonic() if wall else (

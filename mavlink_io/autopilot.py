@@ -30,6 +30,11 @@ logger = logging.getLogger(__name__)
 COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
 _IN_PROGRESS_MAX_WAITS = 10
+# Plausibility of the autopilot's state: beyond these a LOCAL_POSITION_NED is dropped.
+MAX_ABS_POSITION_M = 10_000.0
+MAX_ABS_SPEED_M_S = 100.0
+MAX_STAMP_LEAP_S = 5.0  # a stamp this far ahead of the time that passed since the last one
+REBOOT_STEP_BACK_MS = 1000  # a stamp this far behind the last one: the autopilot rebooted
 
 
 class AutopilotClient:
@@ -165,10 +170,15 @@ class AutopilotClient:
         The stamp is the position's (LOCAL_POSITION_NED); with ``newest`` it is the newer of
         the position's and the attitude's (a state is refreshed by every attitude message).
         """
+        with self._cond:
+            reboots = self._counts["autopilot_reboots"]
+
         def newer() -> bool:
             st = self._state
             if st is None:
                 return False
+            if self._counts["autopilot_reboots"] != reboots:
+                return True  # a new clock: the caller's stamp means nothing any more
             return (st.newest_ms if newest else st.time_boot_ms) > time_boot_ms
 
         with self._cond:
@@ -387,10 +397,21 @@ class AutopilotClient:
             with self._cond:
                 self._landed = msg.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
         elif mtype == "COMMAND_ACK":
+            if not self._ack_is_ours(msg):
+                self._count("acks_foreign")
+                return
             with self._cond:
                 self._counts["acks_rx"] += 1
                 self._acks[msg.command] = msg.result
                 self._cond.notify_all()
+
+    def _ack_is_ours(self, msg: mavlink2.MAVLink_message) -> bool:
+        """ACKs addressed to our system and component, or broadcast (0; MAVLink 1 ACKs)."""
+        ts = getattr(msg, "target_system", 0) or 0
+        tc = getattr(msg, "target_component", 0) or 0
+        with self._cond:
+            own = self._system_id
+        return ts in (0, own) and tc in (0, COMPANION_COMPONENT)
 
     def _on_tracks_link(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
         if msg.get_srcSystem() in self._obstacle_sysids and msg.get_type() == "LOCAL_POSITION_NED":
@@ -430,6 +451,8 @@ class AutopilotClient:
             self._count("ignored_messages")
             return
         with self._cond:
+            if not self._attitude_stamp_ok(int(msg.time_boot_ms)):
+                return
             self._have_att_quat = True
             self._att, self._att_ms = euler, int(msg.time_boot_ms)
             self._note_rate("ATTITUDE_QUATERNION", self._att_ms)
@@ -441,6 +464,8 @@ class AutopilotClient:
             self._count("ignored_messages")
             return
         with self._cond:
+            if not self._attitude_stamp_ok(int(msg.time_boot_ms)):
+                return
             self._note_rate("ATTITUDE", int(msg.time_boot_ms))
             if self._have_att_quat:
                 return
@@ -462,6 +487,24 @@ class AutopilotClient:
         return {k: round((n - 1) * 1000.0 / (last - first), 1)
                 for k, (first, last, n) in items.items() if n > 2 and last > first}
 
+    def _attitude_stamp_ok(self, stamp_ms: int) -> bool:
+        """False (counted) for an attitude stamped far ahead of the state (caller holds
+        the lock): it would make every real message look old."""
+        st = self._state
+        if st is None:
+            return True
+        recv = st.newest_recv_monotonic_s or st.recv_monotonic_s
+        if stamp_ms - st.newest_ms > 1000.0 * (time.monotonic() - recv + MAX_STAMP_LEAP_S):
+            self._counts["implausible_states"] += 1
+            return False
+        return True
+
+    @property
+    def reboots(self) -> int:
+        """How often the autopilot's clock went back (a reboot) since the client started."""
+        with self._cond:
+            return self._counts["autopilot_reboots"]
+
     def _refresh_attitude(self) -> None:
         """Newest attitude into the current state (caller holds the lock); wakes waiters."""
         st = self._state
@@ -481,8 +524,27 @@ class AutopilotClient:
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
             self._count("ignored_messages")
             return
+        if np.max(np.abs(pos)) > MAX_ABS_POSITION_M or np.max(np.abs(vel)) > MAX_ABS_SPEED_M_S:
+            self._count("implausible_states")
+            logger.warning("LOCAL_POSITION_NED refused: position %s m / velocity %s m/s out of "
+                           "range", pos.tolist(), vel.tolist())
+            return
         now = time.monotonic()
+        stamp = int(msg.time_boot_ms)
         with self._cond:
+            last = self._state
+            if last is not None:
+                elapsed_ms = 1000.0 * (now - last.recv_monotonic_s)
+                if stamp - last.time_boot_ms > elapsed_ms + 1000.0 * MAX_STAMP_LEAP_S:
+                    self._counts["implausible_states"] += 1
+                    logger.warning("LOCAL_POSITION_NED refused: stamp %d ms leaps %.0f s "
+                                   "ahead", stamp, (stamp - last.time_boot_ms) / 1000.0)
+                    return
+                if stamp < last.time_boot_ms - REBOOT_STEP_BACK_MS:
+                    self._counts["autopilot_reboots"] += 1
+                    self._rate_stamps.clear()
+                    logger.warning("autopilot clock went back from %d to %d ms: reboot",
+                                   last.time_boot_ms, stamp)
             roll, pitch, yaw = self._att if self._att is not None else (0.0, 0.0, 0.0)
             state = VehicleState(
                 time_boot_ms=int(msg.time_boot_ms), pos_nwu_m=frames.ned_to_nwu(pos),

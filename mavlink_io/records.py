@@ -114,3 +114,6 @@ class ClientStats:
     commands_sent: int = 0
     command_retries: int = 0
     acks_rx: int = 0
+    acks_foreign: int = 0  # addressed to another system or component: dropped
+    implausible_states: int = 0  # absurd values or a stamp leap: dropped
+    autopilot_reboots: int = 0  # time_boot_ms went back

@@ -489,3 +489,64 @@ def test_autopilot_throttle_from_attitude_target(rig):
     state = client.wait_state_after(100, 2.0)
     assert state is not None
     assert state.autopilot_thrust_norm == pytest.approx(0.61, abs=1e-6)  # NaN one ignored
+
+
+def test_an_ack_addressed_to_another_system_does_not_complete_a_command(rig):
+    client, ap, _ = rig
+    ap.ack_policy[mavlink2.MAV_CMD_DO_SET_MODE] = None  # the real autopilot stays silent
+
+    def foreign_acks():
+        ap.wait_for("COMMAND_LONG")
+        for _ in range(3):
+            ap.send(mavlink2.MAVLink_command_ack_message(
+                mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_RESULT_ACCEPTED, 0, 0, 42, 191))
+            time.sleep(0.02)
+
+    spoofer = threading.Thread(target=foreign_acks)
+    spoofer.start()
+    with pytest.raises(CommandTimeout):
+        client.set_mode("OFFBOARD", timeout_s=0.3, attempts=1)
+    spoofer.join()
+    assert client.stats().acks_foreign >= 1
+
+
+def test_an_ack_to_us_or_broadcast_completes_a_command(rig):
+    client, ap, _ = rig
+    client.set_mode("OFFBOARD", timeout_s=0.5, attempts=1)  # the rig ACKs with target 0
+    assert client.stats().acks_foreign == 0
+
+
+@pytest.mark.parametrize("pos,vel", [((3e38, 0.0, 0.0), (0.0, 0.0, 0.0)),
+                                     ((0.0, 0.0, -1.0), (0.0, 500.0, 0.0))])
+def test_absurd_states_are_refused(rig, pos, vel):
+    client, ap, _ = rig
+    ap.local_position(1000, (0.0, 0.0, -1.0))
+    assert client.wait_state_after(0, 2.0) is not None
+    ap.local_position(1050, pos, vel)
+    assert client.wait_state_after(1000, 0.3) is None
+    assert client.stats().implausible_states == 1
+    assert client.latest_state().time_boot_ms == 1000
+
+
+def test_a_stamp_far_in_the_future_is_refused_and_later_states_still_count(rig):
+    client, ap, _ = rig
+    ap.local_position(1000, (0.0, 0.0, -1.0))
+    assert client.wait_state_after(0, 2.0) is not None
+    ap.local_position(0xFFFFFFFF, (0.0, 0.0, -1.0))
+    ap.attitude_quaternion(0xFFFFFFFF, (1.0, 0.0, 0.0, 0.0))
+    ap.local_position(1050, (0.1, 0.0, -1.0))
+    state = client.wait_state_after(1000, 2.0, newest=True)
+    assert state is not None and state.time_boot_ms == 1050 and state.newest_ms == 1050
+    assert client.stats().implausible_states == 2
+
+
+def test_a_clock_going_back_is_a_reboot_and_wakes_the_waiter(rig):
+    client, ap, _ = rig
+    ap.local_position(50_000, (0.0, 0.0, -1.0))
+    assert client.wait_state_after(0, 2.0) is not None
+    timer = threading.Timer(0.2, ap.local_position, args=(120, (0.0, 0.0, 0.0)))
+    timer.start()
+    state = client.wait_state_after(50_000, 3.0)  # no stamp will pass the old clock
+    timer.join()
+    assert state is not None and state.time_boot_ms == 120
+    assert client.reboots == 1 and client.stats().autopilot_reboots == 1
