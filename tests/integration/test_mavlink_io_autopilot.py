@@ -511,7 +511,7 @@ def test_an_ack_addressed_to_another_system_does_not_complete_a_command(rig):
 
 
 def test_an_ack_to_us_or_broadcast_completes_a_command(rig):
-    client, ap, _ = rig
+    client, _, _ = rig
     client.set_mode("OFFBOARD", timeout_s=0.5, attempts=1)  # the rig ACKs with target 0
     assert client.stats().acks_foreign == 0
 
