@@ -56,12 +56,16 @@ class LinkUrl:
 class MavlinkLink:
     """A MAVLink 2 link over one UDP socket.
 
-    ``udpin:HOST:PORT`` binds HOST:PORT and replies to the address of the autopilot's
-    latest HEARTBEAT (component ``autopilot_component`` of ``autopilot_system``; while the
-    system is unknown, the first heartbeat from that component whose autopilot field is not
-    MAV_AUTOPILOT_INVALID fixes it). ``udpout:HOST:PORT`` binds an ephemeral port and sends
-    to HOST:PORT. A reader thread parses every datagram and hands each good message to the
-    listeners; malformed bytes are counted and logged, never raised.
+    ``udpin:HOST:PORT`` binds HOST:PORT and pins the autopilot at its first valid HEARTBEAT
+    (component ``autopilot_component`` of ``autopilot_system``; while the system is unknown,
+    the first heartbeat from that component whose autopilot field is not
+    MAV_AUTOPILOT_INVALID fixes it), together with the address it came from: replies go
+    there only. ``udpout:HOST:PORT`` binds an ephemeral port, sends to HOST:PORT and pins
+    that address. Frames from any other address that claim the autopilot's system and
+    component are dropped and counted (``spoofed_frames``, one warning per address). A
+    reader thread parses every datagram and hands each good message to the listeners;
+    malformed bytes are counted and logged, never raised. An autopilot that comes back on
+    another address is not followed: the companion sees its state go stale and fails safe.
     """
 
     def __init__(
@@ -90,6 +94,7 @@ class MavlinkLink:
         self._listeners: list[MessageCallback] = []
         self._counts = dict.fromkeys(LinkStats.__dataclass_fields__, 0)
         self._peer: tuple[str, int] | None = None
+        self._spoof_warned: set[tuple[str, int]] = set()
         self._next_bad_warning_s = 0.0
 
         self._encoder = mavlink2.MAVLink(None, srcSystem=source_system,
@@ -253,6 +258,8 @@ class MavlinkLink:
                 self._count("unknown_frames")
                 logger.debug("link %s: %s from %s", self.name, msg.get_type(), addr)
                 continue
+            if self._spoofed(msg, addr):
+                continue
             self._count("frames_rx")
             if msg.get_type() == "HEARTBEAT":
                 self._note_heartbeat(msg, addr)
@@ -276,6 +283,23 @@ class MavlinkLink:
         else:
             logger.debug("link %s: malformed MAVLink from %s: %s", self.name, addr, reason)
 
+    def _spoofed(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> bool:
+        """A frame claiming the pinned autopilot's ids from another address (counted)."""
+        with self._lock:
+            peer, system = self._peer, self._autopilot_system
+            if peer is None or system is None or addr == peer \
+                    or msg.get_srcSystem() != system \
+                    or msg.get_srcComponent() != self._autopilot_component:
+                return False
+            self._counts["spoofed_frames"] += 1
+            first = addr not in self._spoof_warned
+            if first and len(self._spoof_warned) < 64:
+                self._spoof_warned.add(addr)
+        if first:
+            logger.warning("link %s: frames claiming the autopilot (system %d) from %s, not "
+                           "its address %s: dropped", self.name, system, addr, peer)
+        return True
+
     def _note_heartbeat(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
         if msg.get_srcComponent() != self._autopilot_component:
             return
@@ -288,8 +312,8 @@ class MavlinkLink:
                 logger.info("link %s: autopilot is system %d at %s", self.name, sysid, addr)
             if sysid != self._autopilot_system:
                 return
-            if self.url.mode == "udpin" and self._peer != addr:
-                logger.info("link %s: autopilot address %s", self.name, addr)
+            if self.url.mode == "udpin" and self._peer is None:
+                logger.info("link %s: autopilot pinned at %s", self.name, addr)
                 self._peer = addr
 
 

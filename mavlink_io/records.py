@@ -95,6 +95,7 @@ class LinkStats:
     tx_no_peer: int = 0
     tx_errors: int = 0
     callback_errors: int = 0
+    spoofed_frames: int = 0  # claimed the pinned autopilot's ids from another address
 
 
 @dataclass(frozen=True)

@@ -80,7 +80,7 @@ def test_busy_port_is_a_value_error_not_a_silent_share():
             MavlinkLink(f"udpin:127.0.0.1:{port}")
 
 
-def test_udpin_replies_to_the_latest_autopilot_heartbeat_address():
+def test_udpin_pins_the_autopilot_at_its_first_heartbeat_address():
     with MavlinkLink("udpin:127.0.0.1:0", source_system=1) as link:
         target = link.local_address
         ap_a, ap_b, gcs, obstacle = raw_socket(), raw_socket(), raw_socket(), raw_socket()
@@ -96,11 +96,13 @@ def test_udpin_replies_to_the_latest_autopilot_heartbeat_address():
             assert link.autopilot_system == 1
             other = raw_socket()
             other.sendto(packed(heartbeat(), system=2), target)  # another vehicle
-            ap_b.sendto(packed(heartbeat()), target)  # autopilot moved (e.g. restarted)
-            assert wait_until(lambda: link.peer_address == ap_b.getsockname())
+            for _ in range(20):  # an impostor claiming the autopilot's ids from elsewhere
+                ap_b.sendto(packed(heartbeat()), target)
+            assert wait_until(lambda: link.stats().spoofed_frames == 20)
+            assert link.peer_address == ap_a.getsockname()  # replies stay with the pinned one
             other.close()
             assert link.send(mavlink2.MAVLink_system_time_message(0, 0))
-            data, _ = ap_b.recvfrom(512)
+            data, _ = ap_a.recvfrom(512)
             assert data[0] == mavlink2.PROTOCOL_MARKER_V2
             assert link.stats().tx_no_peer == 1 and link.stats().frames_tx == 1
         finally:
