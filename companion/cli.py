@@ -112,6 +112,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="command-to-effect delay to compensate (default: estimated in flight)")
     p.add_argument("--no-delay-compensation", action="store_true",
                    help="plan from the measured state, as if commands acted at once")
+    p.add_argument("--planner", metavar="VARIANT", choices=cfgmod.VARIANTS,
+                   help=f"what flies: {', '.join(cfgmod.VARIANTS)} (default: the config's, nmpc)")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
 
 
@@ -205,6 +207,8 @@ def config_from_args(args: argparse.Namespace) -> CompanionConfig:
             cfg = cfgmod.replace(cfg, arm=True)
         if args.log is not None:
             cfg = cfgmod.replace(cfg, log_path=args.log)
+        if args.planner is not None:
+            cfg = cfgmod.replace(cfg, variant=args.planner)
     except ConfigError as exc:
         _usage_error(flag_of.get(exc.field, exc.field), exc.reason)
     return cfg

@@ -17,6 +17,7 @@ from typing import Any
 
 from companion.delay import DelayConfig, EstimatorConfig, MarginConfig
 from companion.identification import IdentificationConfig
+from planner.baselines import VARIANTS
 
 MOTION_CLASSES = ("static", "linear", "projectile")
 FAILSAFE_MODES = ("HOLD", "LAND")
@@ -112,6 +113,8 @@ class CompanionConfig:
     planner: Mapping[str, Any] = field(default_factory=dict)
     log_path: str | None = None
     arm: bool = False
+    # what flies: the product "nmpc" or a baseline ("nmpc-static", "apf", "hover")
+    variant: str = "nmpc"
 
     def validated(self) -> CompanionConfig:
         validate(self)
@@ -143,6 +146,8 @@ def _point(name: str, value: Any) -> tuple[float, float, float]:
 
 def validate(cfg: CompanionConfig) -> None:
     """Raise ConfigError for the first invalid value."""
+    if cfg.variant not in VARIANTS:
+        raise ConfigError("variant", f"must be one of {', '.join(VARIANTS)}, got {cfg.variant!r}")
     lk = cfg.link
     for name, url in (("link.connect", lk.connect), ("link.tracks", lk.tracks)):
         if url is None and name == "link.tracks":
@@ -260,13 +265,15 @@ def from_mapping(data: Mapping[str, Any]) -> CompanionConfig:
             if not isinstance(value, dict):
                 raise ConfigError("planner", "expected a table")
             kwargs["planner"] = dict(value)
+        elif key == "variant":
+            kwargs["variant"] = value
         elif key == "log":
             if not isinstance(value, dict) or set(value) - {"path"}:
                 raise ConfigError("log", "expected a table with key 'path'")
             kwargs["log_path"] = value.get("path")
         else:
             raise ConfigError(key, "unknown section; known: "
-                                   f"{', '.join(_SECTIONS)}, planner, log")
+                                   f"{', '.join(_SECTIONS)}, planner, log, variant")
     return CompanionConfig(**kwargs).validated()
 
 

@@ -29,6 +29,7 @@ from mavlink_io import frames
 from mavlink_io.records import ObstacleMeasurement, VehicleState
 from perception import Measurement, ObstaclePrediction, Tracker, TrackerConfig
 from planner import Plan, Planner, PlannerConfig
+from planner.baselines import PlannerLike, build_planner
 from planner.model import ModelParams, predict_over_delay
 
 logger = logging.getLogger(__name__)
@@ -100,14 +101,19 @@ def _finite(a: np.ndarray) -> bool:
 
 
 class Controller:
-    """Perception, planner, yaw and thrust handling for one vehicle."""
+    """Perception, planner, yaw and thrust handling for one vehicle.
 
-    def __init__(self, cfg: CompanionConfig, planner: Planner | None = None) -> None:
+    ``planner``: a planner shared between flights (any variant's); cfg.variant chooses what
+    flies, built on the shared object's NMPC when the variant needs one.
+    """
+
+    def __init__(self, cfg: CompanionConfig, planner: Planner | PlannerLike | None = None
+                 ) -> None:
         self.cfg = cfg
         if planner is not None:
             planner.reset()  # a planner shared between flights starts cold
         self.pcfg = planner.cfg if planner is not None else planner_config(cfg)
-        self.planner = planner if planner is not None else Planner(self.pcfg)
+        self.planner = build_planner(cfg.variant, self.pcfg, shared=planner)
         self.tracker = Tracker(_tracker_config(cfg, self.pcfg))
         g = self.pcfg.gravity_m_s2
         th = cfg.thrust
