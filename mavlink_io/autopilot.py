@@ -35,6 +35,9 @@ MAX_ABS_POSITION_M = 10_000.0
 MAX_ABS_SPEED_M_S = 100.0
 MAX_STAMP_LEAP_S = 5.0  # a stamp this far ahead of the time that passed since the last one
 REBOOT_STEP_BACK_MS = 1000  # a stamp this far behind the last one: the autopilot rebooted
+OBSTACLE_COMPONENT = 25  # DESIGN's tracks component
+FUTURE_TOLERANCE_S = 0.5  # an obstacle sample stamped further ahead of the vehicle's clock
+TRACKER_CLOCK_STEP_S = 1.0  # a foreign tracker's clock going back this far: it restarted
 
 
 class AutopilotClient:
@@ -57,6 +60,7 @@ class AutopilotClient:
         tracks_clock: str = "vehicle",
         heartbeat_period_s: float = 1.0,
         obstacle_queue_len: int = 10000,
+        obstacle_component: int = OBSTACLE_COMPONENT,
     ) -> None:
         if system_id is not None and (not isinstance(system_id, int) or not 1 <= system_id <= 255):
             raise ValueError(f"system_id: expected 1..255 or None, got {system_id!r}")
@@ -75,6 +79,8 @@ class AutopilotClient:
         self._tracks_link = tracks_link
         self._obstacle_sysids = obstacle_ids
         self._tracks_clock = tracks_clock
+        self._obstacle_component = obstacle_component
+        self._last_obstacle_stamp_s: dict[int, float] = {}
         self._heartbeat_period_s = heartbeat_period_s
 
         if system_id is None:
@@ -569,19 +575,33 @@ class AutopilotClient:
         if not np.all(np.isfinite(pos)):
             self._count("ignored_messages")
             return
+        if msg.get_srcComponent() != self._obstacle_component:
+            self._count("obstacles_wrong_component")
+            return
         now = time.monotonic()
         sysid = msg.get_srcSystem()
         stamp_s = msg.time_boot_ms / 1000.0
         with self._cond:
             t_vehicle_s = stamp_s
+            st = self._state
+            vehicle_now_s = None if st is None else st.newest_ms / 1000.0 + (
+                now - (st.newest_recv_monotonic_s or st.recv_monotonic_s))
             if from_tracks_link and self._tracks_clock == "foreign":
-                if self._state is None:
+                if st is None or vehicle_now_s is None:
                     self._counts["ignored_messages"] += 1
                     return
-                receipt_s = self._state.t_s + (now - self._state.recv_monotonic_s)
-                offset = min(self._clock_offsets_s.get(sysid, math.inf), receipt_s - stamp_s)
+                last = self._last_obstacle_stamp_s.get(sysid)
+                if last is not None and stamp_s < last - TRACKER_CLOCK_STEP_S:
+                    self._clock_offsets_s.pop(sysid, None)  # the tracker restarted
+                    logger.warning("obstacle %d: tracker clock went back; offset re-learnt",
+                                   sysid)
+                self._last_obstacle_stamp_s[sysid] = stamp_s
+                offset = min(self._clock_offsets_s.get(sysid, math.inf), vehicle_now_s - stamp_s)
                 self._clock_offsets_s[sysid] = offset
                 t_vehicle_s = stamp_s + offset
+            elif vehicle_now_s is not None and t_vehicle_s > vehicle_now_s + FUTURE_TOLERANCE_S:
+                self._counts["obstacles_future"] += 1
+                return
             if len(self._obstacles) == self._obstacles.maxlen:
                 self._counts["obstacles_dropped"] += 1
             self._obstacles.append(ObstacleMeasurement(

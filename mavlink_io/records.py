@@ -118,3 +118,5 @@ class ClientStats:
     acks_foreign: int = 0  # addressed to another system or component: dropped
     implausible_states: int = 0  # absurd values or a stamp leap: dropped
     autopilot_reboots: int = 0  # time_boot_ms went back
+    obstacles_wrong_component: int = 0  # obstacle ids from another component: dropped
+    obstacles_future: int = 0  # stamped beyond the vehicle's clock: dropped

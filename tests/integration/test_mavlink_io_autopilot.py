@@ -550,3 +550,52 @@ def test_a_clock_going_back_is_a_reboot_and_wakes_the_waiter(rig):
     timer.join()
     assert state is not None and state.time_boot_ms == 120
     assert client.reboots == 1 and client.stats().autopilot_reboots == 1
+
+
+def test_obstacle_frames_from_another_component_are_dropped(rig):
+    client, _, target = rig
+    rogue = Endpoint(target, system=100, component=1)
+    try:
+        rogue.local_position(500, (4.0, 1.0, -2.0))
+        assert wait_until(lambda: client.stats().obstacles_wrong_component == 1)
+        assert client.drain_obstacles() == []
+    finally:
+        rogue.close()
+
+
+def test_an_obstacle_stamped_far_in_the_future_is_refused(rig):
+    client, ap, target = rig
+    obstacle = Endpoint(target, system=100, component=25)
+    try:
+        ap.local_position(1000, (0.0, 0.0, -1.0))
+        assert client.wait_state_after(0, 2.0) is not None
+        obstacle.local_position(60_000, (4.0, 1.0, -2.0))  # a minute ahead
+        obstacle.local_position(1040, (4.0, 1.0, -2.0))  # the next step: fine
+        assert wait_until(lambda: client.stats().obstacles == 1)
+        assert client.stats().obstacles_future == 1
+        (meas,) = client.drain_obstacles()
+        assert meas.stamp_s == pytest.approx(1.04)
+    finally:
+        obstacle.close()
+
+
+def test_foreign_clock_offset_is_relearnt_after_the_tracker_restarts():
+    link = MavlinkLink("udpin:127.0.0.1:0")
+    tracks = MavlinkLink("udpin:127.0.0.1:0")
+    client = AutopilotClient(link, tracks_link=tracks, tracks_clock="foreign")
+    ap = Endpoint(("127.0.0.1", link.local_address[1]))
+    tracker = Endpoint(("127.0.0.1", tracks.local_address[1]), system=150, component=25)
+    try:
+        ap.heartbeat()
+        ap.local_position(20_000, (0, 0, -1))
+        assert client.wait_state_after(0, 2.0) is not None
+        tracker.local_position(300_000, (1.0, 1.0, -1.0))
+        assert wait_until(lambda: client.stats().obstacles == 1)
+        tracker.local_position(200, (1.0, 1.0, -1.0))  # restarted: its clock is back at 0.2 s
+        assert wait_until(lambda: client.stats().obstacles == 2)
+        _, m2 = client.drain_obstacles()
+        assert m2.t_vehicle_s == pytest.approx(20.0, abs=0.3)  # not 300 s in the past
+    finally:
+        client.close()
+        ap.close()
+        tracker.close()
