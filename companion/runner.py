@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,6 +59,9 @@ class Runner:
         self._offboard_attempts = 0
         self._offboard_seen = False
         self._hold_after_s: float | None = None
+        self._engaging: Future | None = None
+        self._commands: ThreadPoolExecutor | None = None
+        self._log_failed = False
         self._pos_hits: list[bool] = []
         self._cycle_times_s: list[float] = []
 
@@ -85,20 +89,44 @@ class Runner:
             cmd = self.ctl.hover_command(state)
         self.client.send_attitude_target(state.newest_ms, cmd.q_wxyz, cmd.thrust_norm)
 
+    def _engage_commands(self, arm: bool) -> None:
+        self.client.set_mode("OFFBOARD")
+        if arm:
+            self.client.arm()
+
     def _engage(self, state: VehicleState) -> None:
-        """After streaming long enough: OFFBOARD, then arm if allowed and needed."""
+        """After streaming long enough: OFFBOARD, then arm if allowed and needed.
+
+        On the wall clock the commands run on a worker thread and the loop keeps streaming
+        while they wait for their ACKs; in lockstep (the simulator answers at once) they run
+        in the cycle, so a run stays deterministic.
+        """
         t = state.time_boot_ms / 1000.0
         assert self._stream_start_s is not None
-        if t - self._stream_start_s < self.cfg.safety.offboard_stream_s:
+        if self._engaging is None:
+            if t - self._stream_start_s < self.cfg.safety.offboard_stream_s:
+                return
+            if not state.armed and not self.cfg.arm:
+                self.safety.to(FlightState.STOPPED, "vehicle is disarmed; pass --arm to arm it",
+                               state.time_boot_ms)
+                return
+            if self.cfg.link.cycle_clock == "wall":
+                if self._commands is None:
+                    self._commands = ThreadPoolExecutor(1, thread_name_prefix="commands")
+                self._engaging = self._commands.submit(self._engage_commands, not state.armed)
+                return
+            done: Future = Future()
+            try:
+                self._engage_commands(not state.armed)
+                done.set_result(None)
+            except Exception as exc:
+                done.set_exception(exc)
+            self._engaging = done
+        if not self._engaging.done():
             return
-        if not state.armed and not self.cfg.arm:
-            self.safety.to(FlightState.STOPPED, "vehicle is disarmed; pass --arm to arm it",
-                           state.time_boot_ms)
-            return
+        attempt, self._engaging = self._engaging, None
         try:
-            self.client.set_mode("OFFBOARD")
-            if not state.armed:
-                self.client.arm()
+            attempt.result()
         except (CommandDenied, CommandTimeout) as exc:
             self._offboard_attempts += 1
             logger.warning("OFFBOARD/arm attempt %d failed: %s", self._offboard_attempts, exc)
@@ -109,6 +137,16 @@ class Runner:
             return
         self._offboard_since_s = t
         self.safety.to(FlightState.OFFBOARD, "OFFBOARD accepted", state.time_boot_ms)
+
+    def _write_log(self, rec: CycleRecord) -> None:
+        """A failing log (full disk, ...) stops logging, not flying."""
+        if self.log is None or self._log_failed:
+            return
+        try:
+            self.log.write(rec, self.safety.state)
+        except (OSError, ValueError) as exc:
+            self._log_failed = True
+            logger.error("flight log write failed (%s): logging stopped, flight goes on", exc)
 
     def _preempted(self, state: VehicleState) -> str | None:
         """Why the autopilot is no longer in our OFFBOARD, judged on heartbeats after the ACK."""
@@ -195,70 +233,81 @@ class Runner:
         next_due_s: float | None = None
         due_mono = time.monotonic()
         reason = "stopped"
-        while True:
-            if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
-                reason = "stop requested"
-                if hold_on_stop and self.safety.commanding and not (
-                        sim_finished is not None and sim_finished.is_set()):
-                    self._request_failsafe_mode("stop requested")
-                break
-            if wall:
-                new, cycle_t = self._next_wall_cycle(due_mono, stop)
-                due_mono = max(due_mono + ts, time.monotonic() + 0.2 * ts)
+        try:
+            while True:
                 if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
-                    continue
-                if new is not None and time.monotonic() - new.recv_monotonic_s > sf.stale_state_s:
-                    new = None
-            else:
-                new = self._next_vehicle_cycle(last_ms, sf.stale_state_s)
-                cycle_t = 0.0 if new is None else new.newest_ms / 1000.0
-            if new is None:
-                if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
-                    continue
-                reason = f"vehicle state stale for {sf.stale_state_s} s"
-                self.safety.to(FlightState.FAILSAFE, reason, last_ms)
-                self._hold_after_s = time.monotonic() - state.recv_monotonic_s
-                self._request_failsafe_mode(reason)
-                break
-            if self.client.reboots != reboots:
-                reason = ("autopilot rebooted (its clock went back to "
-                          f"{new.time_boot_ms} ms): stopped commanding")
-                logger.error("%s", reason)
-                break
-            state, last_ms = new, new.newest_ms
-            started = time.monotonic() if wall else (
-                state.newest_recv_monotonic_s or state.recv_monotonic_s)
-            meas = self.client.drain_obstacles()
-            t = cycle_t
-            if not wall:
-                if next_due_s is not None and t + _DUE_TOLERANCE_S < next_due_s:
-                    self.ctl.ingest(meas)
-                    continue
-                next_due_s = t + ts if next_due_s is None or t - next_due_s > ts \
-                    else next_due_s + ts
-                self._pos_hits.append(state.time_boot_ms >= state.newest_ms)
-                del self._pos_hits[:-_POSITION_PATTERN_CYCLES]
-            self._cycle_times_s.append(t)
-            rec = self.ctl.step(state, meas, cycle_time_s=t,
-                                in_control=self.safety.state == FlightState.OFFBOARD)
-            preempted = self._preempted(state)
-            if preempted is not None:
-                self.safety.to(FlightState.PREEMPTED, preempted, state.time_boot_ms)
-                reason = preempted
-                break
-            self._send(rec, state)
-            elapsed_ms = (time.monotonic() - started) * 1000.0
-            if rec.plan is not None:
-                self._solve_ms.append(rec.plan.solve_ms)
-                self._overhead_ms.append(max(0.0, elapsed_ms - rec.plan.solve_ms))
-            self._cycles += 1
-            if self.log is not None:
-                self.log.write(rec, self.safety.state)
-            if self.safety.state == FlightState.STREAMING:
-                self._engage(state)
-                if self.safety.state == FlightState.STOPPED:
-                    reason = self.safety.transitions[-1].reason
+                    reason = "stop requested"
+                    if hold_on_stop and self.safety.commanding and not (
+                            sim_finished is not None and sim_finished.is_set()):
+                        self._request_failsafe_mode("stop requested")
                     break
+                if wall:
+                    new, cycle_t = self._next_wall_cycle(due_mono, stop)
+                    due_mono = max(due_mono + ts, time.monotonic() + 0.2 * ts)
+                    if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
+                        continue
+                    if new is not None and \
+                            time.monotonic() - new.recv_monotonic_s > sf.stale_state_s:
+                        new = None
+                else:
+                    new = self._next_vehicle_cycle(last_ms, sf.stale_state_s)
+                    cycle_t = 0.0 if new is None else new.newest_ms / 1000.0
+                if new is None:
+                    if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
+                        continue
+                    reason = f"vehicle state stale for {sf.stale_state_s} s"
+                    self.safety.to(FlightState.FAILSAFE, reason, last_ms)
+                    self._hold_after_s = time.monotonic() - state.recv_monotonic_s
+                    self._request_failsafe_mode(reason)
+                    break
+                if self.client.reboots != reboots:
+                    reason = ("autopilot rebooted (its clock went back to "
+                              f"{new.time_boot_ms} ms): stopped commanding")
+                    logger.error("%s", reason)
+                    break
+                state, last_ms = new, new.newest_ms
+                started = time.monotonic() if wall else (
+                    state.newest_recv_monotonic_s or state.recv_monotonic_s)
+                meas = self.client.drain_obstacles()
+                t = cycle_t
+                if not wall:
+                    if next_due_s is not None and t + _DUE_TOLERANCE_S < next_due_s:
+                        self.ctl.ingest(meas)
+                        continue
+                    next_due_s = t + ts if next_due_s is None or t - next_due_s > ts \
+                        else next_due_s + ts
+                    self._pos_hits.append(state.time_boot_ms >= state.newest_ms)
+                    del self._pos_hits[:-_POSITION_PATTERN_CYCLES]
+                self._cycle_times_s.append(t)
+                rec = self.ctl.step(state, meas, cycle_time_s=t,
+                                    in_control=self.safety.state == FlightState.OFFBOARD)
+                preempted = self._preempted(state)
+                if preempted is not None:
+                    self.safety.to(FlightState.PREEMPTED, preempted, state.time_boot_ms)
+                    reason = preempted
+                    break
+                self._send(rec, state)
+                elapsed_ms = (time.monotonic() - started) * 1000.0
+                if rec.plan is not None:
+                    self._solve_ms.append(rec.plan.solve_ms)
+                    self._overhead_ms.append(max(0.0, elapsed_ms - rec.plan.solve_ms))
+                self._cycles += 1
+                self._write_log(rec)
+                if self.safety.state == FlightState.STREAMING:
+                    self._engage(state)
+                    if self.safety.state == FlightState.STOPPED:
+                        reason = self.safety.transitions[-1].reason
+                        break
+        except Exception as exc:  # never a silent stop: hold, then say why
+            reason = f"internal error: {type(exc).__name__}: {exc}"
+            logger.exception("control loop failed")
+            was_commanding = self.safety.commanding
+            self.safety.to(FlightState.FAILSAFE, reason, last_ms)
+            if hold_on_stop and was_commanding:
+                self._request_failsafe_mode(reason)
+        finally:
+            if self._commands is not None:
+                self._commands.shutdown(wait=False, cancel_futures=True)
         ended_in = self.safety.state
         if ended_in != FlightState.STOPPED:
             self.safety.to(FlightState.STOPPED, reason, last_ms)

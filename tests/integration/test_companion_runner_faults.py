@@ -1,0 +1,148 @@
+"""The runner against scripted autopilots: a reboot, lost ACKs, a failing log, a failing cycle."""
+
+import threading
+import time
+
+import numpy as np
+
+from companion import config as cfgmod
+from companion.config import CompanionConfig
+from companion.controller import Controller
+from companion.runner import Runner
+from companion.safety import FlightState
+from mavlink_io.records import VehicleState
+
+
+class RebootingAutopilot:
+    """Hovering states every 50 ms in OFFBOARD; after ``reboot_after`` of them the clock
+    starts again at 0 (and ``reboots`` says so), as an autopilot that rebooted."""
+
+    def __init__(self, reboot_after: int, total: int, *, ack_delay_s: float = 0.0) -> None:
+        self.reboot_after, self.total = reboot_after, total
+        self.i = -1
+        self.reboots = 0
+        self.sent: list[int] = []
+        self.sent_at: list[float] = []
+        self.modes: list[str] = []
+        self.ack_delay_s = ack_delay_s
+        self.t0 = time.monotonic()
+
+    def _state(self, i: int) -> VehicleState:
+        k = i if i < self.reboot_after else i - self.reboot_after
+        t_ms = 1000 + 50 * k if i < self.reboot_after else 50 * k
+        return VehicleState(time_boot_ms=t_ms, pos_nwu_m=(0.0, 0.0, 1.0),
+                            vel_nwu_m_s=(0.0, 0.0, 0.0), roll_rad=0.0, pitch_rad=0.0,
+                            yaw_rad=0.0, armed=True, mode="OFFBOARD", landed=False,
+                            recv_monotonic_s=0.0, attitude_time_boot_ms=t_ms)
+
+    def wait_heartbeat(self, timeout_s):
+        return 1
+
+    def wait_state_after(self, time_boot_ms, timeout_s, *, newest=False):
+        if self.i + 1 >= self.total:
+            return None
+        self.i += 1
+        if self.i >= self.reboot_after:
+            self.reboots = 1
+        st = self._state(self.i)
+        object.__setattr__(st, "recv_monotonic_s", time.monotonic())
+        return st
+
+    def latest_state(self):
+        """Wall-clock use: the state of now (50 ms steps since the start)."""
+        i = min(int((time.monotonic() - self.t0) / 0.05), self.reboot_after - 1)
+        if time.monotonic() - self.t0 > 0.05 * self.total:
+            return None
+        st = self._state(i)
+        object.__setattr__(st, "recv_monotonic_s", time.monotonic())
+        return st
+
+    def drain_obstacles(self):
+        return []
+
+    def send_attitude_target(self, time_boot_ms, q, thrust):
+        self.sent.append(int(time_boot_ms))
+        self.sent_at.append(time.monotonic())
+        return True
+
+    def set_mode(self, mode, **kw):
+        time.sleep(self.ack_delay_s)  # the ACKs take this long (lost and retried)
+        self.modes.append(mode)
+
+    def arm(self, **kw):
+        pass
+
+    def set_message_interval(self, *a, **kw):
+        pass
+
+    def message_rates_hz(self):
+        return {}
+
+
+def test_a_reboot_stops_commanding_with_its_own_reason(shared_planner):
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "vehicle"})
+    ap = RebootingAutopilot(reboot_after=40, total=60)
+    result = Runner(Controller(cfg, planner=shared_planner), ap).run()
+    assert "rebooted" in result.reason
+    assert result.final_state == FlightState.OFFBOARD  # it was commanding when it happened
+    # nothing was sent on the new clock
+    assert ap.sent and max(ap.sent) < 1000 + 50 * 40 and min(ap.sent) >= 1000
+    assert np.all(np.diff(ap.sent) > 0)
+
+
+def test_setpoints_keep_streaming_while_a_command_waits_for_its_ack(shared_planner):
+    """Wall clock: OFFBOARD's ACK takes 1.2 s (two lost ACKs and a retry); the stream never
+    pauses for it (PX4 leaves OFFBOARD after 1 s without setpoints)."""
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "wall"})
+    ap = RebootingAutopilot(reboot_after=10_000, total=90, ack_delay_s=1.2)
+    stop_after = threading.Timer(4.0, lambda: stop.set())
+    stop = threading.Event()
+    stop_after.start()
+    result = Runner(Controller(cfg, planner=shared_planner), ap).run(stop, hold_on_stop=False)
+    stop_after.cancel()
+    assert "OFFBOARD" in ap.modes
+    assert any(t.target == FlightState.OFFBOARD for t in result.transitions)
+    gaps = np.diff(ap.sent_at)
+    # 50 ms cycles; the bound leaves room for a loaded machine, far below the 1.2 s wait
+    assert len(ap.sent_at) > 40 and gaps.max() < 0.25, gaps.max()
+
+
+class FailingLog:
+    def __init__(self) -> None:
+        self.writes = 0
+
+    def write(self, rec, state) -> None:
+        self.writes += 1
+        raise OSError(28, "No space left on device")
+
+
+def test_a_failing_log_stops_logging_not_flying(shared_planner):
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "vehicle"})
+    ap = RebootingAutopilot(reboot_after=10_000, total=60)
+    log = FailingLog()
+    result = Runner(Controller(cfg, planner=shared_planner), ap, log).run()
+    assert log.writes == 1  # tried once, then logging stopped
+    assert result.cycles == 59  # every state the autopilot sent was flown
+    assert any(t.target == FlightState.OFFBOARD for t in result.transitions)
+    assert result.reason.startswith("vehicle state stale")  # the scripted states ran out
+
+
+def test_an_exception_in_the_cycle_ends_with_hold_and_a_reason(shared_planner, monkeypatch):
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "vehicle"})
+    ap = RebootingAutopilot(reboot_after=10_000, total=200)
+    ctl = Controller(cfg, planner=shared_planner)
+    real_step = ctl.step
+    calls = []
+
+    def step(*a, **kw):
+        calls.append(1)
+        if len(calls) == 40:
+            raise RuntimeError("a bug in the cycle")
+        return real_step(*a, **kw)
+
+    monkeypatch.setattr(ctl, "step", step)
+    result = Runner(ctl, ap).run()
+    assert result.final_state == FlightState.FAILSAFE
+    assert result.reason == "internal error: RuntimeError: a bug in the cycle"
+    assert ap.modes[-1] == "HOLD"  # asked the autopilot to hold: it was commanding
+    assert len(ap.sent) == 39
