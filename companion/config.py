@@ -97,6 +97,11 @@ class SafetyConfig:
     failsafe_mode: str = "HOLD"
     position_integrator_gain: float = 0.15
     position_integrator_limit_m: float = 0.3
+    # the autopilot's HEARTBEAT (1 Hz) older than this: failsafe
+    stale_heartbeat_s: float = 3.0
+    # the vehicle outside this box (PX4 local NED, m): failsafe
+    geofence_min_ned_m: tuple[float, float, float] = (-50.0, -50.0, -30.0)
+    geofence_max_ned_m: tuple[float, float, float] = (50.0, 50.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -208,6 +213,12 @@ def validate(cfg: CompanionConfig) -> None:
         raise ConfigError("safety.failsafe_mode", f"must be one of {FAILSAFE_MODES}")
     _finite("safety.position_integrator_gain", sf.position_integrator_gain, minimum=0.0)
     _finite("safety.position_integrator_limit_m", sf.position_integrator_limit_m, minimum=0.0)
+    _finite("safety.stale_heartbeat_s", sf.stale_heartbeat_s, minimum=1.5, maximum=30.0)
+    lo = _point("safety.geofence_min_ned_m", sf.geofence_min_ned_m)
+    hi = _point("safety.geofence_max_ned_m", sf.geofence_max_ned_m)
+    if not all(a < b for a, b in zip(lo, hi, strict=True)):
+        raise ConfigError("safety.geofence_min_ned_m", "must be below geofence_max_ned_m "
+                                                        "in every axis")
 
 
 _SECTIONS: dict[str, type] = {
@@ -232,7 +243,7 @@ def _coerce_section(section: str, cls: type, raw: Any) -> Any:
         if key not in known:
             raise ConfigError(f"{section}.{key}", f"unknown key; known: {', '.join(known)}")
         name = f"{section}.{key}"
-        if key == "hold_ned_m":
+        if key in ("hold_ned_m", "geofence_min_ned_m", "geofence_max_ned_m"):
             value = _point(name, value)
         elif key == "waypoints_ned_m":
             if not isinstance(value, list):

@@ -13,6 +13,7 @@ import numpy as np
 from companion.controller import Controller, CycleRecord
 from companion.flightlog import FlightLog
 from companion.safety import FlightState, SafetyStateMachine, command_problem
+from mavlink_io import frames
 from mavlink_io.autopilot import AutopilotClient, CommandDenied, CommandTimeout
 from mavlink_io.records import VehicleState
 
@@ -148,6 +149,24 @@ class Runner:
             self._log_failed = True
             logger.error("flight log write failed (%s): logging stopped, flight goes on", exc)
 
+    def _unsafe(self, state: VehicleState) -> str | None:
+        """Why the state cannot be flown on: stale attitude or heartbeat, outside the fence."""
+        sf = self.cfg.safety
+        att = state.attitude_time_boot_ms
+        if att is None:
+            if self._cycles * self.ctl.pcfg.ts_s > sf.stale_state_s:
+                return "no attitude from the autopilot"
+        elif state.time_boot_ms - att > 1000.0 * sf.stale_state_s:
+            return f"attitude stale by {(state.time_boot_ms - att) / 1000.0:.2f} s"
+        hb = self.client.last_heartbeat_monotonic_s
+        if hb is not None and time.monotonic() - hb > sf.stale_heartbeat_s:
+            return f"no autopilot heartbeat for {time.monotonic() - hb:.1f} s"
+        pos_ned = frames.nwu_to_ned(np.asarray(state.pos_nwu_m, dtype=float))
+        lo, hi = np.asarray(sf.geofence_min_ned_m), np.asarray(sf.geofence_max_ned_m)
+        if np.any(pos_ned < lo) or np.any(pos_ned > hi):
+            return f"vehicle outside the geofence at {np.round(pos_ned, 2).tolist()} (NED)"
+        return None
+
     def _preempted(self, state: VehicleState) -> str | None:
         """Why the autopilot is no longer in our OFFBOARD, judged on heartbeats after the ACK."""
         if self.safety.state != FlightState.OFFBOARD or self._offboard_since_s is None:
@@ -237,7 +256,7 @@ class Runner:
             while True:
                 if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
                     reason = "stop requested"
-                    if hold_on_stop and self.safety.commanding and not (
+                    if hold_on_stop and self.safety.state == FlightState.OFFBOARD and not (
                             sim_finished is not None and sim_finished.is_set()):
                         self._request_failsafe_mode("stop requested")
                     break
@@ -256,14 +275,24 @@ class Runner:
                     if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
                         continue
                     reason = f"vehicle state stale for {sf.stale_state_s} s"
+                    was_flying = self.safety.state == FlightState.OFFBOARD
                     self.safety.to(FlightState.FAILSAFE, reason, last_ms)
                     self._hold_after_s = time.monotonic() - state.recv_monotonic_s
-                    self._request_failsafe_mode(reason)
+                    if was_flying:
+                        self._request_failsafe_mode(reason)
                     break
                 if self.client.reboots != reboots:
                     reason = ("autopilot rebooted (its clock went back to "
                               f"{new.time_boot_ms} ms): stopped commanding")
                     logger.error("%s", reason)
+                    break
+                unsafe = self._unsafe(new)
+                if unsafe is not None:
+                    reason = unsafe
+                    was_flying = self.safety.state == FlightState.OFFBOARD
+                    self.safety.to(FlightState.FAILSAFE, reason, new.time_boot_ms)
+                    if was_flying:  # a vehicle we never commanded stays in its mode
+                        self._request_failsafe_mode(reason)
                     break
                 state, last_ms = new, new.newest_ms
                 started = time.monotonic() if wall else (
@@ -301,9 +330,9 @@ class Runner:
         except Exception as exc:  # never a silent stop: hold, then say why
             reason = f"internal error: {type(exc).__name__}: {exc}"
             logger.exception("control loop failed")
-            was_commanding = self.safety.commanding
+            was_flying = self.safety.state == FlightState.OFFBOARD
             self.safety.to(FlightState.FAILSAFE, reason, last_ms)
-            if hold_on_stop and was_commanding:
+            if hold_on_stop and was_flying:
                 self._request_failsafe_mode(reason)
         finally:
             if self._commands is not None:

@@ -38,6 +38,12 @@ class RebootingAutopilot:
     def wait_heartbeat(self, timeout_s):
         return 1
 
+    @property
+    def last_heartbeat_monotonic_s(self):
+        return time.monotonic() if self.heartbeats else self.t0
+
+    heartbeats = True
+
     def wait_state_after(self, time_boot_ms, timeout_s, *, newest=False):
         if self.i + 1 >= self.total:
             return None
@@ -146,3 +152,34 @@ def test_an_exception_in_the_cycle_ends_with_hold_and_a_reason(shared_planner, m
     assert result.reason == "internal error: RuntimeError: a bug in the cycle"
     assert ap.modes[-1] == "HOLD"  # asked the autopilot to hold: it was commanding
     assert len(ap.sent) == 39
+
+
+def test_a_stale_heartbeat_ends_the_flight_with_hold(shared_planner, monkeypatch):
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "vehicle"},
+                         safety={"stale_heartbeat_s": 1.5})
+    ap = RebootingAutopilot(reboot_after=10_000, total=400)
+    ctl = Controller(cfg, planner=shared_planner)
+    real_step = ctl.step
+
+    def step(*a, **kw):  # the autopilot goes quiet on the heartbeat once flying
+        if ctl.identifier is not None and len(ap.sent) > 40:
+            ap.heartbeats = False
+            time.sleep(0.05)
+        return real_step(*a, **kw)
+
+    monkeypatch.setattr(ctl, "step", step)
+    result = Runner(ctl, ap).run()
+    assert result.final_state == FlightState.FAILSAFE
+    assert result.reason.startswith("no autopilot heartbeat"), result.reason
+    assert ap.modes[-1] == "HOLD"
+
+
+def test_leaving_the_geofence_ends_the_flight_with_hold(shared_planner):
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "vehicle"},
+                         safety={"geofence_min_ned_m": (-1.0, -1.0, -0.5),
+                                 "geofence_max_ned_m": (1.0, 1.0, 0.5)})
+    ap = RebootingAutopilot(reboot_after=10_000, total=100)  # hovers 1 m up: above the fence
+    result = Runner(Controller(cfg, planner=shared_planner), ap).run()
+    assert result.final_state == FlightState.FAILSAFE
+    assert "geofence" in result.reason
+    assert ap.modes == []  # it was only streaming: the vehicle is left in its mode
