@@ -76,6 +76,12 @@ class ThrustMap:
         return self.gravity_m_s2 * (max(0.0, throttle) / self.hover_throttle) ** self.exponent
 
 
+# The fastest the hover-throttle estimate may move (throttle per second): fast enough to
+# learn a 0.62 vehicle from 0.5 in the 1.2 s of streaming before OFFBOARD, slow enough that
+# a few wrong samples cannot drop the vehicle.
+HOVER_RATE_MAX_PER_S = 0.15
+
+
 class HoverThrottleEstimator:
     """Online hover-throttle estimate from the vertical acceleration residual.
 
@@ -112,7 +118,12 @@ class HoverThrottleEstimator:
         if not 1e-3 < dt < 0.5:
             return self.hover_throttle
         alpha = dt / (0.3 + dt)
-        est = self.hover_throttle + alpha * (throttle - self.hover_throttle)
+        return self._move(alpha * (throttle - self.hover_throttle), dt)
+
+    def _move(self, step: float, dt: float) -> float:
+        """Apply one step, rate-limited and clamped into [minimum, maximum]."""
+        lim = HOVER_RATE_MAX_PER_S * dt
+        est = self.hover_throttle + min(lim, max(-lim, step))
         self.hover_throttle = min(self._max, max(self._min, est))
         return self.hover_throttle
 
@@ -131,6 +142,4 @@ class HoverThrottleEstimator:
         # produced / commanded = (h_est / h_true)^p, so h_true = h_est / ratio^(1/p).
         target = self.hover_throttle / ratio ** (1.0 / self._exponent)
         alpha = dt / (self._tau + dt)
-        est = self.hover_throttle + alpha * (target - self.hover_throttle)
-        self.hover_throttle = min(self._max, max(self._min, est))
-        return self.hover_throttle
+        return self._move(alpha * (target - self.hover_throttle), dt)

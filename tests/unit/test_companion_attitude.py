@@ -97,3 +97,16 @@ def test_linear_thrust_curve_and_its_hover_estimate():
         vz += dt * (g * throttle / true_h - g - 0.2 * vz)
         est.update(dt * (k + 1), vz, 1.0, g)
     assert est.hover_throttle == pytest.approx(true_h, abs=0.02)
+
+
+def test_hover_throttle_estimate_moves_at_a_bounded_rate():
+    from companion.attitude import HOVER_RATE_MAX_PER_S, HoverThrottleEstimator
+
+    est = HoverThrottleEstimator(0.5, time_constant_s=1.5, gravity_m_s2=9.81, drag_z_per_s=0.2,
+                                 minimum=0.15, maximum=0.9)
+    for k in range(11):  # 0.5 s of an absurd 0.95 throttle from the autopilot's target
+        est.observe_autopilot(0.05 * k, 0.95, 0.0, 1.0)
+    assert est.hover_throttle == pytest.approx(0.5 + 0.5 * HOVER_RATE_MAX_PER_S)
+    for k in range(11, 200):  # a true 0.62 is learnt within the streaming time
+        est.observe_autopilot(0.05 * k, 0.62, 0.0, 1.0)
+    assert est.hover_throttle == pytest.approx(0.62, abs=1e-3)
