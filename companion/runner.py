@@ -13,8 +13,7 @@ import numpy as np
 from companion.controller import Controller, CycleRecord
 from companion.flightlog import FlightLog
 from companion.safety import FlightState, SafetyStateMachine, command_problem
-from mavlink_io import frames
-from mavlink_io.autopilot import AutopilotClient, CommandDenied, CommandTimeout
+from mavlink_io import AutopilotClient, CommandDenied, CommandTimeout, frames
 from mavlink_io.records import VehicleState
 
 logger = logging.getLogger(__name__)

@@ -7,7 +7,6 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -15,29 +14,24 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from . import frames
+from .commands import CommandChannel
 from .link import MavlinkLink
 from .px4 import (
-    CommandDenied,
-    CommandTimeout,
-    enum_name,
     px4_mode_name,
     px4_mode_numbers,
 )
 from .records import ClientStats, ObstacleMeasurement, VehicleState
+from .tracks import OBSTACLE_COMPONENT, ObstacleIntake
 
 logger = logging.getLogger(__name__)
 
 COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
-_IN_PROGRESS_MAX_WAITS = 10
 # Plausibility of the autopilot's state: beyond these a LOCAL_POSITION_NED is dropped.
 MAX_ABS_POSITION_M = 10_000.0
 MAX_ABS_SPEED_M_S = 100.0
 MAX_STAMP_LEAP_S = 5.0  # a stamp this far ahead of the time that passed since the last one
 REBOOT_STEP_BACK_MS = 1000  # a stamp this far behind the last one: the autopilot rebooted
-OBSTACLE_COMPONENT = 25  # DESIGN's tracks component
-FUTURE_TOLERANCE_S = 0.5  # an obstacle sample stamped further ahead of the vehicle's clock
-TRACKER_CLOCK_STEP_S = 1.0  # a foreign tracker's clock going back this far: it restarted
 
 
 class AutopilotClient:
@@ -79,8 +73,6 @@ class AutopilotClient:
         self._tracks_link = tracks_link
         self._obstacle_sysids = obstacle_ids
         self._tracks_clock = tracks_clock
-        self._obstacle_component = obstacle_component
-        self._last_obstacle_stamp_s: dict[int, float] = {}
         self._heartbeat_period_s = heartbeat_period_s
 
         if system_id is None:
@@ -99,13 +91,14 @@ class AutopilotClient:
         self._rate_stamps: dict[str, tuple[int, int, int]] = {}
         self._have_att_quat = False
         self._state: VehicleState | None = None
-        self._obstacles: deque[ObstacleMeasurement] = deque(maxlen=obstacle_queue_len)
-        self._clock_offsets_s: dict[int, float] = {}
-        self._acks: dict[int, int] = {}
         self._counts = {k: 0 for k in ClientStats.__dataclass_fields__
                         if k not in ("link", "tracks_link")}
+        self._intake = ObstacleIntake(queue_len=obstacle_queue_len,
+                                      component=obstacle_component,
+                                      tracks_clock=tracks_clock, counts=self._counts)
         self._state_listeners: list[Callable[[VehicleState], None]] = []
-        self._cmd_lock = threading.Lock()
+        self._commands = CommandChannel(link.send, self._target_system, self._cond,
+                                        self._counts)
 
         if system_id is not None:
             link.expect_autopilot(system_id)
@@ -199,9 +192,7 @@ class AutopilotClient:
     def drain_obstacles(self) -> list[ObstacleMeasurement]:
         """All obstacle measurements received since the last call, oldest first."""
         with self._cond:
-            out = list(self._obstacles)
-            self._obstacles.clear()
-            return out
+            return self._intake.drain()
 
     def stats(self) -> ClientStats:
         with self._cond:
@@ -277,43 +268,7 @@ class AutopilotClient:
         Raises CommandDenied on DENIED/FAILED/UNSUPPORTED/... at once (TEMPORARILY_REJECTED
         is retried), CommandTimeout when no ACK came after ``attempts`` tries.
         """
-        p = [float(v) for v in params]
-        if len(p) > 7:
-            raise ValueError(f"params: at most 7, got {len(p)}")
-        p += [0.0] * (7 - len(p))
-        if not timeout_s > 0:
-            raise ValueError(f"timeout_s: must be > 0, got {timeout_s}")
-        if not isinstance(attempts, int) or attempts < 1:
-            raise ValueError(f"attempts: must be an integer >= 1, got {attempts!r}")
-        with self._cmd_lock:
-            last_result: int | None = None
-            for attempt in range(attempts):
-                with self._cond:
-                    self._acks.pop(command, None)
-                msg = mavlink2.MAVLink_command_long_message(
-                    self._target_system(), mavlink2.MAV_COMP_ID_AUTOPILOT1, command,
-                    attempt, *p)
-                if attempt:
-                    self._count("command_retries")
-                self._count("commands_sent")
-                self._link.send(msg)
-                result = self._wait_ack(command, timeout_s)
-                if result is None:
-                    logger.warning("no ACK for %s (try %d/%d)", enum_name("MAV_CMD", command),
-                                   attempt + 1, attempts)
-                    continue
-                if result == mavlink2.MAV_RESULT_ACCEPTED:
-                    logger.info("%s accepted", enum_name("MAV_CMD", command))
-                    return
-                if result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED:
-                    last_result = result
-                    logger.warning("%s temporarily rejected (try %d/%d)",
-                                   enum_name("MAV_CMD", command), attempt + 1, attempts)
-                    continue
-                raise CommandDenied(command, result)
-            if last_result is not None:
-                raise CommandDenied(command, last_result)
-            raise CommandTimeout(command, attempts, timeout_s)
+        self._commands.command_long(command, params, timeout_s=timeout_s, attempts=attempts)
 
     def close(self) -> None:
         """Stop the heartbeat thread and close the links. Idempotent."""
@@ -340,23 +295,6 @@ class AutopilotClient:
     def _target_system(self) -> int:
         sysid = self.system_id
         return sysid if sysid is not None else 1
-
-    def _wait_ack(self, command: int, timeout_s: float) -> int | None:
-        start = time.monotonic()
-        deadline = start + timeout_s
-        with self._cond:
-            while True:
-                result = self._acks.pop(command, None)
-                if result == mavlink2.MAV_RESULT_IN_PROGRESS:
-                    # progress extends the wait, up to _IN_PROGRESS_MAX_WAITS timeouts in all
-                    deadline = min(time.monotonic() + timeout_s,
-                                   start + _IN_PROGRESS_MAX_WAITS * timeout_s)
-                elif result is not None:
-                    return result
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
 
     def _heartbeat_loop(self) -> None:
         while not self._stop.is_set():
@@ -408,8 +346,7 @@ class AutopilotClient:
                 return
             with self._cond:
                 self._counts["acks_rx"] += 1
-                self._acks[msg.command] = msg.result
-                self._cond.notify_all()
+                self._commands.on_ack(msg.command, msg.result)
 
     def _ack_is_ours(self, msg: mavlink2.MAVLink_message) -> bool:
         """ACKs addressed to our system and component, or broadcast (0; MAVLink 1 ACKs)."""
@@ -571,41 +508,12 @@ class AutopilotClient:
                 logger.exception("state listener failed")
 
     def _on_obstacle(self, msg: mavlink2.MAVLink_message, *, from_tracks_link: bool) -> None:
-        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
-        if not np.all(np.isfinite(pos)):
-            self._count("ignored_messages")
-            return
-        if msg.get_srcComponent() != self._obstacle_component:
-            self._count("obstacles_wrong_component")
-            return
         now = time.monotonic()
-        sysid = msg.get_srcSystem()
-        stamp_s = msg.time_boot_ms / 1000.0
+        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
         with self._cond:
-            t_vehicle_s = stamp_s
             st = self._state
             vehicle_now_s = None if st is None else st.newest_ms / 1000.0 + (
                 now - (st.newest_recv_monotonic_s or st.recv_monotonic_s))
-            if from_tracks_link and self._tracks_clock == "foreign":
-                if st is None or vehicle_now_s is None:
-                    self._counts["ignored_messages"] += 1
-                    return
-                last = self._last_obstacle_stamp_s.get(sysid)
-                if last is not None and stamp_s < last - TRACKER_CLOCK_STEP_S:
-                    self._clock_offsets_s.pop(sysid, None)  # the tracker restarted
-                    logger.warning("obstacle %d: tracker clock went back; offset re-learnt",
-                                   sysid)
-                self._last_obstacle_stamp_s[sysid] = stamp_s
-                offset = min(self._clock_offsets_s.get(sysid, math.inf), vehicle_now_s - stamp_s)
-                self._clock_offsets_s[sysid] = offset
-                t_vehicle_s = stamp_s + offset
-            elif vehicle_now_s is not None and t_vehicle_s > vehicle_now_s + FUTURE_TOLERANCE_S:
-                self._counts["obstacles_future"] += 1
-                return
-            if len(self._obstacles) == self._obstacles.maxlen:
-                self._counts["obstacles_dropped"] += 1
-            self._obstacles.append(ObstacleMeasurement(
-                obstacle_id=sysid, stamp_s=stamp_s, pos_nwu_m=frames.ned_to_nwu(pos),
-                recv_monotonic_s=now, t_vehicle_s=t_vehicle_s,
-                from_tracks_link=from_tracks_link))
-            self._counts["obstacles"] += 1
+            self._intake.accept(msg.get_srcSystem(), msg.get_srcComponent(),
+                                msg.time_boot_ms / 1000.0, pos, now, vehicle_now_s,
+                                from_tracks_link=from_tracks_link)

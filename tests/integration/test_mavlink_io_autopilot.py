@@ -202,31 +202,36 @@ def test_obstacles_are_separated_from_the_vehicle(rig):
         stranger.close()
 
 
-def test_tracks_link_feeds_the_same_queue_with_foreign_clock_offset():
+@pytest.fixture
+def foreign_rig():
+    """A client with a separate tracks link on the tracker's own clock; the vehicle at 20 s."""
     link = MavlinkLink("udpin:127.0.0.1:0")
     tracks = MavlinkLink("udpin:127.0.0.1:0")
     client = AutopilotClient(link, tracks_link=tracks, tracks_clock="foreign")
     ap = Endpoint(("127.0.0.1", link.local_address[1]))
     tracker = Endpoint(("127.0.0.1", tracks.local_address[1]), system=150, component=25)
-    try:
-        ap.heartbeat()
-        ap.local_position(20_000, (0, 0, -1))
-        assert client.wait_state_after(0, 2.0) is not None
-        tracker.local_position(3_000, (1.0, 1.0, -1.0))
-        assert wait_until(lambda: client.stats().obstacles == 1)
-        (m1,) = client.drain_obstacles()
-        assert m1.obstacle_id == 150 and m1.from_tracks_link and m1.stamp_s == 3.0
-        assert m1.t_vehicle_s == pytest.approx(20.0, abs=0.2)  # mapped onto the vehicle clock
-        time.sleep(0.15)  # slower than the stamps advance: the offset stays the smallest
-        tracker.local_position(3_100, (1.0, 1.0, -1.0))
-        assert wait_until(lambda: client.stats().obstacles == 2)
-        (m2,) = client.drain_obstacles()
-        assert m2.t_vehicle_s - m1.t_vehicle_s == pytest.approx(0.1, abs=1e-9)
-        assert client.stats().tracks_link.frames_rx == 2
-    finally:
-        client.close()
-        ap.close()
-        tracker.close()
+    ap.heartbeat()
+    ap.local_position(20_000, (0, 0, -1))
+    assert client.wait_state_after(0, 2.0) is not None
+    yield client, tracker
+    client.close()
+    ap.close()
+    tracker.close()
+
+
+def test_tracks_link_feeds_the_same_queue_with_foreign_clock_offset(foreign_rig):
+    client, tracker = foreign_rig
+    tracker.local_position(3_000, (1.0, 1.0, -1.0))
+    assert wait_until(lambda: client.stats().obstacles == 1)
+    (m1,) = client.drain_obstacles()
+    assert m1.obstacle_id == 150 and m1.from_tracks_link and m1.stamp_s == 3.0
+    assert m1.t_vehicle_s == pytest.approx(20.0, abs=0.2)  # mapped onto the vehicle clock
+    time.sleep(0.15)  # slower than the stamps advance: the offset stays the smallest
+    tracker.local_position(3_100, (1.0, 1.0, -1.0))
+    assert wait_until(lambda: client.stats().obstacles == 2)
+    (m2,) = client.drain_obstacles()
+    assert m2.t_vehicle_s - m1.t_vehicle_s == pytest.approx(0.1, abs=1e-9)
+    assert client.stats().tracks_link.frames_rx == 2
 
 
 def test_malformed_bytes_are_counted_and_the_link_keeps_working(rig):
@@ -579,23 +584,11 @@ def test_an_obstacle_stamped_far_in_the_future_is_refused(rig):
         obstacle.close()
 
 
-def test_foreign_clock_offset_is_relearnt_after_the_tracker_restarts():
-    link = MavlinkLink("udpin:127.0.0.1:0")
-    tracks = MavlinkLink("udpin:127.0.0.1:0")
-    client = AutopilotClient(link, tracks_link=tracks, tracks_clock="foreign")
-    ap = Endpoint(("127.0.0.1", link.local_address[1]))
-    tracker = Endpoint(("127.0.0.1", tracks.local_address[1]), system=150, component=25)
-    try:
-        ap.heartbeat()
-        ap.local_position(20_000, (0, 0, -1))
-        assert client.wait_state_after(0, 2.0) is not None
-        tracker.local_position(300_000, (1.0, 1.0, -1.0))
-        assert wait_until(lambda: client.stats().obstacles == 1)
-        tracker.local_position(200, (1.0, 1.0, -1.0))  # restarted: its clock is back at 0.2 s
-        assert wait_until(lambda: client.stats().obstacles == 2)
-        _, m2 = client.drain_obstacles()
-        assert m2.t_vehicle_s == pytest.approx(20.0, abs=0.3)  # not 300 s in the past
-    finally:
-        client.close()
-        ap.close()
-        tracker.close()
+def test_foreign_clock_offset_is_relearnt_after_the_tracker_restarts(foreign_rig):
+    client, tracker = foreign_rig
+    tracker.local_position(300_000, (1.0, 1.0, -1.0))
+    assert wait_until(lambda: client.stats().obstacles == 1)
+    tracker.local_position(200, (1.0, 1.0, -1.0))  # restarted: its clock is back at 0.2 s
+    assert wait_until(lambda: client.stats().obstacles == 2)
+    _, m2 = client.drain_obstacles()
+    assert m2.t_vehicle_s == pytest.approx(20.0, abs=0.3)  # not 300 s in the past
