@@ -21,6 +21,7 @@ from .px4 import (
     px4_mode_numbers,
 )
 from .records import ClientStats, ObstacleMeasurement, VehicleState
+from .signing import SigningKey
 from .tracks import OBSTACLE_COMPONENT, ObstacleIntake
 
 logger = logging.getLogger(__name__)
@@ -114,12 +115,18 @@ class AutopilotClient:
         self._hb_thread.start()
 
     @classmethod
-    def connect(cls, url: str, tracks_url: str | None = None, **kwargs: Any) -> AutopilotClient:
-        """Open the link(s) from URLs and build a client that owns them."""
-        link = MavlinkLink(url, name="autopilot")
+    def connect(cls, url: str, tracks_url: str | None = None, *,
+                signing: SigningKey | None = None, **kwargs: Any) -> AutopilotClient:
+        """Open the link(s) from URLs and build a client that owns them; ``signing`` signs
+        both links (the tracks link on link id 1)."""
+        link = MavlinkLink(url, name="autopilot", signing=signing)
         tracks = None
         try:
-            tracks = MavlinkLink(tracks_url, name="tracks") if tracks_url else None
+            tracks_signing = None if signing is None else dataclasses.replace(
+                signing, link_id=1, timestamp_path=None if signing.timestamp_path is None
+                else signing.timestamp_path.with_name(signing.timestamp_path.name + ".tracks"))
+            tracks = MavlinkLink(tracks_url, name="tracks",
+                                 signing=tracks_signing) if tracks_url else None
             return cls(link, tracks_link=tracks, **kwargs)
         except Exception:
             link.close()

@@ -11,7 +11,9 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from . import signing as signing_mod
 from .records import LinkStats
+from .signing import SigningClock, SigningKey
 
 logger = logging.getLogger(__name__)
 
@@ -64,8 +66,10 @@ class MavlinkLink:
     that address. Frames from any other address that claim the autopilot's system and
     component are dropped and counted (``spoofed_frames``, one warning per address). A
     reader thread parses every datagram and hands each good message to the listeners;
-    malformed bytes are counted and logged, never raised. An autopilot that comes back on
-    another address is not followed: the companion sees its state go stale and fails safe.
+    malformed bytes are counted and logged, never raised. With ``signing`` every frame sent
+    is signed and every frame received must carry a good signature (``bad_signatures``).
+    An autopilot that comes back on another address is not followed: the companion sees its
+    state go stale and fails safe.
     """
 
     def __init__(
@@ -78,6 +82,7 @@ class MavlinkLink:
         autopilot_component: int = mavlink2.MAV_COMP_ID_AUTOPILOT1,
         recv_timeout_s: float = 0.1,
         name: str | None = None,
+        signing: SigningKey | None = None,
     ) -> None:
         self.url = LinkUrl.parse(url)
         _check_id(source_system, "source_system")
@@ -101,6 +106,10 @@ class MavlinkLink:
                                          srcComponent=source_component)
         self._parser = mavlink2.MAVLink(None)
         self._parser.robust_parsing = True
+        self._clock: SigningClock | None = None
+        if signing is not None:
+            signing_mod.enable(self._encoder, self._parser, signing)
+            self._clock = SigningClock(signing)
 
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -182,6 +191,9 @@ class MavlinkLink:
             self._count("tx_no_peer")
             return False
         with self._send_lock:
+            if self._clock is not None:
+                self._encoder.signing.timestamp = self._clock.next(
+                    self._parser.signing.timestamp)
             buf = msg.pack(self._encoder)
             self._encoder.seq = (self._encoder.seq + 1) % 256
         try:
@@ -205,6 +217,8 @@ class MavlinkLink:
         if self._thread is not threading.current_thread():
             self._thread.join()
         self._sock.close()
+        if self._clock is not None:
+            self._clock.save()
         logger.info("link %s closed: %s", self.name, self.stats())
 
     def __enter__(self) -> MavlinkLink:
@@ -250,8 +264,13 @@ class MavlinkLink:
             self._parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
         for msg in msgs:
             if isinstance(msg, mavlink2.MAVLink_bad_data):
-                self._count("bad_frames")
-                self._log_bad(addr, msg.reason)
+                if msg.reason == "Invalid signature":
+                    self._count("bad_signatures")  # unsigned, wrong key, old or replayed
+                    logger.debug("link %s: frame with a bad signature from %s", self.name,
+                                 addr)
+                else:
+                    self._count("bad_frames")
+                    self._log_bad(addr, msg.reason)
                 continue
             if isinstance(msg, mavlink2.MAVLink_unknown):
                 # not in common.xml: its CRC cannot be checked, so it is not used

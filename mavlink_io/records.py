@@ -96,6 +96,7 @@ class LinkStats:
     tx_errors: int = 0
     callback_errors: int = 0
     spoofed_frames: int = 0  # claimed the pinned autopilot's ids from another address
+    bad_signatures: int = 0  # signing on: unsigned, wrong key, old or replayed timestamp
 
 
 @dataclass(frozen=True)
