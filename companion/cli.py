@@ -131,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--hold", metavar="N,E,D", help="hold point, PX4 local NED (m)")
     run.add_argument("--latency-ms", metavar="MS", dest="latency_ms_fixed",
                      help="same as --delay-ms")
+    run.add_argument("--signing-key", metavar="FILE", dest="signing_key",
+                     help="MAVLink 2 signing on both links: a passphrase file (MAVProxy and "
+                          "QGroundControl key format); unsigned frames are then refused")
     run.add_argument("--arm", action="store_true",
                      help="arm (and take off) if the vehicle is disarmed; off by default")
     _add_common(run)
@@ -198,9 +201,11 @@ def config_from_args(args: argparse.Namespace) -> CompanionConfig:
         changes["link"]["connect"] = args.connect
     if getattr(args, "tracks", None) is not None:
         changes["link"]["tracks"] = args.tracks
+    if getattr(args, "signing_key", None) is not None:
+        changes["link"]["signing_key_file"] = args.signing_key
     flag_of = {"link.connect": "--connect", "link.tracks": "--tracks",
                "obstacles.safety_radius_max_m": "--safety-radius-max",
-               "delay.latency_ms": "--delay-ms"}
+               "delay.latency_ms": "--delay-ms", "link.signing_key_file": "--signing-key"}
     try:
         cfg = cfgmod.replace(cfg, **{k: v for k, v in changes.items() if v})
         if getattr(args, "arm", False):
@@ -226,6 +231,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from companion.runner import LinkError, Runner
     from companion.safety import FlightState
     from mavlink_io.autopilot import AutopilotClient
+    from mavlink_io.signing import SigningKey
 
     _setup_logging(max(1, args.verbose))
     try:
@@ -233,8 +239,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         _usage_error("--config planner", str(exc))
     try:
+        key = SigningKey.from_file(cfg.link.signing_key_file) \
+            if cfg.link.signing_key_file else None
+    except ValueError as exc:
+        _usage_error("--signing-key", str(exc))
+    try:
         client = AutopilotClient.connect(
             cfg.link.connect, tracks_url=cfg.link.tracks, tracks_clock=cfg.link.tracks_clock,
+            signing=key,
             obstacle_sysids=range(cfg.link.obstacle_sysid_min, cfg.link.obstacle_sysid_max + 1))
     except (OSError, ValueError) as exc:
         _usage_error("--connect", str(exc))
@@ -246,8 +258,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         logger.warning("signal %d: stopping (asking the autopilot to hold)", signum)
         stop.set()
 
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a closed terminal too
+        signal.signal(sig, _on_signal)
     runner = Runner(controller, client, log)
     try:
         result = runner.run(stop)

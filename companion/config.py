@@ -51,6 +51,9 @@ class LinkConfig:
     # SET_MESSAGE_INTERVAL asked at start (0: ask nothing); what arrives is logged.
     position_rate_hz: float = 50.0
     attitude_rate_hz: float = 100.0
+    # MAVLink 2 signing on both links: a file with the passphrase (MAVProxy / QGroundControl
+    # key format) or 64 hex digits; unsigned and badly signed frames are then dropped
+    signing_key_file: str | None = None
 
 
 @dataclass(frozen=True)
@@ -166,6 +169,8 @@ def validate(cfg: CompanionConfig) -> None:
     _finite("link.heartbeat_timeout_s", lk.heartbeat_timeout_s, minimum=0.0, strict_min=True)
     if lk.cycle_clock not in CYCLE_CLOCKS:
         raise ConfigError("link.cycle_clock", f"must be one of {CYCLE_CLOCKS}")
+    if lk.signing_key_file is not None and not Path(str(lk.signing_key_file)).is_file():
+        raise ConfigError("link.signing_key_file", f"file not found: {lk.signing_key_file}")
     _finite("link.position_rate_hz", lk.position_rate_hz, minimum=0.0, maximum=1000.0)
     _finite("link.attitude_rate_hz", lk.attitude_rate_hz, minimum=0.0, maximum=1000.0)
 

@@ -34,6 +34,10 @@ from planner.model import ModelParams, predict_over_delay
 
 logger = logging.getLogger(__name__)
 
+INTEGRATOR_WINDOW_M = 0.5  # the position integrator runs only this close to the set-point
+INTEGRATOR_MAX_DT_S = 0.5  # ... and not across a gap in the cycles
+NEAR_OBSTACLE_M = 1.0  # an obstacle's predicted surface this close pauses the integrator
+
 @dataclass(frozen=True)
 class AttitudeCommand:
     """What goes to the autopilot: q (w, x, y, z) NED -> FRD and throttle 0..1."""
@@ -189,10 +193,11 @@ class Controller:
     def _integrate(self, pos_nwu_m: np.ndarray, dt_s: float, obstacle_near: bool) -> None:
         """Bounded integral action on the position error (offset-free hold)."""
         sf = self.cfg.safety
-        if sf.position_integrator_gain <= 0.0 or obstacle_near or not 0.0 < dt_s < 0.5:
+        if sf.position_integrator_gain <= 0.0 or obstacle_near \
+                or not 0.0 < dt_s < INTEGRATOR_MAX_DT_S:
             return
         err = self.target_nwu_m - pos_nwu_m
-        if np.linalg.norm(err) > 0.5:  # only near the set-point
+        if np.linalg.norm(err) > INTEGRATOR_WINDOW_M:
             return
         lim = sf.position_integrator_limit_m
         self._integ_nwu_m = np.clip(self._integ_nwu_m + sf.position_integrator_gain * err * dt_s,
@@ -290,7 +295,8 @@ class Controller:
         obs, clr, active, dist = self._obstacle_arrays(preds, pos)
         margin = self._tracking.margin_profile_m(clr.shape[1])
         clr[active] += margin
-        near = any(float(np.min(np.linalg.norm(p.pos_m - pos, axis=1) - p.clearance_m)) < 1.0
+        near = any(float(np.min(np.linalg.norm(p.pos_m - pos, axis=1) - p.clearance_m))
+                   < NEAR_OBSTACLE_M
                    for p in preds)
         self._integrate(pos, dt, near)
         x_ref = self._reference(pos)

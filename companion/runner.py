@@ -236,6 +236,8 @@ class Runner:
             self.safety.to(FlightState.STOPPED, "no autopilot heartbeat")
             if sim_finished is not None and sim_finished.is_set():
                 raise LinkError("the simulator exited before its first heartbeat")
+            if stop.is_set():
+                raise LinkError("stopped before the autopilot's first heartbeat")
             raise LinkError(f"no autopilot heartbeat within {self.cfg.link.heartbeat_timeout_s} s "
                             f"on {self.cfg.link.connect}")
         self._request_rates()
