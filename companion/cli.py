@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from companion import config as cfgmod
+from companion.campaign.cli import add_arguments as add_campaign_arguments
 from companion.config import MOTION_CLASSES, CompanionConfig, ConfigError
 
 logger = logging.getLogger(__name__)
@@ -159,6 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("log", metavar="LOG", help="flight log CSV or PX4 ULog (.ulg)")
     ident.add_argument("--out", metavar="FILE", help="write the fitted config (TOML) here")
     ident.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    add_campaign_arguments(sub.add_parser(
+        "campaign", help="fly many randomized runs of a spec; statistics against baselines"))
     return parser
 
 
@@ -315,10 +318,17 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return code
 
 
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from companion.campaign.cli import run
+
+    _setup_logging(getattr(args, "verbose", 0))
+    return run(args)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handler = {"run": _cmd_run, "demo": _cmd_demo, "plot": _cmd_plot,
-               "identify": _cmd_identify}[args.command]
+               "identify": _cmd_identify, "campaign": _cmd_campaign}[args.command]
     return handler(args)
 
 

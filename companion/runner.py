@@ -20,8 +20,7 @@ logger = logging.getLogger(__name__)
 
 _DUE_TOLERANCE_S = 0.006
 _OFFBOARD_CONFIRM_S = 3.0  # heartbeats come at 1 Hz
-_POSITION_CATCH_UP_S = 0.05  # vehicle clock: wait this long for the step's position message
-_POSITION_PATTERN_CYCLES = 3  # ... when it came with the step's stamp this many cycles running
+_STEP_COMPLETE_WAIT_S = 1.0  # vehicle clock: the longest wait for a step's last message
 
 
 class LinkError(RuntimeError):
@@ -62,7 +61,6 @@ class Runner:
         self._engaging: Future | None = None
         self._commands: ThreadPoolExecutor | None = None
         self._log_failed = False
-        self._pos_hits: list[bool] = []
         self._cycle_times_s: list[float] = []
 
     # -- helpers ---------------------------------------------------------------------------
@@ -195,16 +193,14 @@ class Runner:
                                name, rate, exc)
 
     def _next_vehicle_cycle(self, last_ms: int, stale_s: float) -> VehicleState | None:
-        """Vehicle clock (lockstep): the next state newer than last_ms, with the step's
-        position when the autopilot sends one with every step."""
+        """Vehicle clock (lockstep): the next state newer than last_ms, once the step's
+        telemetry is complete (its ATTITUDE_TARGET, the last message of a step, arrived);
+        an autopilot that sends none is taken as it comes."""
         new = self.client.wait_state_after(last_ms, stale_s, newest=True)
-        if new is None or new.time_boot_ms >= new.newest_ms:
+        if new is None or self.client.attitude_target_ms is None:
             return new
-        recent = self._pos_hits[-_POSITION_PATTERN_CYCLES:]
-        if all(recent):  # the position has come with each step: it is on its way
-            pos = self.client.wait_state_after(new.newest_ms - 1, _POSITION_CATCH_UP_S)
-            if pos is not None:
-                return pos
+        if not self.client.wait_attitude_target(new.newest_ms, _STEP_COMPLETE_WAIT_S):
+            logger.debug("no ATTITUDE_TARGET for %d ms: cycling without it", new.newest_ms)
         return self.client.latest_state() or new
 
     def _next_wall_cycle(self, due_mono_s: float, stop: threading.Event
@@ -306,8 +302,6 @@ class Runner:
                         continue
                     next_due_s = t + ts if next_due_s is None or t - next_due_s > ts \
                         else next_due_s + ts
-                    self._pos_hits.append(state.time_boot_ms >= state.newest_ms)
-                    del self._pos_hits[:-_POSITION_PATTERN_CYCLES]
                 self._cycle_times_s.append(t)
                 rec = self.ctl.step(state, meas, cycle_time_s=t,
                                     in_control=self.safety.state == FlightState.OFFBOARD)

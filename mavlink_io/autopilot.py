@@ -86,6 +86,7 @@ class AutopilotClient:
         self._armed = False
         self._landed = False
         self._thrust_target: float | None = None
+        self._target_ms: int | None = None  # stamp of the newest ATTITUDE_TARGET
         self._heartbeat_monotonic_s: float | None = None
         self._att: tuple[float, float, float] | None = None
         self._att_ms: int | None = None
@@ -190,6 +191,23 @@ class AutopilotClient:
         with self._cond:
             self._cond.wait_for(newer, timeout_s)
             return self._state if newer() else None
+
+    @property
+    def attitude_target_ms(self) -> int | None:
+        """Stamp of the newest ATTITUDE_TARGET (None before one)."""
+        with self._cond:
+            return self._target_ms
+
+    def wait_attitude_target(self, time_boot_ms: int, timeout_s: float) -> bool:
+        """Block until an ATTITUDE_TARGET stamped at least ``time_boot_ms`` arrived. PX4 and
+        the built-in simulator send it last in a step's telemetry, so in lockstep it marks
+        that the step's state is complete."""
+        def arrived() -> bool:
+            return self._target_ms is not None and self._target_ms >= time_boot_ms
+
+        with self._cond:
+            self._cond.wait_for(arrived, timeout_s)
+            return arrived()
 
     def add_state_listener(self, callback: Callable[[VehicleState], None]) -> None:
         """Call ``callback(state)`` from the reader thread for every new VehicleState."""
@@ -339,11 +357,14 @@ class AutopilotClient:
             self._on_attitude(msg)
         elif mtype == "ATTITUDE_TARGET":
             thrust = float(msg.thrust)
-            if math.isfinite(thrust) and 0.0 <= thrust <= 1.0:
-                with self._cond:
+            with self._cond:
+                if math.isfinite(thrust) and 0.0 <= thrust <= 1.0:
                     self._thrust_target = thrust
-            else:
-                self._count("ignored_messages")
+                else:
+                    self._counts["ignored_messages"] += 1
+                if self._attitude_stamp_ok(int(msg.time_boot_ms)):
+                    self._target_ms = int(msg.time_boot_ms)
+                    self._cond.notify_all()
         elif mtype == "EXTENDED_SYS_STATE":
             with self._cond:
                 self._landed = msg.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND

@@ -32,6 +32,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jitter-ms", type=float, default=0.0,
                    help="extra uniform random delay 0..X ms, both directions")
     p.add_argument("--loss", type=float, default=0.0, help="packet loss probability, both ways")
+    for direction, what in (("in", "to the simulator (setpoints, commands)"),
+                            ("out", "from the simulator (telemetry, tracks)")):
+        p.add_argument(f"--loss-{direction}", type=float, default=None,
+                       help=f"packet loss probability {what}; overrides --loss")
+        p.add_argument(f"--latency-ms-{direction}", type=float, default=None,
+                       help=f"link delay {what}; overrides --latency-ms")
+        p.add_argument(f"--jitter-ms-{direction}", type=float, default=None,
+                       help=f"extra uniform delay 0..X ms {what}; overrides --jitter-ms")
     p.add_argument("--duration", type=float, default=None,
                    help="sim seconds after OFFBOARD engagement (default: scenario's)")
     p.add_argument("--summary-json", type=Path, default=None)
@@ -58,6 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def fault_configs(args: argparse.Namespace) -> tuple[FaultConfig, FaultConfig]:
+    """(outbound, inbound) link faults: the symmetric flags, overridden per direction."""
+    out = []
+    for direction in ("out", "in"):
+        def pick(name: str, d: str = direction) -> float:
+            own = getattr(args, f"{name}_{d}")
+            return getattr(args, name) if own is None else own
+        out.append(FaultConfig(loss=pick("loss"), latency_ms=pick("latency_ms"),
+                               jitter_ms=pick("jitter_ms")))
+    return out[0], out[1]
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
@@ -75,8 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         if overrides:
             scenario = dataclasses.replace(scenario, **overrides)
         params = VehicleParams.load(args.vehicle)
-        faults = FaultConfig(loss=args.loss, latency_ms=args.latency_ms,
-                             jitter_ms=args.jitter_ms)
+        out_faults, in_faults = fault_configs(args)
         config = ServerConfig(
             bind=parse_hostport(args.bind, default_host="0.0.0.0"),
             target=parse_hostport(args.target),
@@ -84,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             lockstep=args.lockstep, seed=args.seed, duration_s=args.duration,
             telemetry_rate_hz=args.telemetry_rate_hz,
             lockstep_timeout_s=args.lockstep_timeout_s, telemetry_cut_s=args.telemetry_cut_s,
-            max_wall_s=args.max_wall_s, out_faults=faults, in_faults=faults)
+            max_wall_s=args.max_wall_s, out_faults=out_faults, in_faults=in_faults)
     except (ValueError, OSError) as exc:
         print(f"sim-bridge: error: {exc}", file=sys.stderr)
         return 2

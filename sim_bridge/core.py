@@ -62,6 +62,7 @@ class SimCore:
                       for spec in scenario.obstacles]
         self._sensor_noise = NoiseStream(np.random.SeedSequence([self.seed, 1]))
         self._mocap_noise = NoiseStream(np.random.SeedSequence([self.seed, 2]))
+        self._dropout = np.random.default_rng(np.random.SeedSequence([self.seed, 3]))
         self.log = TruthLog()
         self._log_every = max(1, int(log_every_substeps))
         self._substeps = 0
@@ -148,6 +149,19 @@ class SimCore:
         n = self._mocap_noise.take(3)
         return [x + sigma * e for x, e in zip(self.obstacles[index].pos_ned_m.tolist(), n,
                                               strict=True)]
+
+    def tracked_obstacle(self, index: int) -> list[float] | None:
+        """The tracking system's sample of an obstacle, or None when it has none: before the
+        obstacle's first detection, or dropped (``mocap_dropout``). Noise and dropout are
+        drawn for every sample, so neither setting shifts the other's random stream."""
+        meas = self.measured_obstacle(index)
+        dropped = self._dropout.random() < self.scenario.mocap_dropout
+        first = self.scenario.obstacles[index].first_detection_s
+        if first is not None:
+            st = self.scenario_time_s
+            if st is None or st + 1e-9 < first:
+                return None
+        return None if dropped else meas
 
     # ---------------------------------------------------------------- summary
     def obstacle_records(self) -> list[dict]:

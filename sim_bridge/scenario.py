@@ -42,6 +42,9 @@ class ObstacleSpec:
     ground_friction: float = 0.85  # horizontal speed kept at a bounce
     rest_speed_m_s: float = 0.3  # below this vertical speed a bounce becomes rolling
     rolling_decel_m_s2: float = 0.5
+    # Tracking sees the obstacle from this scenario time on (None: from the start); before it
+    # no position samples are sent (a late first detection, or one in flight).
+    first_detection_s: float | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.id <= 255 or self.id == 1:
@@ -54,6 +57,10 @@ class ObstacleSpec:
                 raise ValueError(f"obstacles.{name} must be finite and >= 0, got {value!r}")
         if not 0.0 <= self.restitution <= 1.0:
             raise ValueError(f"obstacles.restitution must be in [0, 1], got {self.restitution}")
+        fd = self.first_detection_s
+        if fd is not None and not (isinstance(fd, int | float) and math.isfinite(fd)
+                                   and fd >= 0.0):
+            raise ValueError(f"obstacles.first_detection_s must be finite and >= 0, got {fd!r}")
 
 
 @dataclass(frozen=True)
@@ -68,6 +75,7 @@ class Scenario:
     obstacles: tuple[ObstacleSpec, ...]
     mocap_rate_hz: float = 100.0
     mocap_noise_m: float = 0.003
+    mocap_dropout: float = 0.0  # probability that one track sample is lost (seeded)
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -75,6 +83,8 @@ class Scenario:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s!r}")
         if not (math.isfinite(self.mocap_rate_hz) and 0 < self.mocap_rate_hz <= 1000):
             raise ValueError(f"mocap_rate_hz must be in (0, 1000], got {self.mocap_rate_hz!r}")
+        if not (math.isfinite(self.mocap_dropout) and 0.0 <= self.mocap_dropout < 1.0):
+            raise ValueError(f"mocap_dropout must be in [0, 1), got {self.mocap_dropout!r}")
         ids = [o.id for o in self.obstacles]
         if len(set(ids)) != len(ids):
             raise ValueError(f"obstacles.id must be unique, got {ids}")
@@ -95,7 +105,7 @@ class Scenario:
             except TypeError as exc:
                 raise ValueError(f"obstacles[{i}]: {exc}") from exc
         known = {"name", "duration_s", "vehicle_radius_m", "vehicle", "obstacles",
-                 "mocap_rate_hz", "mocap_noise_m", "description"}
+                 "mocap_rate_hz", "mocap_noise_m", "mocap_dropout", "description"}
         unknown = set(raw) - known
         if unknown:
             raise ValueError(f"unknown scenario key(s): {sorted(unknown)}")
@@ -109,6 +119,7 @@ class Scenario:
             obstacles=tuple(obstacles),
             mocap_rate_hz=float(raw.get("mocap_rate_hz", 100.0)),
             mocap_noise_m=float(raw.get("mocap_noise_m", 0.003)),
+            mocap_dropout=float(raw.get("mocap_dropout", 0.0)),
             description=str(raw.get("description", "")),
         )
 

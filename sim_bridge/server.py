@@ -231,7 +231,9 @@ class SimServer:
                 return
             t_ms = core.time_boot_ms
             for i, enc in enumerate(self.obs_enc):
-                self._enqueue(enc.local_position(t_ms, core.measured_obstacle(i)), tracks=True)
+                sample = core.tracked_obstacle(i)
+                if sample is not None:
+                    self._enqueue(enc.local_position(t_ms, sample), tracks=True)
 
     def _substep(self) -> None:
         self.core.substep()

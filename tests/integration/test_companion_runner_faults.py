@@ -43,6 +43,7 @@ class RebootingAutopilot:
         return time.monotonic() if self.heartbeats else self.t0
 
     heartbeats = True
+    attitude_target_ms = None  # sends no ATTITUDE_TARGET
 
     def wait_state_after(self, time_boot_ms, timeout_s, *, newest=False):
         if self.i + 1 >= self.total:
