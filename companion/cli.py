@@ -115,6 +115,9 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="plan from the measured state, as if commands acted at once")
     p.add_argument("--planner", metavar="VARIANT", choices=cfgmod.VARIANTS,
                    help=f"what flies: {', '.join(cfgmod.VARIANTS)} (default: the config's, nmpc)")
+    p.add_argument("--signing-key", metavar="FILE", dest="signing_key",
+                   help="MAVLink 2 signing on both links: a passphrase file (MAVProxy and "
+                        "QGroundControl key format); unsigned frames are then refused")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
 
 
@@ -132,9 +135,6 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--hold", metavar="N,E,D", help="hold point, PX4 local NED (m)")
     run.add_argument("--latency-ms", metavar="MS", dest="latency_ms_fixed",
                      help="same as --delay-ms")
-    run.add_argument("--signing-key", metavar="FILE", dest="signing_key",
-                     help="MAVLink 2 signing on both links: a passphrase file (MAVProxy and "
-                          "QGroundControl key format); unsigned frames are then refused")
     run.add_argument("--arm", action="store_true",
                      help="arm (and take off) if the vehicle is disarmed; off by default")
     _add_common(run)

@@ -90,6 +90,7 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     from companion.flightlog import FlightLog
     from companion.runner import LinkError, Runner
     from mavlink_io.autopilot import AutopilotClient
+    from mavlink_io.signing import SigningKey
 
     t_wall = time.monotonic()
     radii = {**scenario.radii_m, **cfg.obstacles.radius_by_id}
@@ -98,7 +99,9 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
                          link={"connect": "udpin:127.0.0.1:0",
                                "cycle_clock": "wall" if realtime else "vehicle"})
     controller = Controller(cfg, planner=planner)
-    client = AutopilotClient.connect(cfg.link.connect)
+    key_file = cfg.link.signing_key_file
+    client = AutopilotClient.connect(
+        cfg.link.connect, signing=SigningKey.from_file(key_file) if key_file else None)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = Path(cfg.log_path) if cfg.log_path else out_dir / "flight.csv"
     log = FlightLog(log_path, horizon_steps=controller.pcfg.horizon_steps,
@@ -107,6 +110,8 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     cmd = [sys.executable, "-m", "sim_bridge", "--scenario", str(scenario.path),
            "--bind", str(free_udp_port()), "--target", f"127.0.0.1:{client.link.local_address[1]}",
            "--seed", str(seed), "--summary-json", str(summary_path), *sim_args]
+    if key_file:
+        cmd += ["--signing-key", str(key_file)]
     if not realtime:
         cmd.append("--lockstep")
     logger.info("starting simulator: %s", " ".join(cmd))

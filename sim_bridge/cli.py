@@ -14,6 +14,7 @@ from pathlib import Path
 from sim_bridge.link import FaultConfig, parse_hostport
 from sim_bridge.scenario import load_scenario
 from sim_bridge.server import ServerConfig, SimServer
+from sim_bridge.signing import load_secret
 from sim_bridge.vehicle import VehicleParams, preset_names
 
 logger = logging.getLogger(__name__)
@@ -49,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="HOST:PORT for obstacle tracks (default: on the autopilot link)")
     p.add_argument("--vehicle", default=None,
                    help=f"vehicle preset ({', '.join(preset_names())}) or a TOML file")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing: a passphrase file (or 64 hex digits); every frame "
+                        "out is signed and unsigned frames in are refused")
     p.add_argument("--telemetry-cut-s", type=float, default=None,
                    help="stop telemetry this many sim seconds after OFFBOARD")
     p.add_argument("--lockstep-timeout-s", type=float, default=5.0)
@@ -103,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
             lockstep=args.lockstep, seed=args.seed, duration_s=args.duration,
             telemetry_rate_hz=args.telemetry_rate_hz,
             lockstep_timeout_s=args.lockstep_timeout_s, telemetry_cut_s=args.telemetry_cut_s,
-            max_wall_s=args.max_wall_s, out_faults=out_faults, in_faults=in_faults)
+            max_wall_s=args.max_wall_s, out_faults=out_faults, in_faults=in_faults,
+            signing_secret=load_secret(args.signing_key) if args.signing_key else None)
     except (ValueError, OSError) as exc:
         print(f"sim-bridge: error: {exc}", file=sys.stderr)
         return 2

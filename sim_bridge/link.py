@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim_bridge.signing import require_signatures
+
 logger = logging.getLogger(__name__)
 
 Address = tuple[str, int]
@@ -147,14 +149,16 @@ class InboundFaults:
 class MavlinkDecoder:
     """Decodes one datagram at a time; garbage and truncated frames are counted."""
 
-    def __init__(self, stats: LinkStats) -> None:
+    def __init__(self, stats: LinkStats, secret: bytes | None = None) -> None:
         self.stats = stats
+        self._secret = secret
         self._mav = self._new()
 
-    @staticmethod
-    def _new() -> mavlink2.MAVLink:
+    def _new(self) -> mavlink2.MAVLink:
         mav = mavlink2.MAVLink(None)
         mav.robust_parsing = True
+        if self._secret is not None:
+            require_signatures(mav, self._secret)
         return mav
 
     def decode(self, data: bytes) -> list[mavlink2.MAVLink_message]:
@@ -167,7 +171,9 @@ class MavlinkDecoder:
             return msgs
         for m in parsed:
             if isinstance(m, mavlink2.MAVLink_bad_data):
-                reason = str(getattr(m, "reason", "bad_data")).split(" ")[0].lower()
+                text = str(getattr(m, "reason", "bad_data"))
+                reason = "bad_signature" if text == "Invalid signature" else \
+                    text.split(" ")[0].lower()
                 self.stats.reject(reason or "bad_data")
             else:
                 self.stats.received += 1

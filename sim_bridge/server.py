@@ -40,6 +40,7 @@ from sim_bridge.link import (
     send_datagram,
 )
 from sim_bridge.scenario import Scenario
+from sim_bridge.signing import Signer
 from sim_bridge.telemetry import AutopilotEncoder, ObstacleEncoder
 from sim_bridge.vehicle import VehicleParams
 
@@ -66,6 +67,8 @@ class ServerConfig:
     max_wall_s: float = 300.0
     out_faults: FaultConfig = field(default_factory=FaultConfig)
     in_faults: FaultConfig = field(default_factory=FaultConfig)
+    # MAVLink 2 signing: every frame out is signed, unsigned or badly signed frames in refused
+    signing_secret: bytes | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.max_wall_s) and self.max_wall_s >= 0):
@@ -95,7 +98,11 @@ class SimServer:
         self.in_faults = InboundFaults(config.in_faults, config.seed)
         self._reply_rng_queue = OutboundQueue(
             FaultConfig(loss=config.out_faults.loss), config.seed + 7919, self.stats)
-        self.decoder = MavlinkDecoder(self.stats)
+        self.decoder = MavlinkDecoder(self.stats, config.signing_secret)
+        self._signers = None if config.signing_secret is None else {
+            id(self.sock): Signer(config.signing_secret, 0)}
+        if self._signers is not None and self.tracks_sock is not None:
+            self._signers[id(self.tracks_sock)] = Signer(config.signing_secret, 1)
         self.enc = AutopilotEncoder()
         self.obs_enc = [ObstacleEncoder(o.id) for o in scenario.obstacles]
         self.peers: list[Address] = [config.target]
@@ -151,7 +158,7 @@ class SimServer:
         handshake = self.schedule.handshake_msg_id
         frames = self._last_vehicle_frames
         for sock, data, addrs in self.out.pop_due(self.core.t_us):
-            send_datagram(sock, data, addrs, self.stats)
+            self._send(sock, data, addrs)
             if sock is not self.sock or len(data) < 10 or data[5] != 1 or data[8] or data[9]:
                 continue
             mid = data[7]
@@ -162,15 +169,21 @@ class SimServer:
                 frames.pop(mid, None)
                 frames[mid] = data  # keeps the order they went out in
 
+    def _send(self, sock, data: bytes, addrs) -> None:
+        """One frame out, signed when the link has a key."""
+        if self._signers is not None:
+            data = self._signers[id(sock)].sign(data)
+        send_datagram(sock, data, addrs, self.stats)
+
     def _reply(self, data: bytes, addr: Address) -> None:
         """Command answers: sent at once (lockstep) or after the link delay (real time)."""
         if self.config.lockstep:
             if self.config.out_faults.loss > 0.0:
                 self._reply_rng_queue.push(0, self.sock, data, (addr,))
                 for sock, d, addrs in self._reply_rng_queue.pop_due(0):
-                    send_datagram(sock, d, addrs, self.stats)
+                    self._send(sock, d, addrs)
             else:
-                send_datagram(self.sock, data, (addr,), self.stats)
+                self._send(self.sock, data, (addr,))
         else:
             self.out.push(self.core.t_us, self.sock, data, (addr,))
 
@@ -359,10 +372,9 @@ class SimServer:
 
     def _repeat_last(self) -> None:
         """Re-send the heartbeat and the newest vehicle telemetry (no faults applied)."""
-        send_datagram(self.sock, self.enc.heartbeat(self.core.autopilot), tuple(self.peers),
-                      self.stats)
+        self._send(self.sock, self.enc.heartbeat(self.core.autopilot), tuple(self.peers))
         for data in list(self._last_vehicle_frames.values()):
-            send_datagram(self.sock, data, tuple(self.peers), self.stats)
+            self._send(self.sock, data, tuple(self.peers))
 
     def _wait_answer(self, wait_s: float, *, repeat: bool, any_setpoint: bool = False) -> bool:
         """Wait for the step's answer (or, with ``any_setpoint``, any setpoint at all)."""
