@@ -36,6 +36,11 @@ examples:
 frames: --hold and waypoints are PX4 local NED in metres (down is positive, so
 -1 is one metre up). Obstacles are MAVLink systems 100-199 sending
 LOCAL_POSITION_NED, on the autopilot link or on --tracks.
+
+exit codes of run: 0 stopped as asked (hold taken), 2 bad usage or config,
+3 preempted (left OFFBOARD), 4 OFFBOARD or arming refused, 5 failsafe (stale state,
+attitude or heartbeat, geofence), 6 no autopilot, 7 autopilot rebooted,
+8 internal error, 9 HOLD and LAND both refused after a stop or failsafe.
 """
 
 
@@ -231,8 +236,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     from companion.controller import Controller
     from companion.flightlog import FlightLog
-    from companion.runner import LinkError, Runner
-    from companion.safety import FlightState
+    from companion.runner import OUTCOMES, LinkError, Runner
     from mavlink_io.autopilot import AutopilotClient
     from mavlink_io.signing import SigningKey
 
@@ -268,14 +272,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         result = runner.run(stop)
     except LinkError as exc:
         logger.error("%s", exc)
-        return 1
+        return OUTCOMES["stopped"] if stop.is_set() else OUTCOMES["link_lost"]
     finally:
         if log is not None:
             log.close(runner.safety.transitions)
         controller.close()
         client.close()
-    logger.warning("stopped after %d cycles: %s", result.cycles, result.reason)
-    return 1 if result.final_state == FlightState.FAILSAFE else 0
+    logger.warning("stopped after %d cycles (%s): %s", result.cycles, result.outcome,
+                   result.reason)
+    return result.exit_code
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:

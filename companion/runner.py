@@ -23,6 +23,19 @@ _OFFBOARD_CONFIRM_S = 3.0  # heartbeats come at 1 Hz
 _STEP_COMPLETE_WAIT_S = 1.0  # vehicle clock: the longest wait for a step's last message
 
 
+# How a run ended, and the exit code `companion run` gives it (2 is a usage error).
+OUTCOMES = {
+    "stopped": 0,  # a requested stop; the autopilot took the hold (or was never commanded)
+    "preempted": 3,  # the autopilot or pilot left our OFFBOARD
+    "refused": 4,  # OFFBOARD or arming refused, or disarmed without --arm
+    "failsafe": 5,  # stale state / attitude / heartbeat, geofence: HOLD was requested
+    "link_lost": 6,  # no autopilot (heartbeat or state) to fly
+    "reboot": 7,  # the autopilot's clock went back
+    "internal_error": 8,  # an exception in the cycle: HOLD was requested
+    "hold_failed": 9,  # HOLD and LAND both refused or unanswered after a stop or failsafe
+}
+
+
 class LinkError(RuntimeError):
     """The autopilot never showed up, or refused what the loop needs."""
 
@@ -38,6 +51,11 @@ class RunResult:
     transitions: tuple = field(default_factory=tuple)
     cycle_period_ms: tuple[float, ...] = ()  # autopilot-clock time between cycles
     state_rates_hz: dict[str, float] = field(default_factory=dict)  # what the autopilot sent
+    outcome: str = "stopped"  # a key of OUTCOMES
+
+    @property
+    def exit_code(self) -> int:
+        return OUTCOMES[self.outcome]
 
 
 class Runner:
@@ -61,6 +79,7 @@ class Runner:
         self._engaging: Future | None = None
         self._commands: ThreadPoolExecutor | None = None
         self._log_failed = False
+        self._hold_failed = False
         self._cycle_times_s: list[float] = []
 
     # -- helpers ---------------------------------------------------------------------------
@@ -77,6 +96,7 @@ class Runner:
                 return
             except (CommandDenied, CommandTimeout) as exc:
                 logger.error("could not switch to %s: %s", mode, exc)
+        self._hold_failed = True
 
     def _send(self, rec: CycleRecord, state: VehicleState) -> None:
         cmd = rec.command
@@ -248,11 +268,11 @@ class Runner:
         last_ms = -1
         next_due_s: float | None = None
         due_mono = time.monotonic()
-        reason = "stopped"
+        reason, outcome = "stopped", "stopped"
         try:
             while True:
                 if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
-                    reason = "stop requested"
+                    reason, outcome = "stop requested", "stopped"
                     if hold_on_stop and self.safety.state == FlightState.OFFBOARD and not (
                             sim_finished is not None and sim_finished.is_set()):
                         self._request_failsafe_mode("stop requested")
@@ -271,7 +291,7 @@ class Runner:
                 if new is None:
                     if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
                         continue
-                    reason = f"vehicle state stale for {sf.stale_state_s} s"
+                    reason, outcome = f"vehicle state stale for {sf.stale_state_s} s", "failsafe"
                     was_flying = self.safety.state == FlightState.OFFBOARD
                     self.safety.to(FlightState.FAILSAFE, reason, last_ms)
                     self._hold_after_s = time.monotonic() - state.recv_monotonic_s
@@ -279,13 +299,14 @@ class Runner:
                         self._request_failsafe_mode(reason)
                     break
                 if self.client.reboots != reboots:
+                    outcome = "reboot"
                     reason = ("autopilot rebooted (its clock went back to "
                               f"{new.time_boot_ms} ms): stopped commanding")
                     logger.error("%s", reason)
                     break
                 unsafe = self._unsafe(new)
                 if unsafe is not None:
-                    reason = unsafe
+                    reason, outcome = unsafe, "failsafe"
                     was_flying = self.safety.state == FlightState.OFFBOARD
                     self.safety.to(FlightState.FAILSAFE, reason, new.time_boot_ms)
                     if was_flying:  # a vehicle we never commanded stays in its mode
@@ -308,7 +329,7 @@ class Runner:
                 preempted = self._preempted(state)
                 if preempted is not None:
                     self.safety.to(FlightState.PREEMPTED, preempted, state.time_boot_ms)
-                    reason = preempted
+                    reason, outcome = preempted, "preempted"
                     break
                 self._send(rec, state)
                 elapsed_ms = (time.monotonic() - started) * 1000.0
@@ -320,10 +341,10 @@ class Runner:
                 if self.safety.state == FlightState.STREAMING:
                     self._engage(state)
                     if self.safety.state == FlightState.STOPPED:
-                        reason = self.safety.transitions[-1].reason
+                        reason, outcome = self.safety.transitions[-1].reason, "refused"
                         break
         except Exception as exc:  # never a silent stop: hold, then say why
-            reason = f"internal error: {type(exc).__name__}: {exc}"
+            reason, outcome = f"internal error: {type(exc).__name__}: {exc}", "internal_error"
             logger.exception("control loop failed")
             was_flying = self.safety.state == FlightState.OFFBOARD
             self.safety.to(FlightState.FAILSAFE, reason, last_ms)
@@ -343,4 +364,5 @@ class Runner:
                          overhead_ms=tuple(self._overhead_ms),
                          hold_requested_after_s=self._hold_after_s,
                          transitions=tuple(self.safety.transitions),
-                         cycle_period_ms=periods, state_rates_hz=rates)
+                         cycle_period_ms=periods, state_rates_hz=rates,
+                         outcome="hold_failed" if self._hold_failed else outcome)

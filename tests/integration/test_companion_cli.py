@@ -7,13 +7,15 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from companion import flightlog
 from companion.safety import FlightState
 from tests.helpers import free_udp_port
 
 
-def test_sigint_asks_for_hold_and_closes_the_log(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP])
+def test_a_stop_signal_asks_for_hold_and_closes_the_log(tmp_path, sig):
     port = free_udp_port()
     log = tmp_path / "flight.csv"
     summary = tmp_path / "sim.json"
@@ -36,7 +38,7 @@ def test_sigint_asks_for_hold_and_closes_the_log(tmp_path):
                          if line.count(",") > 2]
                 offboard_rows = sum(c == str(int(FlightState.OFFBOARD)) for c in codes)
         assert offboard_rows >= 40, comp.stderr.read() if comp.poll() is not None else "slow"
-        comp.send_signal(signal.SIGINT)
+        comp.send_signal(sig)  # Ctrl-C, or the terminal closing
         _, err = comp.communicate(timeout=15)
         assert comp.returncode == 0, err
         assert "asked the autopilot for HOLD" in err

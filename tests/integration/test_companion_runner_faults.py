@@ -90,7 +90,7 @@ def test_a_reboot_stops_commanding_with_its_own_reason(shared_planner):
     cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "vehicle"})
     ap = RebootingAutopilot(reboot_after=40, total=60)
     result = Runner(Controller(cfg, planner=shared_planner), ap).run()
-    assert "rebooted" in result.reason
+    assert "rebooted" in result.reason and result.exit_code == 7
     assert result.final_state == FlightState.OFFBOARD  # it was commanding when it happened
     # nothing was sent on the new clock
     assert ap.sent and max(ap.sent) < 1000 + 50 * 40 and min(ap.sent) >= 1000
@@ -151,6 +151,7 @@ def test_an_exception_in_the_cycle_ends_with_hold_and_a_reason(shared_planner, m
     result = Runner(ctl, ap).run()
     assert result.final_state == FlightState.FAILSAFE
     assert result.reason == "internal error: RuntimeError: a bug in the cycle"
+    assert result.exit_code == 8
     assert ap.modes[-1] == "HOLD"  # asked the autopilot to hold: it was commanding
     assert len(ap.sent) == 39
 
@@ -182,5 +183,21 @@ def test_leaving_the_geofence_ends_the_flight_with_hold(shared_planner):
     ap = RebootingAutopilot(reboot_after=10_000, total=100)  # hovers 1 m up: above the fence
     result = Runner(Controller(cfg, planner=shared_planner), ap).run()
     assert result.final_state == FlightState.FAILSAFE
-    assert "geofence" in result.reason
+    assert "geofence" in result.reason and result.exit_code == 5
     assert ap.modes == []  # it was only streaming: the vehicle is left in its mode
+
+
+def test_hold_and_land_both_unanswered_is_its_own_outcome(shared_planner):
+    from mavlink_io import CommandTimeout
+
+    class Deaf(RebootingAutopilot):
+        def set_mode(self, mode, **kw):
+            if mode in ("HOLD", "LAND"):
+                raise CommandTimeout(176, 3, 0.5)
+            super().set_mode(mode, **kw)
+
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "vehicle"})
+    ap = Deaf(reboot_after=10_000, total=60)  # states run out in OFFBOARD: failsafe
+    result = Runner(Controller(cfg, planner=shared_planner), ap).run()
+    assert result.final_state == FlightState.FAILSAFE
+    assert result.outcome == "hold_failed" and result.exit_code == 9
