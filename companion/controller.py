@@ -37,6 +37,9 @@ logger = logging.getLogger(__name__)
 INTEGRATOR_WINDOW_M = 0.5  # the position integrator runs only this close to the set-point
 INTEGRATOR_MAX_DT_S = 0.5  # ... and not across a gap in the cycles
 NEAR_OBSTACLE_M = 1.0  # an obstacle's predicted surface this close pauses the integrator
+# On the vehicle clock (lockstep) the plant waits for each command: the planner gets this
+# deadline instead of its wall-clock one, so a run does not depend on the machine's load.
+LOCKSTEP_DEADLINE_MS = 10_000.0
 
 @dataclass(frozen=True)
 class AttitudeCommand:
@@ -140,6 +143,7 @@ class Controller:
         self._history = CommandHistory(keep_s=2.0 + self.pcfg.horizon_steps * self.pcfg.ts_s)
         self._tracking = TrackingError(cfg.margins, self.pcfg)
         self._observer = StateObserver(cfg.estimator, self.pcfg)
+        self._deadline_ms = None if cfg.link.cycle_clock == "wall" else LOCKSTEP_DEADLINE_MS
         # the config's model (an identified vehicle) even when the planner object is shared:
         # the model is a runtime parameter of the planner
         self._prior_model = ModelParams.from_config(planner_config(cfg)).bounded()
@@ -303,7 +307,8 @@ class Controller:
         notes: list[str] = []
         plan: Plan | None = None
         try:
-            plan = self.planner.solve(x, self.u_prev, x_ref, obs, clr, active, model=model)
+            plan = self.planner.solve(x, self.u_prev, x_ref, obs, clr, active, model=model,
+                                      deadline_ms=self._deadline_ms)
         except ValueError as exc:  # a state the planner refuses (NaN from the wire, ...)
             notes.append(f"planner refused input: {exc}")
             logger.warning("planner refused input: %s", exc)

@@ -47,7 +47,7 @@ class PlannerLike(Protocol):
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
               obs_pos_m: np.ndarray, clearance_m: np.ndarray, active: np.ndarray, *,
-              model: ModelParams | None = None) -> Plan: ...
+              model: ModelParams | None = None, deadline_ms: float | None = None) -> Plan: ...
 
     def reset(self) -> None: ...
 
@@ -76,10 +76,11 @@ class _NmpcWrapper:
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
               obs_pos_m: np.ndarray, clearance_m: np.ndarray, active: np.ndarray, *,
-              model: ModelParams | None = None) -> Plan:
+              model: ModelParams | None = None, deadline_ms: float | None = None) -> Plan:
         """The NMPC's solve on rewritten obstacles; the NMPC validates every argument."""
         obs, act = self._obstacles(obs_pos_m, active)
-        return self.nmpc.solve(x, u_prev, x_ref, obs, clearance_m, act, model=model)
+        return self.nmpc.solve(x, u_prev, x_ref, obs, clearance_m, act, model=model,
+                               deadline_ms=deadline_ms)
 
 
 class StaticObstaclePlanner(_NmpcWrapper):
@@ -177,8 +178,9 @@ class ApfPlanner:
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
               obs_pos_m: np.ndarray, clearance_m: np.ndarray, active: np.ndarray, *,
-              model: ModelParams | None = None) -> Plan:
-        """One control step; raises ValueError (naming the field) on bad input only."""
+              model: ModelParams | None = None, deadline_ms: float | None = None) -> Plan:
+        """One control step; raises ValueError (naming the field) on bad input only.
+        ``deadline_ms`` is accepted for the shared call shape; the law has no iterations."""
         t0 = time.perf_counter()
         cfg = self.cfg
         x, u_prev, x_ref, obs, clr, act = self._validate(x, u_prev, x_ref, obs_pos_m,
@@ -204,7 +206,8 @@ class ApfPlanner:
             dist = np.linalg.norm(xs[None, 1:, :3] - o[:, 1:], axis=2)
             viol = max(float(np.max(r[:, 1:] - dist)), 0.0)
         solve_ms = (time.perf_counter() - t0) * 1e3
-        status = "late" if solve_ms > cfg.deadline_ms else "ok"
+        status = "late" if solve_ms > (cfg.deadline_ms if deadline_ms is None
+                                       else deadline_ms) else "ok"
         self.stats["solves"] += 1
         self.stats[status] += 1
         for a in (us, xs):

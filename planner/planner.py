@@ -103,12 +103,14 @@ class Planner:
     # ------------------------------------------------------------------ public
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
               obs_pos_m: np.ndarray, clearance_m: np.ndarray, active: np.ndarray, *,
-              model: ModelParams | None = None) -> Plan:
+              model: ModelParams | None = None, deadline_ms: float | None = None) -> Plan:
         """One control step. Raises ValueError (naming the field) on bad input only.
 
         ``model``: identified model parameters (None: the config's). They are clipped into
         the stable box of planner.model before use, so no estimate can destabilise the
-        prediction; the plan's x_traj is predicted with them.
+        prediction; the plan's x_traj is predicted with them. ``deadline_ms`` overrides the
+        config's for this call (a lockstep simulation, where the plant waits, passes a long
+        one so that no result depends on how busy the machine is).
         """
         t0 = time.perf_counter()
         x, u_prev, x_ref, obs, clr, act = self._validate(x, u_prev, x_ref, obs_pos_m,
@@ -121,7 +123,7 @@ class Planner:
         c, r, a = self.problem.pack_obstacles(obs, clr, act)
         p = self.problem.pack(x, u_prev, x_ref, c, r, a, model)
         guess = self._guess(x, u_prev)
-        deadline = self.cfg.deadline_ms
+        deadline = self.cfg.deadline_ms if deadline_ms is None else deadline_ms
         res: BackendResult | None = None
         status = ""
         used = self.backends[0].name
