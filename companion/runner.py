@@ -21,6 +21,7 @@ logger = logging.getLogger(__name__)
 _DUE_TOLERANCE_S = 0.006
 _OFFBOARD_CONFIRM_S = 3.0  # heartbeats come at 1 Hz
 _STEP_COMPLETE_WAIT_S = 1.0  # vehicle clock: the longest wait for a step's last message
+_POSITION_PATTERN_STEPS = 10  # ... and the steps over which "position with every step" is told
 
 
 # How a run ended, and the exit code `companion run` gives it (2 is a usage error).
@@ -80,6 +81,7 @@ class Runner:
         self._commands: ThreadPoolExecutor | None = None
         self._log_failed = False
         self._hold_failed = False
+        self._pos_hits: list[bool] = []
         self._cycle_times_s: list[float] = []
 
     # -- helpers ---------------------------------------------------------------------------
@@ -213,15 +215,26 @@ class Runner:
                                name, rate, exc)
 
     def _next_vehicle_cycle(self, last_ms: int, stale_s: float) -> VehicleState | None:
-        """Vehicle clock (lockstep): the next state newer than last_ms, once the step's
-        telemetry is complete (its ATTITUDE_TARGET, the last message of a step, arrived);
-        an autopilot that sends none is taken as it comes."""
-        new = self.client.wait_state_after(last_ms, stale_s, newest=True)
-        if new is None or self.client.attitude_target_ms is None:
-            return new
-        if not self.client.wait_attitude_target(new.newest_ms, _STEP_COMPLETE_WAIT_S):
-            logger.debug("no ATTITUDE_TARGET for %d ms: cycling without it", new.newest_ms)
-        return self.client.latest_state() or new
+        """Vehicle clock (lockstep): the next step's state, once the step's telemetry is
+        complete (its ATTITUDE_TARGET, the last message of a step, arrived; an autopilot
+        that sends none is taken as it comes). When the position comes with every step, a
+        step whose position was lost is skipped, as the simulator skips waiting for it."""
+        deadline = time.monotonic() + stale_s
+        while True:
+            new = self.client.wait_state_after(last_ms, max(0.0, deadline - time.monotonic()),
+                                               newest=True)
+            if new is None or self.client.attitude_target_ms is None:
+                return new
+            if not self.client.wait_attitude_target(new.newest_ms, _STEP_COMPLETE_WAIT_S):
+                logger.debug("no ATTITUDE_TARGET for %d ms: cycling without it", new.newest_ms)
+            new = self.client.latest_state() or new
+            has_position = new.time_boot_ms >= new.newest_ms
+            self._pos_hits.append(has_position)
+            del self._pos_hits[:-_POSITION_PATTERN_STEPS]
+            per_step = sum(self._pos_hits) >= 0.7 * _POSITION_PATTERN_STEPS
+            if has_position or not per_step:
+                return new
+            last_ms = new.newest_ms  # this step's position was lost: wait for the next
 
     def _next_wall_cycle(self, due_mono_s: float, stop: threading.Event
                          ) -> tuple[VehicleState | None, float]:
