@@ -80,7 +80,7 @@ def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
         ax.grid(True)
     axes[0].legend(fontsize=7)
     fig.suptitle(f"paths {title}")
-    written.append(_save(fig, out_dir / "paths.png"))
+    written.append(save_figure(fig, out_dir / "paths.png"))
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for k in slots:
@@ -93,14 +93,14 @@ def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
     ax.set_ylabel("distance (m)")
     ax.grid(True)
     ax.legend(fontsize=8)
-    written.append(_save(fig, out_dir / "distances.png"))
+    written.append(save_figure(fig, out_dir / "distances.png"))
 
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(t, data["solve_ms"], ".-", lw=1)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("solve time (ms)")
     ax.grid(True)
-    written.append(_save(fig, out_dir / "solve_time.png"))
+    written.append(save_figure(fig, out_dir / "solve_time.png"))
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for k in slots:
@@ -112,7 +112,7 @@ def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
     ax.grid(True)
     if slots:
         ax.legend(fontsize=7)
-    written.append(_save(fig, out_dir / "e_traj.png"))
+    written.append(save_figure(fig, out_dir / "e_traj.png"))
     written.append(_attitude_figure(plt, data, t, out_dir))
     return written
 
@@ -142,14 +142,15 @@ def _attitude_figure(plt: Any, data: np.ndarray, t: np.ndarray, out_dir: Path) -
     ax.set_xlabel("time (s)")
     ax.grid(True)
     ax.legend(fontsize=7, loc="upper right")
-    return _save(fig, out_dir / "attitude.png")
+    return save_figure(fig, out_dir / "attitude.png")
 
 
-def _save(fig: object, path: Path) -> Path:
+def save_figure(fig: object, path: Path, dpi: int = 110) -> Path:
+    """Lay out, write and close a figure; its path."""
     import matplotlib.pyplot as plt
 
     fig.tight_layout()  # type: ignore[attr-defined]
-    fig.savefig(path, dpi=110)  # type: ignore[attr-defined]
+    fig.savefig(path, dpi=dpi)  # type: ignore[attr-defined]
     plt.close(fig)  # type: ignore[arg-type]
     logger.info("wrote %s", path)
     return path

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from companion.campaign.summary import TTA_EDGES_S, wilson
+from companion.plots import save_figure
 
 logger = logging.getLogger(__name__)
 
@@ -42,10 +43,7 @@ def margin_distribution(rows: Sequence[dict[str, Any]], variants: Sequence[str],
     ax.set_ylabel("runs")
     ax.set_title("Closest approach per run")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def rate_vs_tta(rows: Sequence[dict[str, Any]], variants: Sequence[str], path: Path) -> Path:
@@ -74,10 +72,7 @@ def rate_vs_tta(rows: Sequence[dict[str, Any]], variants: Sequence[str], path: P
     ax.set_ylim(-0.02, 1.02)
     ax.set_title("Violation rate against time to arrival (95% Wilson)")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def worst_paths(runs: Sequence[tuple[dict[str, Any], Path]], path: Path) -> Path | None:
@@ -116,7 +111,5 @@ def worst_paths(runs: Sequence[tuple[dict[str, Any], Path]], path: Path) -> Path
         dist.set_ylim(0, 3)
         dist.set_xlabel("sim time (s)")
         dist.set_ylabel("distance (m); r_obs dashed")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
     return path
