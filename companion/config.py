@@ -75,6 +75,8 @@ class ObstacleConfig:
     # calibrated k per class), capped; false: r_obs + r_s only
     uncertainty_margins: bool = True
     uncertainty_margin_max_m: float = 0.4
+    # tracks kept at once; when full, a new id nearer the vehicle replaces the farthest
+    max_tracks: int = 32
 
 
 @dataclass(frozen=True)
@@ -199,6 +201,9 @@ def validate(cfg: CompanionConfig) -> None:
         raise ConfigError("obstacles.uncertainty_margins", "must be true or false")
     _finite("obstacles.uncertainty_margin_max_m", ob.uncertainty_margin_max_m, minimum=0.0,
             maximum=2.0)
+    if isinstance(ob.max_tracks, bool) or not isinstance(ob.max_tracks, int) \
+            or not 1 <= ob.max_tracks <= 256:
+        raise ConfigError("obstacles.max_tracks", "must be an integer in 1..256")
 
     th = cfg.thrust
     if th.curve not in THRUST_CURVES:

@@ -89,6 +89,7 @@ def _tracker_config(cfg: CompanionConfig, pcfg: PlannerConfig) -> TrackerConfig:
         safety_radius_max_m=ob.safety_radius_max_m,
         track_timeout_s=ob.track_timeout_s,
         cov_margin_max_m=ob.uncertainty_margin_max_m,
+        max_tracks=ob.max_tracks,
         **({} if ob.uncertainty_margins else
            {"cov_inflation_k_sigma_by_class": dict.fromkeys(MOTION_CLASSES, 0.0)}),
     )
@@ -265,8 +266,10 @@ class Controller:
         state_time_s = state.time_boot_ms / 1000.0
         time_s = state_time_s if cycle_time_s is None else max(cycle_time_s, state_time_s)
         t0 = time.perf_counter()
-        rejected = self.ingest(measurements)
         pos_meas = np.asarray(state.pos_nwu_m, dtype=float)
+        if _finite(pos_meas):
+            self.tracker.set_focus(pos_meas)  # a full tracker keeps the nearest tracks
+        rejected = self.ingest(measurements)
         vel = np.asarray(state.vel_nwu_m_s, dtype=float)
         phi_w, theta_w = world_tilt_from_attitude(state.roll_rad, state.pitch_rad, state.yaw_rad)
         x_meas = np.concatenate([pos_meas, vel, [phi_w, theta_w]])

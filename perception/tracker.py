@@ -37,8 +37,29 @@ class Tracker:
         self._expired = 0
         self._onsets = 0
         self._created = 0
+        self._evicted = 0
+        self._focus: np.ndarray | None = None
 
     # ------------------------------------------------------------------ step methods
+
+    def set_focus(self, pos_m: np.ndarray | None) -> None:
+        """The point tracks threaten (the vehicle); when the tracker is full, a new track
+        nearer to it than the farthest track takes that one's place. None: first come."""
+        self._focus = None if pos_m is None else np.asarray(pos_m, dtype=float).copy()
+
+    def _make_room(self, pos: np.ndarray) -> bool:
+        """Drop the track farthest from the focus if the new sample is nearer to it."""
+        if self._focus is None or not self._tracks:
+            return False
+        dist = {k: float(np.linalg.norm(tr.x_cv[:3] - self._focus))
+                for k, tr in self._tracks.items()}
+        far = max(dist, key=dist.__getitem__)
+        if float(np.linalg.norm(pos - self._focus)) >= dist[far]:
+            return False
+        logger.debug("track %d dropped for a nearer one (%.1f m away)", far, dist[far])
+        del self._tracks[far]
+        self._evicted += 1
+        return True
 
     def update(self, meas: Measurement) -> UpdateResult:
         """Fuse one measurement; returns whether it was accepted and why not."""
@@ -60,7 +81,7 @@ class Tracker:
                 self._expired += 1
                 track = None
         if track is None:
-            if len(self._tracks) >= self.config.max_tracks:
+            if len(self._tracks) >= self.config.max_tracks and not self._make_room(pos):
                 return self._reject("too_many_tracks", meas)
             self._tracks[oid] = Track(oid, t_s, np.array(pos, dtype=float), self._cache)
             self._created += 1

@@ -248,3 +248,18 @@ def test_no_input_crashes_the_tracker(samples, t_pred):
         assert np.isfinite(p.pos_m).all() and np.isfinite(p.pos_cov_m2).all()
         assert np.isfinite(p.clearance_m).all()
     assert sum(trk.stats.rejected.values()) + trk.stats.accepted == len(samples)
+
+
+def test_a_full_tracker_keeps_the_tracks_nearest_the_vehicle():
+    tr = Tracker(TrackerConfig(max_tracks=3))
+    tr.set_focus(np.zeros(3))
+    for i in range(3):  # junk far away fills the tracker first
+        assert tr.update(Measurement(obstacle_id=150 + i, t_s=0.0,
+                                     pos_m=np.array([20.0 + i, 0.0, 1.0]))).accepted
+    far = tr.update(Measurement(obstacle_id=160, t_s=0.01, pos_m=np.array([40.0, 0.0, 1.0])))
+    assert not far.accepted and far.reason == "too_many_tracks"
+    near = tr.update(Measurement(obstacle_id=100, t_s=0.01, pos_m=np.array([2.0, 0.0, 1.0])))
+    assert near.accepted and 100 in tr.track_ids and 152 not in tr.track_ids
+    tr.set_focus(None)  # without a focus: first come, first served
+    assert not tr.update(Measurement(obstacle_id=101, t_s=0.02,
+                                     pos_m=np.array([1.0, 0.0, 1.0]))).accepted
