@@ -26,6 +26,7 @@ from companion.config import MOTION_CLASSES, THRUST_CURVES, CompanionConfig
 from companion.delay import CommandHistory, StateObserver, TrackingError
 from companion.identification import OnlineIdentifier
 from mavlink_io import frames
+from mavlink_io.ratelimit import RateLimitedLog
 from mavlink_io.records import ObstacleMeasurement, VehicleState
 from perception import Measurement, ObstaclePrediction, Tracker, TrackerConfig
 from planner import Plan, Planner, PlannerConfig
@@ -144,6 +145,7 @@ class Controller:
         self._history = CommandHistory(keep_s=2.0 + self.pcfg.horizon_steps * self.pcfg.ts_s)
         self._tracking = TrackingError(cfg.margins, self.pcfg)
         self._observer = StateObserver(cfg.estimator, self.pcfg)
+        self._warn = RateLimitedLog(logger)
         self._deadline_ms = None if cfg.link.cycle_clock == "wall" else LOCKSTEP_DEADLINE_MS
         # the config's model (an identified vehicle) even when the planner object is shared:
         # the model is a runtime parameter of the planner
@@ -232,8 +234,8 @@ class Controller:
         ranked = sorted(preds, key=lambda p: float(np.min(
             np.linalg.norm(p.pos_m - pos_nwu_m, axis=1) - p.clearance_m)))
         if len(ranked) > slots:
-            logger.warning("%d tracks for %d planner slots: the farthest are ignored",
-                           len(ranked), slots)
+            self._warn.warning("slots", "%d tracks for %d planner slots: the farthest are "
+                               "ignored", len(ranked), slots)
         for k, p in enumerate(ranked[:slots]):
             obs[k], clr[k], active[k] = p.pos_m, p.clearance_m, True
         return obs, clr, active, dist
@@ -314,7 +316,7 @@ class Controller:
                                       deadline_ms=self._deadline_ms)
         except ValueError as exc:  # a state the planner refuses (NaN from the wire, ...)
             notes.append(f"planner refused input: {exc}")
-            logger.warning("planner refused input: %s", exc)
+            self._warn.warning("refused", "planner refused input: %s", exc)
         ok = plan is not None and plan.ok
         self._nonok = 0 if ok else self._nonok + 1
         hover = plan is None or self._nonok >= self.cfg.safety.max_nonok_plans

@@ -20,6 +20,7 @@ from .px4 import (
     px4_mode_name,
     px4_mode_numbers,
 )
+from .ratelimit import RateLimitedLog
 from .records import ClientStats, ObstacleMeasurement, VehicleState
 from .signing import SigningKey
 from .tracks import OBSTACLE_COMPONENT, ObstacleIntake
@@ -91,6 +92,7 @@ class AutopilotClient:
         self._att: tuple[float, float, float] | None = None
         self._att_ms: int | None = None
         self._rate_stamps: dict[str, tuple[int, int, int]] = {}
+        self._warn = RateLimitedLog(logger)
         self._have_att_quat = False
         self._state: VehicleState | None = None
         self._counts = {k: 0 for k in ClientStats.__dataclass_fields__
@@ -497,8 +499,8 @@ class AutopilotClient:
             return
         if np.max(np.abs(pos)) > MAX_ABS_POSITION_M or np.max(np.abs(vel)) > MAX_ABS_SPEED_M_S:
             self._count("implausible_states")
-            logger.warning("LOCAL_POSITION_NED refused: position %s m / velocity %s m/s out of "
-                           "range", pos.tolist(), vel.tolist())
+            self._warn.warning("absurd", "LOCAL_POSITION_NED refused: position %s m / "
+                               "velocity %s m/s out of range", pos.tolist(), vel.tolist())
             return
         now = time.monotonic()
         stamp = int(msg.time_boot_ms)
@@ -508,8 +510,9 @@ class AutopilotClient:
                 elapsed_ms = 1000.0 * (now - last.recv_monotonic_s)
                 if stamp - last.time_boot_ms > elapsed_ms + 1000.0 * MAX_STAMP_LEAP_S:
                     self._counts["implausible_states"] += 1
-                    logger.warning("LOCAL_POSITION_NED refused: stamp %d ms leaps %.0f s "
-                                   "ahead", stamp, (stamp - last.time_boot_ms) / 1000.0)
+                    self._warn.warning("leap", "LOCAL_POSITION_NED refused: stamp %d ms "
+                                       "leaps %.0f s ahead", stamp,
+                                       (stamp - last.time_boot_ms) / 1000.0)
                     return
                 if stamp < last.time_boot_ms - REBOOT_STEP_BACK_MS:
                     self._counts["autopilot_reboots"] += 1
