@@ -4,6 +4,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from companion import config as cfgmod
 from companion.config import CompanionConfig
@@ -26,6 +27,7 @@ class RebootingAutopilot:
         self.modes: list[str] = []
         self.ack_delay_s = ack_delay_s
         self.t0 = time.monotonic()
+        self.commands: list[tuple[tuple[float, ...], float]] = []
 
     def _state(self, i: int) -> VehicleState:
         k = i if i < self.reboot_after else i - self.reboot_after
@@ -70,6 +72,7 @@ class RebootingAutopilot:
     def send_attitude_target(self, time_boot_ms, q, thrust):
         self.sent.append(int(time_boot_ms))
         self.sent_at.append(time.monotonic())
+        self.commands.append((tuple(q), float(thrust)))
         return True
 
     def set_mode(self, mode, **kw):
@@ -201,3 +204,30 @@ def test_hold_and_land_both_unanswered_is_its_own_outcome(shared_planner):
     result = Runner(Controller(cfg, planner=shared_planner), ap).run()
     assert result.final_state == FlightState.FAILSAFE
     assert result.outcome == "hold_failed" and result.exit_code == 9
+
+
+def test_a_command_the_gate_flags_is_never_sent(shared_planner, monkeypatch):
+    """One cycle computes an out-of-box command: the runner sends level hover instead."""
+    import dataclasses
+
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "vehicle"})
+    ap = RebootingAutopilot(reboot_after=10_000, total=60)
+    ctl = Controller(cfg, planner=shared_planner)
+    real_step = ctl.step
+    calls = []
+
+    def step(*a, **kw):
+        rec = real_step(*a, **kw)
+        calls.append(1)
+        if len(calls) == 30:  # a bug upstream: thrust past full, tilt past the box
+            bad = dataclasses.replace(rec.command, thrust_norm=1.5, q_wxyz=(0.9, 0.3, 0, 0))
+            return dataclasses.replace(rec, command=bad, u_world=np.array([20.0, 0.9, 0.0]))
+        return rec
+
+    monkeypatch.setattr(ctl, "step", step)
+    Runner(ctl, ap).run()
+    assert len(ap.commands) >= 55
+    for q, thrust in ap.commands:
+        assert 0.0 <= thrust <= 1.0 and abs(np.linalg.norm(q) - 1.0) < 1e-3
+    q30, thrust30 = ap.commands[29]
+    assert q30 == pytest.approx((1.0, 0.0, 0.0, 0.0)) and thrust30 == pytest.approx(0.5, abs=0.05)

@@ -38,3 +38,18 @@ def test_bad_commands_are_named(q, thrust, u, why):
 
 def test_good_command_passes():
     assert command_problem(Q_LEVEL, 0.5, np.array([9.81, 0.1, -0.2]), U_MIN, U_MAX) is None
+
+
+@pytest.mark.parametrize(("q", "thrust", "u", "bad"), [
+    ((1.002, 0, 0, 0), 0.5, [9.81, 0, 0], True),  # just past the unit-norm tolerance
+    ((0.998, 0, 0, 0), 0.5, [9.81, 0, 0], True),
+    ((1.0009, 0, 0, 0), 0.5, [9.81, 0, 0], False),  # just inside it
+    (Q_LEVEL, 1.01, [9.81, 0, 0], True),  # just past full throttle
+    (Q_LEVEL, -0.01, [9.81, 0, 0], True),  # negative throttle
+    (Q_LEVEL, 1.0, [9.81, 0, 0], False),
+    (Q_LEVEL, 0.0, [9.81, 0, 0], False),
+    (Q_LEVEL, 0.5, [13.5 + 1e-4, 0, 0], True),  # just outside the input box
+    (Q_LEVEL, 0.5, [9.81, -0.35 - 1e-4, 0], True),
+])
+def test_the_gate_at_its_limits(q, thrust, u, bad):
+    assert (command_problem(q, thrust, np.array(u), U_MIN, U_MAX) is not None) == bad
