@@ -19,10 +19,10 @@ def _fly(name, tmp_path, planner, **kw):
 @pytest.mark.parametrize("name", ["static", "projectile", "pedestrian", "bounce", "multiple"])
 def test_scenario_flown_without_collision(name, tmp_path, shared_planner):
     s = _fly(name, tmp_path, shared_planner)
-    assert s["collisions"] == 0, s
+    assert s["collisions"] == 0 and s["radius_violations"] == 0, s["obstacles"]
     assert s["obstacles"], "the scenario has obstacles and the simulator reports them"
     for o in s["obstacles"]:
-        assert o["min_distance_m"] >= 0.95 * o["r_obs_m"], o
+        assert o["min_distance_m"] >= o["r_obs_m"], o
     assert s["solve_ms"]["median"] is not None
     log = flightlog.load(s["log"])
     offboard = log["safety_state"] == int(FlightState.OFFBOARD)
@@ -126,3 +126,18 @@ def test_a_simulator_that_cannot_start_is_a_clear_error(tmp_path, shared_planner
     with pytest.raises(DemoError, match="exited before its first heartbeat") as exc:
         _fly("hover", tmp_path, shared_planner, sim_args=("--vehicle", str(bad)))
     assert "hover_throttle" in str(exc.value)  # the simulator's own reason is passed on
+
+
+def test_a_static_obstacle_on_the_path_to_a_waypoint_is_flown_around(tmp_path, shared_planner):
+    """The straight line from the hover point to the waypoint runs through the obstacle."""
+    from companion import config as cfgmod
+
+    scen = load_scenario(str(Path(__file__).parent.parent / "data" / "static_on_path.toml"))
+    cfg = cfgmod.replace(CompanionConfig(), mission={
+        "waypoints_ned_m": ((0.0, 0.0, -1.0), (2.5, 0.0, -1.0)), "waypoint_acceptance_m": 0.2})
+    s = fly(scen, cfg, out_dir=tmp_path / "on_path", planner=shared_planner)
+    (o,) = s["obstacles"]
+    assert s["collisions"] == 0 and o["radius_violations"] == 0, o
+    assert o["min_distance_m"] >= o["r_obs_m"], o
+    log = flightlog.load(s["log"])
+    assert log["pos_n_m"].max() > 2.0, "it got past the obstacle towards the waypoint"
