@@ -20,8 +20,12 @@ def test_telemetry_loss_stops_commanding_and_asks_for_hold(tmp_path, shared_plan
     assert s["end"].startswith("vehicle state stale")
     assert s["hold_requested_after_s"] is not None
     assert s["hold_requested_after_s"] <= 0.5
-    # the simulator received the request while it still listened
-    assert s["sim"]["final_mode"] in ("AUTO.LOITER", "AUTO.LAND"), s["sim"]["final_mode"]
+    # the simulator received the request while it still listened: the hold was ours, not its
+    # own offboard-loss failsafe
+    events = s["sim"]["events"]
+    assert any("-> AUTO.LOITER (commanded)" in e for e in events), events
+    first_hold = next(e for e in events if "-> AUTO.LOITER" in e)
+    assert "(commanded)" in first_hold, events
 
 
 
