@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from abc import ABC, abstractmethod
 from collections import Counter
 from dataclasses import dataclass, fields
 from typing import Protocol
@@ -52,7 +53,7 @@ class PlannerLike(Protocol):
     def reset(self) -> None: ...
 
 
-class _NmpcWrapper:
+class _NmpcWrapper(ABC):
     """The wrapped NMPC with its obstacle arguments rewritten before every solve."""
 
     def __init__(self, nmpc: PlannerLike) -> None:
@@ -70,9 +71,10 @@ class _NmpcWrapper:
     def reset(self) -> None:
         self.nmpc.reset()
 
+    @abstractmethod
     def _obstacles(self, obs_pos_m: np.ndarray, active: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError
+        """The obstacle positions and active flags the wrapped NMPC sees."""
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
               obs_pos_m: np.ndarray, clearance_m: np.ndarray, active: np.ndarray, *,
