@@ -80,6 +80,14 @@ class ThrustMap:
 # learn a 0.62 vehicle from 0.5 in the 1.2 s of streaming before OFFBOARD, slow enough that
 # a few wrong samples cannot drop the vehicle.
 HOVER_RATE_MAX_PER_S = 0.15
+# What a sample must look like to teach the hover throttle (both estimators):
+LEVEL_VZ_MAX_M_S = 0.15  # the autopilot's own hover: nearly no climb or sink ...
+LEVEL_TILT_COS_MIN = 0.97  # ... and nearly level (14 deg)
+FLYING_TILT_COS_MIN = 0.8  # in our OFFBOARD: tilted at most 37 deg
+MIN_THRUST_M_S2 = 1.0  # a commanded thrust below this says nothing about hover
+SAMPLE_DT_S = (1e-3, 0.5)  # the time between two samples, exclusive bounds
+AUTOPILOT_THROTTLE_TAU_S = 0.3  # low-pass of the autopilot's own throttle
+THRUST_RATIO_BOUNDS = (0.5, 2.0)  # produced / commanded thrust, clamped
 
 
 class HoverThrottleEstimator:
@@ -112,12 +120,13 @@ class HoverThrottleEstimator:
         """
         prev_t = self._prev[0] if self._prev is not None else None
         self._prev = (time_s, vz_m_s)
-        if prev_t is None or abs(vz_m_s) > 0.15 or tilt_cos < 0.97 or not 0.0 < throttle < 1.0:
+        if prev_t is None or abs(vz_m_s) > LEVEL_VZ_MAX_M_S or tilt_cos < LEVEL_TILT_COS_MIN \
+                or not 0.0 < throttle < 1.0:
             return self.hover_throttle
         dt = time_s - prev_t
-        if not 1e-3 < dt < 0.5:
+        if not SAMPLE_DT_S[0] < dt < SAMPLE_DT_S[1]:
             return self.hover_throttle
-        alpha = dt / (0.3 + dt)
+        alpha = dt / (AUTOPILOT_THROTTLE_TAU_S + dt)
         return self._move(alpha * (throttle - self.hover_throttle), dt)
 
     def _move(self, step: float, dt: float) -> float:
@@ -131,14 +140,16 @@ class HoverThrottleEstimator:
                commanded_thrust_m_s2: float | None) -> float:
         """Feed one vehicle state and the thrust in force since the previous one."""
         prev, self._prev = self._prev, (time_s, vz_m_s)
-        if prev is None or commanded_thrust_m_s2 is None or commanded_thrust_m_s2 < 1.0:
+        if prev is None or commanded_thrust_m_s2 is None \
+                or commanded_thrust_m_s2 < MIN_THRUST_M_S2:
             return self.hover_throttle
         dt = time_s - prev[0]
-        if not 1e-3 < dt < 0.5 or tilt_cos < 0.8:
+        if not SAMPLE_DT_S[0] < dt < SAMPLE_DT_S[1] or tilt_cos < FLYING_TILT_COS_MIN:
             return self.hover_throttle
         accel_z = (vz_m_s - prev[1]) / dt
         produced = (accel_z + self._g + self._az * vz_m_s) / tilt_cos
-        ratio = min(2.0, max(0.5, produced / commanded_thrust_m_s2))
+        ratio = min(THRUST_RATIO_BOUNDS[1], max(THRUST_RATIO_BOUNDS[0],
+                                                produced / commanded_thrust_m_s2))
         # produced / commanded = (h_est / h_true)^p, so h_true = h_est / ratio^(1/p).
         target = self.hover_throttle / ratio ** (1.0 / self._exponent)
         alpha = dt / (self._tau + dt)

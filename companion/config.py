@@ -17,6 +17,7 @@ from typing import Any
 
 from companion.delay import DelayConfig, EstimatorConfig, MarginConfig
 from companion.identification import IdentificationConfig
+from mavlink_io.plausible import MAX_ACCEL_M_S2
 from planner.baselines import VARIANTS
 
 MOTION_CLASSES = ("static", "linear", "projectile")
@@ -107,6 +108,8 @@ class SafetyConfig:
     # the vehicle outside this box (PX4 local NED, m): failsafe
     geofence_min_ned_m: tuple[float, float, float] = (-50.0, -50.0, -30.0)
     geofence_max_ned_m: tuple[float, float, float] = (50.0, 50.0, 1.0)
+    # a state further from the last than this acceleration allows is refused (a jump)
+    max_acceleration_m_s2: float = MAX_ACCEL_M_S2
 
 
 @dataclass(frozen=True)
@@ -224,6 +227,8 @@ def validate(cfg: CompanionConfig) -> None:
     _finite("safety.position_integrator_gain", sf.position_integrator_gain, minimum=0.0)
     _finite("safety.position_integrator_limit_m", sf.position_integrator_limit_m, minimum=0.0)
     _finite("safety.stale_heartbeat_s", sf.stale_heartbeat_s, minimum=1.5, maximum=30.0)
+    _finite("safety.max_acceleration_m_s2", sf.max_acceleration_m_s2, minimum=5.0,
+            maximum=200.0)
     lo = _point("safety.geofence_min_ned_m", sf.geofence_min_ned_m)
     hi = _point("safety.geofence_max_ned_m", sf.geofence_max_ned_m)
     if not all(a < b for a, b in zip(lo, hi, strict=True)):

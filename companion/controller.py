@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import threading
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -124,6 +125,9 @@ class Controller:
         self.pcfg = planner.cfg if planner is not None else planner_config(cfg)
         self.planner = build_planner(cfg.variant, self.pcfg, shared=planner)
         self.tracker = Tracker(_tracker_config(cfg, self.pcfg))
+        # ingest may run on another thread (the runner's, on the wall clock): the tracker is
+        # touched only under this lock
+        self._tracker_lock = threading.Lock()
         g = self.pcfg.gravity_m_s2
         th = cfg.thrust
         self._hover = HoverThrottleEstimator(
@@ -215,12 +219,14 @@ class Controller:
     def ingest(self, measurements: Iterable[ObstacleMeasurement]) -> int:
         """Feed obstacle measurements to the tracker; returns how many were refused."""
         rejected = 0
-        for m in measurements:
-            res = self.tracker.update(Measurement(obstacle_id=m.obstacle_id, t_s=m.t_vehicle_s,
-                                                  pos_m=np.asarray(m.pos_nwu_m, dtype=float)))
-            if not res.accepted:
-                rejected += 1
-                logger.debug("obstacle %d sample refused: %s", m.obstacle_id, res.reason)
+        with self._tracker_lock:
+            for m in measurements:
+                res = self.tracker.update(Measurement(
+                    obstacle_id=m.obstacle_id, t_s=m.t_vehicle_s,
+                    pos_m=np.asarray(m.pos_nwu_m, dtype=float)))
+                if not res.accepted:
+                    rejected += 1
+                    logger.debug("obstacle %d sample refused: %s", m.obstacle_id, res.reason)
         return rejected
 
     def _obstacle_arrays(self, preds: Sequence[ObstaclePrediction], pos_nwu_m: np.ndarray
@@ -270,7 +276,8 @@ class Controller:
         t0 = time.perf_counter()
         pos_meas = np.asarray(state.pos_nwu_m, dtype=float)
         if _finite(pos_meas):
-            self.tracker.set_focus(pos_meas)  # a full tracker keeps the nearest tracks
+            with self._tracker_lock:
+                self.tracker.set_focus(pos_meas)  # a full tracker keeps the nearest tracks
         rejected = self.ingest(measurements)
         vel = np.asarray(state.vel_nwu_m_s, dtype=float)
         phi_w, theta_w = world_tilt_from_attitude(state.roll_rad, state.pitch_rad, state.yaw_rad)
@@ -297,9 +304,10 @@ class Controller:
             elif state.autopilot_thrust_norm is not None:
                 self._hover.observe_autopilot(time_s, state.autopilot_thrust_norm,
                                               float(vel[2]), tilt_cos)
-        self.tracker.expire(time_s)
         t_plan = state_time_s + span  # the time the plan (and the obstacles' horizon) starts
-        preds = tuple(self.tracker.track(k).predict(t_plan) for k in self.tracker.track_ids)
+        with self._tracker_lock:
+            self.tracker.expire(time_s)
+            preds = tuple(self.tracker.track(k).predict(t_plan) for k in self.tracker.track_ids)
         perception_ms = (time.perf_counter() - t0) * 1000.0
         obs, clr, active, dist = self._obstacle_arrays(preds, pos)
         margin = self._tracking.margin_profile_m(clr.shape[1])

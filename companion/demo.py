@@ -101,7 +101,8 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     controller = Controller(cfg, planner=planner)
     key_file = cfg.link.signing_key_file
     client = AutopilotClient.connect(
-        cfg.link.connect, signing=SigningKey.from_file(key_file) if key_file else None)
+        cfg.link.connect, signing=SigningKey.from_file(key_file) if key_file else None,
+        max_accel_m_s2=cfg.safety.max_acceleration_m_s2)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = Path(cfg.log_path) if cfg.log_path else out_dir / "flight.csv"
     log = FlightLog(log_path, horizon_steps=controller.pcfg.horizon_steps,
@@ -132,13 +133,15 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     runner = Runner(controller, client, log)
     try:
         try:
-            result = runner.run(sim_finished=finished)
+            result = runner.run(ended=finished.is_set)
         except LinkError as exc:
             proc.terminate()
             proc.wait(timeout=10)
             sim_log.flush()
             tail = (out_dir / "sim.log").read_text(encoding="utf-8")[-2000:]
-            raise DemoError(f"{exc}; simulator exit code {proc.returncode}:\n{tail}") from None
+            what = "the simulator exited before its first heartbeat" if finished.is_set() \
+                else str(exc)
+            raise DemoError(f"{what}; simulator exit code {proc.returncode}:\n{tail}") from None
         if not finished.wait(timeout=sim_grace_s):
             logger.warning("companion stopped (%s) before the simulator; stopping it",
                            result.reason)

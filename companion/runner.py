@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -22,6 +23,8 @@ _DUE_TOLERANCE_S = 0.006
 _OFFBOARD_CONFIRM_S = 3.0  # heartbeats come at 1 Hz
 _STEP_COMPLETE_WAIT_S = 1.0  # vehicle clock: the longest wait for a step's last message
 _POSITION_PATTERN_STEPS = 10  # ... and the steps over which "position with every step" is told
+_INGEST_WAIT_S = 0.1  # the ingest worker's longest wait for samples (its stop latency)
+OFFBOARD_ATTEMPTS = 3  # OFFBOARD/arm refusals (or lost ACKs) before the run is refused
 
 
 # How a run ended, and the exit code `companion run` gives it (2 is a usage error).
@@ -35,6 +38,25 @@ OUTCOMES = {
     "internal_error": 8,  # an exception in the cycle: HOLD was requested
     "hold_failed": 9,  # HOLD and LAND both refused or unanswered after a stop or failsafe
 }
+
+
+@dataclass(frozen=True)
+class _End:
+    """How a run ends: the one-line reason and a key of OUTCOMES."""
+
+    reason: str
+    outcome: str
+
+
+@dataclass
+class _Loop:
+    """What one cycle hands the next."""
+
+    state: VehicleState
+    reboots: int
+    due_mono_s: float  # wall clock: when the next cycle is due (time.monotonic)
+    last_ms: int = -1  # newest autopilot stamp flown on
+    next_due_s: float | None = None  # vehicle clock: when the next cycle is due
 
 
 class LinkError(RuntimeError):
@@ -83,6 +105,11 @@ class Runner:
         self._hold_failed = False
         self._pos_hits: list[bool] = []
         self._cycle_times_s: list[float] = []
+        self._stop = threading.Event()
+        self._ended: Callable[[], bool] = lambda: False
+        self._ingest_thread: threading.Thread | None = None
+        self._ingest_done = threading.Event()
+        self._ingest_error: BaseException | None = None
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -151,7 +178,7 @@ class Runner:
             self._offboard_attempts += 1
             logger.warning("OFFBOARD/arm attempt %d failed: %s", self._offboard_attempts, exc)
             self._stream_start_s = t  # keep streaming and try again a stream period later
-            if self._offboard_attempts >= 3:
+            if self._offboard_attempts >= OFFBOARD_ATTEMPTS:
                 self.safety.to(FlightState.STOPPED, f"autopilot refused OFFBOARD: {exc}",
                                state.time_boot_ms)
             return
@@ -253,129 +280,176 @@ class Runner:
     # -- the loop --------------------------------------------------------------------------
 
     def run(self, stop: threading.Event | None = None, *, hold_on_stop: bool = True,
-            sim_finished: threading.Event | None = None) -> RunResult:
-        stop = stop or threading.Event()
-        sf = self.cfg.safety
+            ended: Callable[[], bool] | None = None) -> RunResult:
+        """Fly until ``stop`` is set or a failsafe ends the run.
+
+        ``ended``: the caller's own end of the run (the demo: its simulator finished); once
+        it returns True the loop stops without asking the autopilot for anything.
+        """
+        self._stop = stop or threading.Event()
+        self._ended = ended or (lambda: False)
+        loop = self._wait_for_autopilot()
+        end = _End("stopped", "stopped")
+        try:
+            self._start_ingest()
+            while (cycle_end := self._cycle(loop, hold_on_stop)) is None:
+                pass
+            end = cycle_end
+        except Exception as exc:  # never a silent stop: hold, then say why
+            end = _End(f"internal error: {type(exc).__name__}: {exc}", "internal_error")
+            logger.exception("control loop failed")
+            was_flying = self.safety.state == FlightState.OFFBOARD
+            self.safety.to(FlightState.FAILSAFE, end.reason, loop.last_ms)
+            if hold_on_stop and was_flying:
+                self._request_failsafe_mode(end.reason)
+        finally:
+            self._stop_workers()
+        return self._finish(end, loop.last_ms)
+
+    def _quit(self) -> bool:
+        return self._stop.is_set() or self._ended()
+
+    def _wait_for_autopilot(self) -> _Loop:
+        """The first heartbeat, the state rates asked for, the first state: streaming."""
         hb = None
-        deadline = time.monotonic() + self.cfg.link.heartbeat_timeout_s
-        while hb is None and time.monotonic() < deadline and not stop.is_set() and not (
-                sim_finished is not None and sim_finished.is_set()):
+        timeout_s = self.cfg.link.heartbeat_timeout_s
+        deadline = time.monotonic() + timeout_s
+        while hb is None and time.monotonic() < deadline and not self._quit():
             hb = self.client.wait_heartbeat(min(0.5, max(0.0, deadline - time.monotonic())))
         if hb is None:
             self.safety.to(FlightState.STOPPED, "no autopilot heartbeat")
-            if sim_finished is not None and sim_finished.is_set():
-                raise LinkError("the simulator exited before its first heartbeat")
-            if stop.is_set():
+            if self._ended():
+                raise LinkError("the run ended before the autopilot's first heartbeat")
+            if self._stop.is_set():
                 raise LinkError("stopped before the autopilot's first heartbeat")
-            raise LinkError(f"no autopilot heartbeat within {self.cfg.link.heartbeat_timeout_s} s "
+            raise LinkError(f"no autopilot heartbeat within {timeout_s} s "
                             f"on {self.cfg.link.connect}")
         self._request_rates()
         reboots = self.client.reboots
-        state = self.client.wait_state_after(-1, self.cfg.link.heartbeat_timeout_s)
+        state = self.client.wait_state_after(-1, timeout_s)
         if state is None:
             raise LinkError("autopilot sends heartbeats but no LOCAL_POSITION_NED")
         self.safety.to(FlightState.STREAMING, "vehicle state received", state.time_boot_ms)
         self._stream_start_s = state.time_boot_ms / 1000.0
-        wall = self.cfg.link.cycle_clock == "wall"
-        ts = self.ctl.pcfg.ts_s
-        last_ms = -1
-        next_due_s: float | None = None
-        due_mono = time.monotonic()
-        reason, outcome = "stopped", "stopped"
+        return _Loop(state=state, reboots=reboots, due_mono_s=time.monotonic())
+
+    def _start_ingest(self) -> None:
+        """On the wall clock obstacle samples reach the tracker as they arrive, on a worker
+        thread, so the cycle only predicts; in lockstep the cycle ingests them at once."""
+        if self.cfg.link.cycle_clock != "wall":
+            return
+        self._ingest_thread = threading.Thread(target=self._ingest_loop, name="track-ingest",
+                                               daemon=True)
+        self._ingest_thread.start()
+
+    def _ingest_loop(self) -> None:
         try:
-            while True:
-                if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
-                    reason, outcome = "stop requested", "stopped"
-                    if hold_on_stop and self.safety.state == FlightState.OFFBOARD and not (
-                            sim_finished is not None and sim_finished.is_set()):
-                        self._request_failsafe_mode("stop requested")
-                    break
-                if wall:
-                    new, cycle_t = self._next_wall_cycle(due_mono, stop)
-                    due_mono = max(due_mono + ts, time.monotonic() + 0.2 * ts)
-                    if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
-                        continue
-                    if new is not None and \
-                            time.monotonic() - new.recv_monotonic_s > sf.stale_state_s:
-                        new = None
-                else:
-                    new = self._next_vehicle_cycle(last_ms, sf.stale_state_s)
-                    cycle_t = 0.0 if new is None else new.newest_ms / 1000.0
-                if new is None:
-                    if stop.is_set() or (sim_finished is not None and sim_finished.is_set()):
-                        continue
-                    reason, outcome = f"vehicle state stale for {sf.stale_state_s} s", "failsafe"
-                    was_flying = self.safety.state == FlightState.OFFBOARD
-                    self.safety.to(FlightState.FAILSAFE, reason, last_ms)
-                    self._hold_after_s = time.monotonic() - state.recv_monotonic_s
-                    if was_flying:
-                        self._request_failsafe_mode(reason)
-                    break
-                if self.client.reboots != reboots:
-                    outcome = "reboot"
-                    reason = ("autopilot rebooted (its clock went back to "
-                              f"{new.time_boot_ms} ms): stopped commanding")
-                    logger.error("%s", reason)
-                    break
-                unsafe = self._unsafe(new)
-                if unsafe is not None:
-                    reason, outcome = unsafe, "failsafe"
-                    was_flying = self.safety.state == FlightState.OFFBOARD
-                    self.safety.to(FlightState.FAILSAFE, reason, new.time_boot_ms)
-                    if was_flying:  # a vehicle we never commanded stays in its mode
-                        self._request_failsafe_mode(reason)
-                    break
-                state, last_ms = new, new.newest_ms
-                started = time.monotonic() if wall else (
-                    state.newest_recv_monotonic_s or state.recv_monotonic_s)
-                meas = self.client.drain_obstacles()
-                t = cycle_t
-                if not wall:
-                    if next_due_s is not None and t + _DUE_TOLERANCE_S < next_due_s:
-                        self.ctl.ingest(meas)
-                        continue
-                    next_due_s = t + ts if next_due_s is None or t - next_due_s > ts \
-                        else next_due_s + ts
-                self._cycle_times_s.append(t)
-                rec = self.ctl.step(state, meas, cycle_time_s=t,
-                                    in_control=self.safety.state == FlightState.OFFBOARD)
-                preempted = self._preempted(state)
-                if preempted is not None:
-                    self.safety.to(FlightState.PREEMPTED, preempted, state.time_boot_ms)
-                    reason, outcome = preempted, "preempted"
-                    break
-                self._send(rec, state)
-                elapsed_ms = (time.monotonic() - started) * 1000.0
-                if rec.plan is not None:
-                    self._solve_ms.append(rec.plan.solve_ms)
-                    self._overhead_ms.append(max(0.0, elapsed_ms - rec.plan.solve_ms))
-                self._cycles += 1
-                self._write_log(rec)
-                if self.safety.state == FlightState.STREAMING:
-                    self._engage(state)
-                    if self.safety.state == FlightState.STOPPED:
-                        reason, outcome = self.safety.transitions[-1].reason, "refused"
-                        break
-        except Exception as exc:  # never a silent stop: hold, then say why
-            reason, outcome = f"internal error: {type(exc).__name__}: {exc}", "internal_error"
-            logger.exception("control loop failed")
-            was_flying = self.safety.state == FlightState.OFFBOARD
-            self.safety.to(FlightState.FAILSAFE, reason, last_ms)
-            if hold_on_stop and was_flying:
-                self._request_failsafe_mode(reason)
-        finally:
-            if self._commands is not None:
-                self._commands.shutdown(wait=False, cancel_futures=True)
+            while not self._ingest_done.is_set():
+                batch = self.client.wait_obstacles(_INGEST_WAIT_S)
+                if batch:
+                    self.ctl.ingest(batch)
+        except Exception as exc:  # the cycle sees it and fails safe
+            logger.exception("obstacle ingest failed")
+            self._ingest_error = exc
+
+    def _stop_workers(self) -> None:
+        self._ingest_done.set()
+        if self._ingest_thread is not None:
+            self._ingest_thread.join(timeout=1.0)
+        if self._commands is not None:
+            self._commands.shutdown(wait=False, cancel_futures=True)
+
+    def _next_state(self, loop: _Loop) -> tuple[VehicleState | None, float]:
+        """The state this cycle flies on (None: stale) and the autopilot-clock time it
+        stands for."""
+        sf = self.cfg.safety
+        if self.cfg.link.cycle_clock == "wall":
+            new, cycle_t = self._next_wall_cycle(loop.due_mono_s, self._stop)
+            loop.due_mono_s = max(loop.due_mono_s + self.ctl.pcfg.ts_s,
+                                  time.monotonic() + 0.2 * self.ctl.pcfg.ts_s)
+            if new is not None and time.monotonic() - new.recv_monotonic_s > sf.stale_state_s:
+                new = None
+            return new, cycle_t
+        new = self._next_vehicle_cycle(loop.last_ms, sf.stale_state_s)
+        return new, 0.0 if new is None else new.newest_ms / 1000.0
+
+    def _fail_safe(self, reason: str, time_boot_ms: int) -> _End:
+        """FAILSAFE with ``reason``; HOLD is asked for only if we were commanding."""
+        was_flying = self.safety.state == FlightState.OFFBOARD
+        self.safety.to(FlightState.FAILSAFE, reason, time_boot_ms)
+        if was_flying:  # a vehicle we never commanded stays in its mode
+            self._request_failsafe_mode(reason)
+        return _End(reason, "failsafe")
+
+    def _cycle(self, loop: _Loop, hold_on_stop: bool) -> _End | None:
+        """One cycle: the next state, its checks, the controller, the command, the log.
+        Returns how the run ends, or None to go on."""
+        if self._quit():
+            if hold_on_stop and self.safety.state == FlightState.OFFBOARD and not self._ended():
+                self._request_failsafe_mode("stop requested")
+            return _End("stop requested", "stopped")
+        if self._ingest_error is not None:
+            raise RuntimeError(f"obstacle ingest failed: {self._ingest_error}")
+        new, cycle_t = self._next_state(loop)
+        if self._quit():
+            return None  # the next call says how it ends
+        wall = self.cfg.link.cycle_clock == "wall"
+        if new is None:
+            self._hold_after_s = time.monotonic() - loop.state.recv_monotonic_s
+            return self._fail_safe(f"vehicle state stale for {self.cfg.safety.stale_state_s} s",
+                                   loop.last_ms)
+        if self.client.reboots != loop.reboots:
+            reason = ("autopilot rebooted (its clock went back to "
+                      f"{new.time_boot_ms} ms): stopped commanding")
+            logger.error("%s", reason)
+            return _End(reason, "reboot")
+        unsafe = self._unsafe(new)
+        if unsafe is not None:
+            return self._fail_safe(unsafe, new.time_boot_ms)
+        state, loop.state, loop.last_ms = new, new, new.newest_ms
+        started = time.monotonic() if wall else (
+            state.newest_recv_monotonic_s or state.recv_monotonic_s)
+        meas = () if wall else self.client.drain_obstacles()
+        t = cycle_t
+        if not wall:
+            ts = self.ctl.pcfg.ts_s
+            if loop.next_due_s is not None and t + _DUE_TOLERANCE_S < loop.next_due_s:
+                self.ctl.ingest(meas)
+                return None
+            loop.next_due_s = t + ts if loop.next_due_s is None or t - loop.next_due_s > ts \
+                else loop.next_due_s + ts
+        self._cycle_times_s.append(t)
+        rec = self.ctl.step(state, meas, cycle_time_s=t,
+                            in_control=self.safety.state == FlightState.OFFBOARD)
+        preempted = self._preempted(state)
+        if preempted is not None:
+            self.safety.to(FlightState.PREEMPTED, preempted, state.time_boot_ms)
+            return _End(preempted, "preempted")
+        self._send(rec, state)
+        elapsed_ms = (time.monotonic() - started) * 1000.0
+        if rec.plan is not None:
+            self._solve_ms.append(rec.plan.solve_ms)
+            self._overhead_ms.append(max(0.0, elapsed_ms - rec.plan.solve_ms))
+        self._cycles += 1
+        self._write_log(rec)
+        if self.safety.state == FlightState.STREAMING:
+            self._engage(state)
+            if self.safety.state == FlightState.STOPPED:
+                return _End(self.safety.transitions[-1].reason, "refused")
+        return None
+
+    def _finish(self, end: _End, last_ms: int) -> RunResult:
+        """STOPPED, and what the run did."""
         ended_in = self.safety.state
         if ended_in != FlightState.STOPPED:
-            self.safety.to(FlightState.STOPPED, reason, last_ms)
+            self.safety.to(FlightState.STOPPED, end.reason, last_ms)
         periods = tuple(np.round(1000.0 * np.diff(self._cycle_times_s), 2).tolist())
         rates = self.client.message_rates_hz()
         logger.info("state messages received (Hz): %s", rates)
-        return RunResult(final_state=ended_in, reason=reason, cycles=self._cycles,
+        return RunResult(final_state=ended_in, reason=end.reason, cycles=self._cycles,
                          solve_ms=tuple(self._solve_ms),
                          overhead_ms=tuple(self._overhead_ms),
                          hold_requested_after_s=self._hold_after_s,
                          transitions=tuple(self.safety.transitions),
                          cycle_period_ms=periods, state_rates_hz=rates,
-                         outcome="hold_failed" if self._hold_failed else outcome)
+                         outcome="hold_failed" if self._hold_failed else end.outcome)

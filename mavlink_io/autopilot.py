@@ -16,6 +16,14 @@ from pymavlink.dialects.v20 import common as mavlink2
 from . import frames
 from .commands import CommandChannel
 from .link import MavlinkLink
+from .plausible import (
+    MAX_ABS_POSITION_M,
+    MAX_ABS_SPEED_M_S,
+    MAX_ACCEL_M_S2,
+    MAX_STAMP_LEAP_S,
+    REBOOT_STEP_BACK_MS,
+    state_jump,
+)
 from .px4 import (
     px4_mode_name,
     px4_mode_numbers,
@@ -29,11 +37,6 @@ logger = logging.getLogger(__name__)
 
 COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
-# Plausibility of the autopilot's state: beyond these a LOCAL_POSITION_NED is dropped.
-MAX_ABS_POSITION_M = 10_000.0
-MAX_ABS_SPEED_M_S = 100.0
-MAX_STAMP_LEAP_S = 5.0  # a stamp this far ahead of the time that passed since the last one
-REBOOT_STEP_BACK_MS = 1000  # a stamp this far behind the last one: the autopilot rebooted
 
 
 class AutopilotClient:
@@ -57,6 +60,7 @@ class AutopilotClient:
         heartbeat_period_s: float = 1.0,
         obstacle_queue_len: int = 10000,
         obstacle_component: int = OBSTACLE_COMPONENT,
+        max_accel_m_s2: float = MAX_ACCEL_M_S2,
     ) -> None:
         if system_id is not None and (not isinstance(system_id, int) or not 1 <= system_id <= 255):
             raise ValueError(f"system_id: expected 1..255 or None, got {system_id!r}")
@@ -71,6 +75,10 @@ class AutopilotClient:
         if not all(isinstance(i, int) and 1 <= i <= 255 for i in obstacle_ids):
             raise ValueError(f"obstacle_sysids: system ids must be integers 1..255, "
                              f"got {sorted(obstacle_ids, key=str)}")
+        if isinstance(max_accel_m_s2, bool) or not isinstance(max_accel_m_s2, int | float) \
+                or not 0.0 < max_accel_m_s2 < math.inf:
+            raise ValueError(f"max_accel_m_s2: must be a positive number, got {max_accel_m_s2!r}")
+        self._max_accel_m_s2 = float(max_accel_m_s2)
         self._link = link
         self._tracks_link = tracks_link
         self._obstacle_sysids = obstacle_ids
@@ -219,6 +227,12 @@ class AutopilotClient:
     def drain_obstacles(self) -> list[ObstacleMeasurement]:
         """All obstacle measurements received since the last call, oldest first."""
         with self._cond:
+            return self._intake.drain()
+
+    def wait_obstacles(self, timeout_s: float) -> list[ObstacleMeasurement]:
+        """Like drain_obstacles, but first waits up to ``timeout_s`` for one to arrive."""
+        with self._cond:
+            self._cond.wait_for(self._intake.pending, timeout_s)
             return self._intake.drain()
 
     def stats(self) -> ClientStats:
@@ -519,6 +533,12 @@ class AutopilotClient:
                     self._rate_stamps.clear()
                     logger.warning("autopilot clock went back from %d to %d ms: reboot",
                                    last.time_boot_ms, stamp)
+                else:
+                    jump = state_jump(last, pos, vel, stamp, self._max_accel_m_s2)
+                    if jump is not None:
+                        self._counts["state_jumps"] += 1
+                        self._warn.warning("jump", "LOCAL_POSITION_NED refused: %s", jump)
+                        return
             roll, pitch, yaw = self._att if self._att is not None else (0.0, 0.0, 0.0)
             state = VehicleState(
                 time_boot_ms=int(msg.time_boot_ms), pos_nwu_m=frames.ned_to_nwu(pos),
@@ -545,6 +565,7 @@ class AutopilotClient:
             st = self._state
             vehicle_now_s = None if st is None else st.newest_ms / 1000.0 + (
                 now - (st.newest_recv_monotonic_s or st.recv_monotonic_s))
-            self._intake.accept(msg.get_srcSystem(), msg.get_srcComponent(),
-                                msg.time_boot_ms / 1000.0, pos, now, vehicle_now_s,
-                                from_tracks_link=from_tracks_link)
+            if self._intake.accept(msg.get_srcSystem(), msg.get_srcComponent(),
+                                   msg.time_boot_ms / 1000.0, pos, now, vehicle_now_s,
+                                   from_tracks_link=from_tracks_link):
+                self._cond.notify_all()

@@ -121,3 +121,5 @@ class ClientStats:
     autopilot_reboots: int = 0  # time_boot_ms went back
     obstacles_wrong_component: int = 0  # obstacle ids from another component: dropped
     obstacles_future: int = 0  # stamped beyond the vehicle's clock: dropped
+    obstacles_coalesced: int = 0  # closer to the id's previous sample than its rate allows
+    state_jumps: int = 0  # position or velocity beyond what the vehicle can do: dropped

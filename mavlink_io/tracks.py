@@ -75,6 +75,10 @@ class ObstacleIntake:
         self._counts["obstacles"] += 1
         return True
 
+    def pending(self) -> bool:
+        """Whether samples wait in the queue."""
+        return bool(self._queue)
+
     def drain(self) -> list[ObstacleMeasurement]:
         """Every queued sample, oldest first; the queue is empty after."""
         out = list(self._queue)

@@ -69,6 +69,10 @@ class RebootingAutopilot:
     def drain_obstacles(self):
         return []
 
+    def wait_obstacles(self, timeout_s):
+        time.sleep(timeout_s)
+        return []
+
     def send_attitude_target(self, time_boot_ms, q, thrust):
         self.sent.append(int(time_boot_ms))
         self.sent_at.append(time.monotonic())
@@ -231,3 +235,50 @@ def test_a_command_the_gate_flags_is_never_sent(shared_planner, monkeypatch):
         assert 0.0 <= thrust <= 1.0 and abs(np.linalg.norm(q) - 1.0) < 1e-3
     q30, thrust30 = ap.commands[29]
     assert q30 == pytest.approx((1.0, 0.0, 0.0, 0.0)) and thrust30 == pytest.approx(0.5, abs=0.05)
+
+
+def test_on_the_wall_clock_samples_reach_the_tracker_as_they_arrive(shared_planner):
+    """Wall clock: obstacle samples are ingested by the worker as they arrive, never in the
+    cycle (drain_obstacles is not called); the cycle predicts the track they made."""
+    from mavlink_io.records import ObstacleMeasurement
+
+    class Tracked(RebootingAutopilot):
+        drained = 0
+
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.samples = [ObstacleMeasurement(
+                obstacle_id=101, stamp_s=1.0 + 0.01 * k, pos_nwu_m=(3.0, 0.0, 1.0),
+                recv_monotonic_s=0.0, t_vehicle_s=1.0 + 0.01 * k) for k in range(20)]
+            self.handed = 0
+
+        def drain_obstacles(self):
+            self.drained += 1
+            return []
+
+        def wait_obstacles(self, timeout_s):
+            if self.samples:
+                self.handed += 1
+                return [self.samples.pop(0)]
+            time.sleep(timeout_s)
+            return []
+
+    class Records:
+        def __init__(self) -> None:
+            self.predicted: set[int] = set()
+
+        def write(self, rec, state) -> None:
+            self.predicted.update(p.obstacle_id for p in rec.predictions)
+
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "wall"})
+    ap = Tracked(reboot_after=10_000, total=40)
+    log = Records()
+    stop = threading.Event()
+    timer = threading.Timer(1.5, stop.set)
+    timer.start()
+    result = Runner(Controller(cfg, planner=shared_planner), ap, log).run(stop,
+                                                                          hold_on_stop=False)
+    timer.cancel()
+    assert result.cycles > 5
+    assert ap.handed == 20 and ap.drained == 0
+    assert 101 in log.predicted

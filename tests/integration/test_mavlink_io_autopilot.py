@@ -533,6 +533,24 @@ def test_absurd_states_are_refused(rig, pos, vel):
     assert client.latest_state().time_boot_ms == 1000
 
 
+@pytest.mark.parametrize("pos,vel,why", [((3.0, 0.0, -1.0), (0.0, 0.0, 0.0), "position"),
+                                         ((0.0, 0.0, -1.0), (0.0, 6.0, 0.0), "velocity")])
+def test_a_state_jump_beyond_the_vehicle_is_refused_until_it_could_be_there(rig, pos, vel,
+                                                                            why):
+    """3 m (or 6 m/s) in 50 ms needs 2,400 (or 100) m/s^2; the same state 0.5 s later is
+    within 4 g of the last accepted one and flies."""
+    client, ap, _ = rig
+    ap.local_position(1000, (0.0, 0.0, -1.0))
+    assert client.wait_state_after(0, 2.0) is not None
+    ap.local_position(1050, pos, vel)
+    assert client.wait_state_after(1000, 0.3) is None
+    assert client.stats().state_jumps == 1
+    ap.local_position(1500, pos, vel)
+    state = client.wait_state_after(1000, 2.0)
+    assert state is not None and state.time_boot_ms == 1500
+    assert client.stats().state_jumps == 1
+
+
 def test_a_stamp_far_in_the_future_is_refused_and_later_states_still_count(rig):
     client, ap, _ = rig
     ap.local_position(1000, (0.0, 0.0, -1.0))

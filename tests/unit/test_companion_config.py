@@ -139,3 +139,10 @@ def test_unknown_thrust_curve_is_refused(tmp_path, capsys):
     p = tmp_path / "c.toml"
     p.write_text('[thrust]\ncurve = "cubic"\n')
     assert "thrust.curve" in _usage_error(capsys, "run", "--config", str(p))
+
+
+@pytest.mark.parametrize("value", ["0", "1e9", "nan"])
+def test_an_implausible_acceleration_limit_is_refused(tmp_path, capsys, value):
+    p = tmp_path / "c.toml"
+    p.write_text(f"[safety]\nmax_acceleration_m_s2 = {value}\n")
+    assert "safety.max_acceleration_m_s2" in _usage_error(capsys, "run", "--config", str(p))
