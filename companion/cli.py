@@ -18,7 +18,7 @@ from typing import Any, NoReturn
 
 from companion import config as cfgmod
 from companion.campaign.cli import add_arguments as add_campaign_arguments
-from companion.config import MOTION_CLASSES, CompanionConfig, ConfigError
+from companion.config import MOTION_CLASSES, CompanionConfig, ConfigError, client_options
 
 logger = logging.getLogger(__name__)
 
@@ -253,7 +253,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         client = AutopilotClient.connect(
             cfg.link.connect, tracks_url=cfg.link.tracks, tracks_clock=cfg.link.tracks_clock,
-            signing=key, max_accel_m_s2=cfg.safety.max_acceleration_m_s2,
+            signing=key, **client_options(cfg),
             obstacle_sysids=range(cfg.link.obstacle_sysid_min, cfg.link.obstacle_sysid_max + 1))
     except (OSError, ValueError) as exc:
         _usage_error("--connect", str(exc))

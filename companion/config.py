@@ -18,6 +18,7 @@ from typing import Any
 from companion.delay import DelayConfig, EstimatorConfig, MarginConfig
 from companion.identification import IdentificationConfig
 from mavlink_io.plausible import MAX_ACCEL_M_S2
+from mavlink_io.tracks import MAX_SAMPLE_RATE_HZ
 from planner.baselines import VARIANTS
 
 MOTION_CLASSES = ("static", "linear", "projectile")
@@ -78,6 +79,8 @@ class ObstacleConfig:
     uncertainty_margin_max_m: float = 0.4
     # tracks kept at once; when full, a new id nearer the vehicle replaces the farthest
     max_tracks: int = 32
+    # per obstacle id: samples closer together than 1 / this are coalesced at intake (0: all)
+    max_sample_rate_hz: float = MAX_SAMPLE_RATE_HZ
 
 
 @dataclass(frozen=True)
@@ -132,6 +135,12 @@ class CompanionConfig:
     def validated(self) -> CompanionConfig:
         validate(self)
         return self
+
+
+def client_options(cfg: CompanionConfig) -> dict[str, Any]:
+    """The AutopilotClient keywords that come from the config (besides the links)."""
+    return {"max_accel_m_s2": cfg.safety.max_acceleration_m_s2,
+            "obstacle_max_rate_hz": cfg.obstacles.max_sample_rate_hz}
 
 
 def _finite(name: str, value: float, *, minimum: float | None = None,
@@ -207,6 +216,7 @@ def validate(cfg: CompanionConfig) -> None:
     if isinstance(ob.max_tracks, bool) or not isinstance(ob.max_tracks, int) \
             or not 1 <= ob.max_tracks <= 256:
         raise ConfigError("obstacles.max_tracks", "must be an integer in 1..256")
+    _finite("obstacles.max_sample_rate_hz", ob.max_sample_rate_hz, minimum=0.0, maximum=10_000.0)
 
     th = cfg.thrust
     if th.curve not in THRUST_CURVES:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from companion import config as cfgmod
-from companion.config import CompanionConfig
+from companion.config import CompanionConfig, client_options
 
 logger = logging.getLogger(__name__)
 
@@ -102,7 +102,7 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     key_file = cfg.link.signing_key_file
     client = AutopilotClient.connect(
         cfg.link.connect, signing=SigningKey.from_file(key_file) if key_file else None,
-        max_accel_m_s2=cfg.safety.max_acceleration_m_s2)
+        **client_options(cfg))
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = Path(cfg.log_path) if cfg.log_path else out_dir / "flight.csv"
     log = FlightLog(log_path, horizon_steps=controller.pcfg.horizon_steps,

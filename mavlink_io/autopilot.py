@@ -31,7 +31,7 @@ from .px4 import (
 from .ratelimit import RateLimitedLog
 from .records import ClientStats, ObstacleMeasurement, VehicleState
 from .signing import SigningKey
-from .tracks import OBSTACLE_COMPONENT, ObstacleIntake
+from .tracks import MAX_SAMPLE_RATE_HZ, OBSTACLE_COMPONENT, ObstacleIntake
 
 logger = logging.getLogger(__name__)
 
@@ -61,6 +61,7 @@ class AutopilotClient:
         obstacle_queue_len: int = 10000,
         obstacle_component: int = OBSTACLE_COMPONENT,
         max_accel_m_s2: float = MAX_ACCEL_M_S2,
+        obstacle_max_rate_hz: float = MAX_SAMPLE_RATE_HZ,
     ) -> None:
         if system_id is not None and (not isinstance(system_id, int) or not 1 <= system_id <= 255):
             raise ValueError(f"system_id: expected 1..255 or None, got {system_id!r}")
@@ -107,7 +108,8 @@ class AutopilotClient:
                         if k not in ("link", "tracks_link")}
         self._intake = ObstacleIntake(queue_len=obstacle_queue_len,
                                       component=obstacle_component,
-                                      tracks_clock=tracks_clock, counts=self._counts)
+                                      tracks_clock=tracks_clock, counts=self._counts,
+                                      max_rate_hz=obstacle_max_rate_hz)
         self._state_listeners: list[Callable[[VehicleState], None]] = []
         self._commands = CommandChannel(link.send, self._target_system, self._cond,
                                         self._counts)

@@ -19,6 +19,7 @@ logger = logging.getLogger(__name__)
 OBSTACLE_COMPONENT = 25  # DESIGN's tracks component
 FUTURE_TOLERANCE_S = 0.5  # a sample stamped further ahead of the vehicle's clock is refused
 TRACKER_CLOCK_STEP_S = 1.0  # a foreign tracker's clock going back this far: it restarted
+MAX_SAMPLE_RATE_HZ = 120.0  # per id: samples closer together are coalesced (dropped, counted)
 
 
 class ObstacleIntake:
@@ -26,13 +27,20 @@ class ObstacleIntake:
 
     ``tracks_clock`` "vehicle": stamps are already on the autopilot's clock; "foreign": each
     obstacle system gets an offset (smallest receipt on the vehicle clock minus stamp),
-    learnt again when that system's clock goes back. ``counts`` is the client's counter
-    table (obstacles, obstacles_dropped, obstacles_wrong_component, obstacles_future,
-    ignored_messages).
+    learnt again when that system's clock goes back. A sample closer on the vehicle clock to
+    the id's last queued one than 1 / ``max_rate_hz`` is coalesced: dropped, so a flood
+    costs the tracker at most that rate per id (0: no limit). ``counts`` is the client's
+    counter table (obstacles, obstacles_dropped, obstacles_wrong_component, obstacles_future,
+    obstacles_coalesced, ignored_messages).
     """
 
     def __init__(self, *, queue_len: int, component: int, tracks_clock: str,
-                 counts: dict[str, int]) -> None:
+                 counts: dict[str, int], max_rate_hz: float = MAX_SAMPLE_RATE_HZ) -> None:
+        if isinstance(max_rate_hz, bool) or not isinstance(max_rate_hz, int | float) \
+                or not 0.0 <= max_rate_hz < math.inf:
+            raise ValueError(f"max_rate_hz: must be a number >= 0, got {max_rate_hz!r}")
+        self._min_interval_s = 1.0 / max_rate_hz if max_rate_hz > 0.0 else 0.0
+        self._last_queued_s: dict[int, float] = {}
         self._queue: deque[ObstacleMeasurement] = deque(maxlen=queue_len)
         self._component = component
         self._tracks_clock = tracks_clock
@@ -66,6 +74,11 @@ class ObstacleIntake:
         elif vehicle_now_s is not None and t_vehicle_s > vehicle_now_s + FUTURE_TOLERANCE_S:
             self._counts["obstacles_future"] += 1
             return False
+        last = self._last_queued_s.get(sysid)
+        if last is not None and 0.0 <= t_vehicle_s - last < self._min_interval_s:
+            self._counts["obstacles_coalesced"] += 1
+            return False
+        self._last_queued_s[sysid] = t_vehicle_s
         if len(self._queue) == self._queue.maxlen:
             self._counts["obstacles_dropped"] += 1
         self._queue.append(ObstacleMeasurement(
