@@ -128,14 +128,30 @@ def test_a_simulator_that_cannot_start_is_a_clear_error(tmp_path, shared_planner
     assert "hover_throttle" in str(exc.value)  # the simulator's own reason is passed on
 
 
-def test_a_static_obstacle_on_the_path_to_a_waypoint_is_flown_around(tmp_path, shared_planner):
-    """The straight line from the hover point to the waypoint runs through the obstacle."""
+def test_a_static_obstacle_on_the_path_to_a_waypoint_is_flown_around(tmp_path, shared_planner,
+                                                                     monkeypatch):
+    """The straight line from the hover point to the waypoint runs through the obstacle.
+    Every clearance the planner is given keeps the user's r_obs as its floor, and r_obs +
+    r_s at the horizon's end (r_s grows to safety_radius_max)."""
     from companion import config as cfgmod
 
     scen = load_scenario(str(Path(__file__).parent.parent / "data" / "static_on_path.toml"))
     cfg = cfgmod.replace(CompanionConfig(), mission={
         "waypoints_ned_m": ((0.0, 0.0, -1.0), (2.5, 0.0, -1.0)), "waypoint_acceptance_m": 0.2})
+    given: list[np.ndarray] = []
+    solve = shared_planner.solve
+
+    def spy(x0, u_prev, x_ref, obs, clr, active, **kw):
+        given.append(np.asarray(clr)[np.asarray(active, dtype=bool)].copy())
+        return solve(x0, u_prev, x_ref, obs, clr, active, **kw)
+
+    monkeypatch.setattr(shared_planner, "solve", spy)
     s = fly(scen, cfg, out_dir=tmp_path / "on_path", planner=shared_planner)
+    r_obs = scen.radii_m[100]
+    clr = np.concatenate([g for g in given if g.size])
+    assert len(clr) > 50, "the obstacle reached the planner"
+    assert clr.min() >= r_obs - 1e-9
+    assert clr[:, -1].min() >= r_obs + cfg.obstacles.safety_radius_max_m - 1e-9
     (o,) = s["obstacles"]
     assert s["collisions"] == 0 and o["radius_violations"] == 0, o
     assert o["min_distance_m"] >= o["r_obs_m"], o
