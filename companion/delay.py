@@ -55,10 +55,13 @@ class MarginConfig:
     The error is the gap between the measured position and the model's prediction of it
     from the state ``lead_steps`` cycles earlier under the commands actually sent; its RMS
     over ``window_s``, times ``k``, capped at ``max_m``, is added to every obstacle's
-    clearance at horizon step j, ramped in as min(1, j / lead_steps).
+    clearance at horizon step j, ramped in as min(1, j / lead_steps). ``floor_m`` is added
+    at every step whatever the estimates say: what they cannot see (a manoeuvre the recent
+    error never sampled, latency jitter); 0 leaves r_obs + r_s + the estimated margins.
     """
 
     tracking: bool = True
+    floor_m: float = 0.0
     lead_steps: int = 10
     window_s: float = 3.0
     k: float = 2.0
@@ -68,7 +71,8 @@ class MarginConfig:
         if not isinstance(self.lead_steps, int) or not 1 <= self.lead_steps <= 40:
             raise ValueError(f"margins.lead_steps: must be an integer in [1, 40], "
                              f"got {self.lead_steps!r}")
-        for name, lo, hi in (("window_s", 0.2, 60.0), ("k", 0.0, 10.0), ("max_m", 0.0, 1.0)):
+        for name, lo, hi in (("window_s", 0.2, 60.0), ("k", 0.0, 10.0), ("max_m", 0.0, 1.0),
+                             ("floor_m", 0.0, 0.5)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
                     or not lo <= v <= hi:
@@ -205,10 +209,11 @@ class TrackingError:
         return self.rms_m
 
     def margin_profile_m(self, n1: int) -> np.ndarray:
-        """Margin per horizon step j = 0..n1-1 (0 at j = 0)."""
+        """Margin per horizon step j = 0..n1-1: the floor, plus the tracking part ramped in
+        from 0 at j = 0."""
         cfg = self.cfg
         if not cfg.tracking:
-            return np.zeros(n1)
+            return np.full(n1, cfg.floor_m)
         top = min(cfg.max_m, cfg.k * self.rms_m)
         ramp = np.minimum(1.0, np.arange(n1) / cfg.lead_steps)
-        return top * ramp
+        return cfg.floor_m + top * ramp

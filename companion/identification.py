@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing
 import time
 from collections import deque
 from collections.abc import Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,7 +54,9 @@ class IdentificationConfig:
     identify_drag: bool = True
     min_speed_std_m_s: float = 0.15
     thrust_exponent: float = 2.0  # the companion's throttle curve (ThrustConfig.curve)
-    background: bool = True  # fit on a worker thread, off the control cycle
+    # fit off the control cycle: on a worker process when the loop never waits for a refit
+    # (the wall clock: a thread would hold the GIL the cycle needs), else on a thread
+    background: bool = True
     grid_dt_s: float = 0.02  # resampling step of the attitude fit (sub-step delay anyway)
 
     def __post_init__(self) -> None:
@@ -122,6 +125,23 @@ class _Done:
         return self._value
 
 
+def fit_window(cfg: IdentificationConfig, gravity_m_s2: float, d: np.ndarray, delay: float
+               ) -> tuple[list[AttitudeFit], ThrustFit, DragFit | None, float]:
+    """Every fit of one window of OnlineIdentifier rows (pure: runs on the worker)."""
+    start = time.perf_counter()
+    fits = [fit_attitude(d[:, 0], d[:, 2 + i], d[:, 4 + i], dt_s=cfg.grid_dt_s,
+                         min_excitation_rad=cfg.min_excitation_rad, min_r2=cfg.min_r2)
+            for i in (0, 1)]
+    thrust = fit_thrust(d[:, 0], d[:, 9], d[:, 6:9], d[:, 4], d[:, 5],
+                        gravity_m_s2=gravity_m_s2, exponent=cfg.thrust_exponent, delay_s=delay)
+    drag = None
+    if cfg.identify_drag:
+        drag = fit_drag(d[:, 0], d[:, 6:9], d[:, 4], d[:, 5], d[:, 1],
+                        gravity_m_s2=gravity_m_s2, delay_s=delay,
+                        min_speed_std_m_s=cfg.min_speed_std_m_s)
+    return fits, thrust, drag, 1e3 * (time.perf_counter() - start)
+
+
 def _smooth(old: float, new: float, alpha: float, *, log: bool = False) -> float:
     if log:
         return math.exp(math.log(old) + alpha * (math.log(new) - math.log(old)))
@@ -161,11 +181,16 @@ class OnlineIdentifier:
         self._last_update_t: float | None = None
         self._next_refit_t: float | None = None
         self._wait = wait_for_refit
-        self._executor: ThreadPoolExecutor | None = None
+        self._executor: Executor | None = None
         self._pending: Future | _Done | None = None
         self.last_refit_ms = math.nan  # compute time of the last refit (worker thread)
         self.max_refit_ms = 0.0
         self._reason = "no data yet"
+        if config.enabled and config.background and not wait_for_refit:
+            # start the worker process now, before the flight: its start costs the caller
+            # tens of ms (hundreds on a loaded machine)
+            self._executor = self._new_executor()
+            self._executor.submit(int)
 
     def reset(self) -> None:
         """Forget the window (not the estimate): call when the data stops being ours."""
@@ -205,34 +230,24 @@ class OnlineIdentifier:
             snapshot, delay = np.array(self._buf), self._delay_s
             if self.config.background:
                 if self._executor is None:
-                    self._executor = ThreadPoolExecutor(1, thread_name_prefix="identify")
-                self._pending = self._executor.submit(self._fit_all, snapshot, delay)
+                    self._executor = self._new_executor()
+                self._pending = self._executor.submit(fit_window, self.config, self._g,
+                                                      snapshot, delay)
             else:
-                self._pending = _Done(self._fit_all(snapshot, delay))
+                self._pending = _Done(fit_window(self.config, self._g, snapshot, delay))
+
+    def _new_executor(self) -> Executor:
+        if self._wait:
+            return ThreadPoolExecutor(1, thread_name_prefix="identify")
+        # spawn: a fork would copy the reader threads' locks in whatever state they are
+        return ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
 
     def close(self) -> None:
-        """Stop the worker thread (a refit in progress is dropped)."""
+        """Stop the worker (a refit in progress is dropped)."""
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
         self._pending = None
-
-    def _fit_all(self, d: np.ndarray, delay: float
-                 ) -> tuple[list[AttitudeFit], ThrustFit, DragFit | None, float]:
-        """Every fit of one window (pure: runs on the worker thread)."""
-        start = time.perf_counter()
-        cfg = self.config
-        fits = [fit_attitude(d[:, 0], d[:, 2 + i], d[:, 4 + i], dt_s=cfg.grid_dt_s,
-                             min_excitation_rad=cfg.min_excitation_rad, min_r2=cfg.min_r2)
-                for i in (0, 1)]
-        thrust = fit_thrust(d[:, 0], d[:, 9], d[:, 6:9], d[:, 4], d[:, 5],
-                            gravity_m_s2=self._g, exponent=cfg.thrust_exponent, delay_s=delay)
-        drag = None
-        if cfg.identify_drag:
-            drag = fit_drag(d[:, 0], d[:, 6:9], d[:, 4], d[:, 5], d[:, 1],
-                            gravity_m_s2=self._g, delay_s=delay,
-                            min_speed_std_m_s=cfg.min_speed_std_m_s)
-        return fits, thrust, drag, 1e3 * (time.perf_counter() - start)
 
     def _apply(self, result: tuple[list[AttitudeFit], ThrustFit, DragFit | None, float]
                ) -> None:

@@ -86,11 +86,21 @@ def test_tracking_margin_grows_with_model_error_and_is_capped():
     assert not off.margin_profile_m(5).any()
 
 
+def test_the_floor_is_added_at_every_step_with_or_without_tracking():
+    n1 = PCFG.horizon_steps + 1
+    for tracking in (True, False):
+        base = TrackingError(MarginConfig(tracking=tracking), PCFG).margin_profile_m(n1)
+        floored = TrackingError(MarginConfig(tracking=tracking, floor_m=0.05),
+                                PCFG).margin_profile_m(n1)
+        assert np.allclose(floored - base, 0.05)
+
+
 @pytest.mark.parametrize("cls,kwargs,field", [
     (DelayConfig, {"latency_ms": 900.0}, "delay.latency_ms"),
     (DelayConfig, {"initial_latency_ms": float("nan")}, "delay.initial_latency_ms"),
     (MarginConfig, {"lead_steps": 0}, "margins.lead_steps"),
     (MarginConfig, {"k": -1.0}, "margins.k"),
+    (MarginConfig, {"floor_m": 0.9}, "margins.floor_m"),
     (EstimatorConfig, {"velocity_gain": 0.0}, "estimator.velocity_gain"),
     (EstimatorConfig, {"reset_m": float("inf")}, "estimator.reset_m"),
 ])

@@ -116,3 +116,34 @@ def test_disabled_identifier_returns_the_prior():
 def test_config_errors_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         IdentificationConfig(**{field: value})
+
+
+def test_without_waiting_the_refits_run_on_a_worker_process_and_agree():
+    """The wall clock's identifier (it never waits) fits on a worker process, off the GIL
+    the control cycle needs; fed slowly enough for every refit to land, it gives what the
+    lockstep identifier gives on the same data."""
+    import time
+
+    t = stamps(25.0, seed=2)
+    phi_cmd, theta_cmd = excitation(t, seed=2), excitation(t, seed=3)
+    phi = plant(t, phi_cmd, delay_s=0.12, tau_s=0.2, gain=0.8, seed=2)
+    theta = plant(t, theta_cmd, delay_s=0.12, tau_s=0.3, gain=0.6, seed=3)
+    cfg = IdentificationConfig(smoothing_s=2.0)
+    locked = OnlineIdentifier(cfg, PRIOR, wait_for_refit=True)
+    feed(locked, t, phi_cmd, theta_cmd, phi, theta)
+    free = OnlineIdentifier(cfg, PRIOR, wait_for_refit=False)
+    try:
+        for k in range(t.size):
+            free.observe(t[k], (G, phi_cmd[k], theta_cmd[k]), phi[k], theta[k], np.zeros(3),
+                         0.5)
+            while free._pending is not None and not free._pending.done():
+                time.sleep(0.005)  # let the worker finish, as a slow loop would
+        from concurrent.futures import ProcessPoolExecutor
+
+        assert isinstance(free._executor, ProcessPoolExecutor)
+        a, b = locked.estimate(), free.estimate()
+        assert b.refits > 5 and b.refits >= a.refits - 1  # the last may still be out
+        assert b.delay_s == pytest.approx(a.delay_s, abs=0.005)
+        assert b.model.tau_phi_s == pytest.approx(a.model.tau_phi_s, rel=0.05)
+    finally:
+        free.close()
