@@ -111,6 +111,9 @@ class SafetyConfig:
     # the vehicle outside this box (PX4 local NED, m): failsafe
     geofence_min_ned_m: tuple[float, float, float] = (-50.0, -50.0, -30.0)
     geofence_max_ned_m: tuple[float, float, float] = (50.0, 50.0, 1.0)
+    # the planner keeps the vehicle this high above the local origin (NED z = 0, PX4's
+    # origin is where the estimator started, usually the ground); None: no floor
+    min_altitude_m: float | None = 0.3
     # a state further from the last than this acceleration allows is refused (a jump)
     max_acceleration_m_s2: float = MAX_ACCEL_M_S2
 
@@ -237,6 +240,16 @@ def validate(cfg: CompanionConfig) -> None:
     _finite("safety.position_integrator_gain", sf.position_integrator_gain, minimum=0.0)
     _finite("safety.position_integrator_limit_m", sf.position_integrator_limit_m, minimum=0.0)
     _finite("safety.stale_heartbeat_s", sf.stale_heartbeat_s, minimum=1.5, maximum=30.0)
+    if sf.min_altitude_m is not None:
+        _finite("safety.min_altitude_m", sf.min_altitude_m, minimum=-100.0, maximum=100.0)
+        points = [("mission.hold_ned_m", cfg.mission.hold_ned_m)] + [
+            ("mission.waypoints_ned_m", w) for w in cfg.mission.waypoints_ned_m]
+        for name, point in points:
+            if -float(point[2]) < sf.min_altitude_m:
+                raise ConfigError(name, f"{tuple(point)} lies below the floor, "
+                                  f"safety.min_altitude_m = {sf.min_altitude_m} m above the "
+                                  "origin (NED z <= -min_altitude_m); raise the point or "
+                                  "lower the floor")
     _finite("safety.max_acceleration_m_s2", sf.max_acceleration_m_s2, minimum=5.0,
             maximum=200.0)
     lo = _point("safety.geofence_min_ned_m", sf.geofence_min_ned_m)

@@ -25,6 +25,7 @@ from companion.attitude import (
 )
 from companion.config import MOTION_CLASSES, THRUST_CURVES, CompanionConfig
 from companion.delay import CommandHistory, StateObserver, TrackingError
+from companion.floor import floor_slot
 from companion.identification import OnlineIdentifier
 from mavlink_io import frames
 from mavlink_io.ratelimit import RateLimitedLog
@@ -142,6 +143,7 @@ class Controller:
         self._integ_nwu_m = np.zeros(3)
         self._last_time_s: float | None = None
         self._nonok = 0
+        self._last_plan: Plan | None = None
         waypoints = list(cfg.mission.waypoints_ned_m) or [cfg.mission.hold_ned_m]
         self._waypoints_nwu = [frames.ned_to_nwu(np.asarray(w, dtype=float)) for w in waypoints]
         self._wp_index = 0
@@ -231,10 +233,18 @@ class Controller:
 
     def _obstacle_arrays(self, preds: Sequence[ObstaclePrediction], pos_nwu_m: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, float]]:
+        """Slots for the planner: the floor first when near it, then the nearest tracks."""
         slots, n1 = self.pcfg.max_obstacles, self.pcfg.horizon_steps + 1
         obs = np.zeros((slots, n1, 3))
         clr = np.zeros((slots, n1))
         active = np.zeros(slots, dtype=bool)
+        z_min = self.cfg.safety.min_altitude_m
+        floor = None if z_min is None else floor_slot(
+            z_min, pos_nwu_m, None if self._last_plan is None else self._last_plan.x_traj, n1)
+        if floor is not None:
+            obs[-1], clr[-1] = floor
+            active[-1] = True
+            slots -= 1
         dist = {p.obstacle_id: float(np.linalg.norm(p.pos_m[0] - pos_nwu_m)) for p in preds}
         # the nearest over the horizon first, if there are more tracks than slots
         ranked = sorted(preds, key=lambda p: float(np.min(
@@ -326,6 +336,7 @@ class Controller:
             notes.append(f"planner refused input: {exc}")
             self._warn.warning("refused", "planner refused input: %s", exc)
         ok = plan is not None and plan.ok
+        self._last_plan = plan if ok else None
         self._nonok = 0 if ok else self._nonok + 1
         hover = plan is None or self._nonok >= self.cfg.safety.max_nonok_plans
         if hover:

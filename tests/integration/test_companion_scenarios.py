@@ -157,3 +157,28 @@ def test_a_static_obstacle_on_the_path_to_a_waypoint_is_flown_around(tmp_path, s
     assert o["min_distance_m"] >= o["r_obs_m"], o
     log = flightlog.load(s["log"])
     assert log["pos_n_m"].max() > 2.0, "it got past the obstacle towards the waypoint"
+
+
+DIVE = Path(__file__).parent.parent / "data"
+
+
+@pytest.mark.parametrize("floor", [None, 0.3])
+def test_escaping_throws_never_dives_into_the_floor(floor, tmp_path, shared_planner):
+    """Without a floor the escape of this campaign case is a dive into the ground and a
+    radius violation; with safety.min_altitude_m the vehicle stays above it and clear."""
+    from companion import config as cfgmod
+
+    cfg = cfgmod.replace(CompanionConfig(), safety={"min_altitude_m": floor})
+    s = fly(load_scenario(str(DIVE / "dive_to_floor.toml")), cfg, out_dir=tmp_path / "dive",
+            planner=shared_planner,
+            sim_args=("--vehicle", str(DIVE / "dive_to_floor_vehicle.toml")))
+    log = flightlog.load(s["log"])
+    lowest_m = float(-log["pos_d_m"].max())
+    if floor is None:
+        assert lowest_m < 0.05, "the case no longer dives: it does not test the floor"
+        assert s["radius_violations"] > 0
+    else:
+        assert lowest_m > floor - 0.1, lowest_m
+        assert s["collisions"] == 0 and s["radius_violations"] == 0, s["obstacles"]
+        for o in s["obstacles"]:
+            assert o["min_distance_m"] >= o["r_obs_m"], o
