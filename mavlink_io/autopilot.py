@@ -14,7 +14,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from . import frames
-from .commands import CommandChannel
+from .commands import ACK_TIMEOUT_S, COMMAND_ATTEMPTS, CommandChannel
 from .link import MavlinkLink
 from .plausible import (
     MAX_ABS_POSITION_M,
@@ -276,7 +276,8 @@ class AutopilotClient:
         self._count("setpoints_sent" if sent else "setpoints_unsent")
         return sent
 
-    def set_mode(self, mode: str, *, timeout_s: float = 0.5, attempts: int = 3) -> None:
+    def set_mode(self, mode: str, *, timeout_s: float = ACK_TIMEOUT_S,
+                 attempts: int = COMMAND_ATTEMPTS) -> None:
         """MAV_CMD_DO_SET_MODE to "OFFBOARD", "HOLD" (AUTO.LOITER), "LAND" (AUTO.LAND), ..."""
         main, sub = px4_mode_numbers(mode)
         base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -285,17 +286,19 @@ class AutopilotClient:
         self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, (float(base), float(main), float(sub)),
                           timeout_s=timeout_s, attempts=attempts)
 
-    def arm(self, *, timeout_s: float = 0.5, attempts: int = 3) -> None:
+    def arm(self, *, timeout_s: float = ACK_TIMEOUT_S, attempts: int = COMMAND_ATTEMPTS) -> None:
         self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,),
                           timeout_s=timeout_s, attempts=attempts)
 
-    def disarm(self, *, force: bool = False, timeout_s: float = 0.5, attempts: int = 3) -> None:
+    def disarm(self, *, force: bool = False, timeout_s: float = ACK_TIMEOUT_S,
+               attempts: int = COMMAND_ATTEMPTS) -> None:
         params = (0.0, 21196.0) if force else (0.0,)
         self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params,
                           timeout_s=timeout_s, attempts=attempts)
 
     def set_message_interval(self, message_id: int, rate_hz: float, *,
-                             timeout_s: float = 0.5, attempts: int = 3) -> None:
+                             timeout_s: float = ACK_TIMEOUT_S,
+                             attempts: int = COMMAND_ATTEMPTS) -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL: ask for ``message_id`` at ``rate_hz`` (0: stop)."""
         if not (math.isfinite(rate_hz) and rate_hz >= 0):
             raise ValueError(f"rate_hz: must be finite and >= 0, got {rate_hz!r}")
@@ -305,7 +308,7 @@ class AutopilotClient:
                           attempts=attempts)
 
     def command_long(self, command: int, params: Iterable[float] = (), *,
-                     timeout_s: float = 0.5, attempts: int = 3) -> None:
+                     timeout_s: float = ACK_TIMEOUT_S, attempts: int = COMMAND_ATTEMPTS) -> None:
         """Send COMMAND_LONG and wait for its ACK; retries on silence (confirmation = try).
 
         Raises CommandDenied on DENIED/FAILED/UNSUPPORTED/... at once (TEMPORARILY_REJECTED

@@ -13,6 +13,8 @@ from .px4 import CommandDenied, CommandTimeout, enum_name
 
 logger = logging.getLogger(__name__)
 
+ACK_TIMEOUT_S = 0.5  # a command's wait for its COMMAND_ACK, per attempt
+COMMAND_ATTEMPTS = 3  # sends of a command before CommandTimeout
 IN_PROGRESS_MAX_WAITS = 10  # MAV_RESULT_IN_PROGRESS extends a wait up to this many timeouts
 
 
@@ -40,7 +42,7 @@ class CommandChannel:
         self._cond.notify_all()
 
     def command_long(self, command: int, params: Iterable[float] = (), *,
-                     timeout_s: float = 0.5, attempts: int = 3) -> None:
+                     timeout_s: float = ACK_TIMEOUT_S, attempts: int = COMMAND_ATTEMPTS) -> None:
         """Send and wait; retries on silence (confirmation = try).
 
         Raises CommandDenied on DENIED/FAILED/UNSUPPORTED/... at once (TEMPORARILY_REJECTED
