@@ -66,6 +66,7 @@ class ObstacleIntake:
             last = self._last_stamp_s.get(sysid)
             if last is not None and stamp_s < last - TRACKER_CLOCK_STEP_S:
                 self._offsets_s.pop(sysid, None)
+                self._last_queued_s.pop(sysid, None)  # a new clock: nothing to coalesce with
                 logger.warning("obstacle %d: tracker clock went back; offset re-learnt", sysid)
             self._last_stamp_s[sysid] = stamp_s
             offset = min(self._offsets_s.get(sysid, math.inf), vehicle_now_s - stamp_s)
