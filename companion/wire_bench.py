@@ -60,7 +60,8 @@ QUAT_NORM_TOLERANCE = 1e-3  # a setpoint's quaternion further from unit is out o
 BOX_TOLERANCE_RAD = 1e-4  # float32 on the wire
 EXPECTED_TYPE_MASK = 7  # attitude + thrust
 PROJECT_DIRS = ("companion", "perception", "planner", "mavlink_io")
-BENCH_THREADS = ("wire-", "MainThread")  # the bench's own threads, not sampled
+RUNNER_THREAD = "wire-runner"
+BENCH_THREADS = ("wire-sampler", "wire-stats", "wire-sim-watch", "MainThread")  # not sampled
 # innermost frames of a thread that waits (Event/Condition, recvfrom, an idle worker)
 IDLE_LEAVES = frozenset({"threading.py:wait", "threading.py:wait_for", "link.py:_run",
                          "thread.py:_worker"})
@@ -99,10 +100,11 @@ def udp_drops(port: int) -> int | None:
 
 
 def largest_gaps(t_s: np.ndarray, events: list[tuple[float, str]], t_ref: float,
-                 sampler: StackSampler | None = None, top: int = 3) -> list[dict[str, Any]]:
+                 sampler: StackSampler | None = None, sent_mono: list[float] = (),
+                 top: int = 3) -> list[dict[str, Any]]:
     """The ``top`` largest gaps between arrivals: start (s after ``t_ref``), length (ms),
-    the command events (COMMAND_LONG, ACK) within the gap or 0.1 s before it, and what the
-    companion's threads did in it (``sampler``)."""
+    the command events (COMMAND_LONG, ACK) within the gap or 0.1 s before it, the
+    companion's sends inside it (ms after its start), what its threads did (``sampler``)."""
     t = np.sort(np.asarray(t_s, dtype=float))
     if len(t) < 2:
         return []
@@ -113,6 +115,8 @@ def largest_gaps(t_s: np.ndarray, events: list[tuple[float, str]], t_ref: float,
                 if t[i] - 0.1 <= te <= t[i + 1]]
         out.append({"at_s": round(float(t[i] - t_ref), 3),
                     "gap_ms": round(1000.0 * float(gaps[i]), 1), "events": near,
+                    "sends_in_gap_ms": [round(1000.0 * (ts - t[i]), 1) for ts in sent_mono
+                                        if t[i] < ts < t[i + 1]],
                     **({"threads": sampler.busy(t[i], t[i + 1])} if sampler else {})})
     return out
 
@@ -161,6 +165,7 @@ class StackSampler:
 
     def __init__(self) -> None:
         self.samples: list[tuple[float, str, str, str]] = []
+        self.sched: list[tuple[float, str, int, int]] = []  # on a CPU, waiting for one (ns)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="wire-sampler", daemon=True)
 
@@ -173,12 +178,19 @@ class StackSampler:
 
     def _run(self) -> None:
         while not self._stop.wait(SAMPLE_PERIOD_S):
-            names = {t.ident: t.name for t in threading.enumerate()
-                     if not t.name.startswith(BENCH_THREADS)}
+            every = threading.enumerate()
+            threads = [t for t in every if not t.name.startswith(BENCH_THREADS)]
             frames = sys._current_frames()
             now = time.monotonic()
-            self.samples += [(now, name, *_where(frames[i])) for i, name in names.items()
-                             if i in frames]
+            self.samples += [(now, t.name, *_where(frames[t.ident])) for t in threads
+                             if t.ident in frames]
+            steal = _steal_ms()
+            if steal is not None:
+                self.sched.append((now, "steal", steal, 0))
+            for t in every:  # the bench's threads too: one of them could be the hog
+                sched = _schedstat_ns(t.native_id)
+                if sched is not None:
+                    self.sched.append((now, t.name, *sched))
 
     def report(self, t0: float, t1: float, top: int = 6) -> dict[str, Any]:
         """Per thread: samples in [t0, t1) and the most frequent places (share)."""
@@ -198,12 +210,47 @@ class StackSampler:
         """What each thread did in [t0, t1] when it was not waiting (for one gap)."""
         rows = [r for r in self.samples
                 if t0 <= r[0] <= t1 and r[3].rsplit("/", 1)[-1] not in IDLE_LEAVES]
-        out: dict[str, Any] = {"ticks": len({r[0] for r in self.samples if t0 <= r[0] <= t1})}
+        out: dict[str, Any] = {
+            "ticks": len({r[0] for r in self.samples if t0 <= r[0] <= t1}),
+            "ticks_expected": int((t1 - t0) / SAMPLE_PERIOD_S)}
+        sched: dict[str, Any] = {}
+        for name in sorted({r[1] for r in self.sched}):
+            before = [r for r in self.sched if r[1] == name and r[0] <= t0]
+            after = [r for r in self.sched if r[1] == name and r[0] >= t1]
+            if before and after:  # CPU time and run-queue wait around the gap
+                (ta, _, run_a, wait_a), (tb, _, run_b, wait_b) = before[-1], after[0]
+                scale = 1.0 if name == "steal" else 1e-6
+                sched[name] = [round(1000.0 * (tb - ta), 1), round((run_b - run_a) * scale, 1),
+                               round((wait_b - wait_a) * scale, 1)]
+        # per thread: span, on a CPU, waiting for one; "steal": span, hypervisor steal, 0
+        out["sched_ms"] = sched
         for name in sorted({r[1] for r in rows}):
             keys, counts = np.unique([f"{r[2]} > {r[3]}" for r in rows if r[1] == name],
                                      return_counts=True)
             out[name] = [[str(keys[i]), int(counts[i])] for i in np.argsort(-counts)[:2]]
         return out
+
+
+def _steal_ms() -> int | None:
+    """CPU time the hypervisor took from this machine's CPUs, summed (ms, 10 ms steps),
+    from /proc/stat; None where that is not available."""
+    try:
+        cols = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(cols[8]) * 1000 // os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _schedstat_ns(native_id: int | None) -> tuple[int, int] | None:
+    """(time on a CPU, time runnable but waiting for one) of a thread of this process, ns,
+    from /proc/self/task/ID/schedstat (Linux); None where that is not available."""
+    if native_id is None:
+        return None
+    try:
+        run, wait, _ = Path(f"/proc/self/task/{native_id}/schedstat").read_text().split()
+    except (OSError, ValueError):
+        return None
+    return int(run), int(wait)
 
 
 def _where(frame: Any) -> tuple[str, str]:
@@ -261,6 +308,14 @@ class Flight:
         self.log = FlightLog(self.log_path, horizon_steps=self.controller.pcfg.horizon_steps,
                              meta={"scenario": scenario.name, "bench": "wire"})
         self.runner = Runner(self.controller, self.client, self.log)
+        self.sent_mono: list[float] = []  # when the companion sent each setpoint
+        send = self.client.send_attitude_target
+
+        def timed_send(*args: Any, **kwargs: Any) -> bool:
+            self.sent_mono.append(time.monotonic())
+            return send(*args, **kwargs)
+
+        self.client.send_attitude_target = timed_send  # type: ignore[method-assign]
         ctx = mp.get_context("spawn")
         self.ctx = ctx
         self.clock_offset = ctx.Value("d", float("nan"))  # vehicle ms minus monotonic ms
@@ -289,7 +344,7 @@ class Flight:
         self.stop = threading.Event()
         self.result: Any = None
         self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._fly, name="wire-runner", daemon=True)
+        self.thread = threading.Thread(target=self._fly, name=RUNNER_THREAD, daemon=True)
         self.sampler = StackSampler()
         self.sampler.start()
         self.samples: list[tuple[float, dict[str, int], str, str]] = []
@@ -420,9 +475,10 @@ def start_sender(flight: Flight, phases: tuple[Phase, ...], dest_port: int, seed
     return proc, go, conn
 
 
-def _window(proxy: dict[str, Any], t0: float, t1: float, hold: np.ndarray
-            ) -> dict[str, Any]:
-    """Setpoint rate, gaps and hold error between two monotonic instants (from the proxy)."""
+def _window(proxy: dict[str, Any], t0: float, t1: float, hold: np.ndarray,
+            sent_mono: list[float]) -> dict[str, Any]:
+    """Setpoint rate and gaps at the proxy (the simulator's side) and at the companion's
+    send, and the hold error, between two monotonic instants."""
     sp = np.asarray(proxy["setpoints"], dtype=float).reshape(-1, 8)
     t = sp[:, 0]
     pos = np.asarray(proxy["positions"], dtype=float).reshape(-1, 5)
@@ -430,8 +486,10 @@ def _window(proxy: dict[str, Any], t0: float, t1: float, hold: np.ndarray
     horiz = np.hypot(sel[:, 2] - hold[0], sel[:, 3] - hold[1]).tolist()
     vert = np.abs(sel[:, 4] - hold[2]).tolist()
     in_win = (t >= t0) & (t < t1)
+    sent = np.asarray(sent_mono, dtype=float)
     return {"duration_s": round(t1 - t0, 2), "setpoint_rate_hz": rate_hz(t, t0, t1),
             "setpoint_gap_ms": gap_stats_ms(t[in_win]),
+            "send_gap_ms": gap_stats_ms(sent[(sent >= t0) & (sent < t1)]),
             "hold_error_horizontal_m": percentiles(horiz),
             "hold_error_vertical_m": percentiles(vert)}
 
@@ -482,9 +540,11 @@ def part_fuzz(planner: Any, tmp: Path, n_frames: int, quiet_s: float) -> dict[st
         "state_at_fuzz_end": {"companion": state_end[0], "companion_sees": state_end[1],
                               "simulator": _mode_at(out["proxy"], t_end)},
         "sim_events": out["sim"].get("events", []),
-        "anchor": _window(out["proxy"], by_phase["quiet"]["t0"], by_phase["quiet"]["t1"], hold),
-        "during": _window(out["proxy"], fz["t0"], fz["t1"], hold),
-        "after": _window(out["proxy"], by_phase["after"]["t0"], by_phase["after"]["t1"], hold),
+        "anchor": _window(out["proxy"], by_phase["quiet"]["t0"], by_phase["quiet"]["t1"], hold,
+                          flight.sent_mono),
+        "during": _window(out["proxy"], fz["t0"], fz["t1"], hold, flight.sent_mono),
+        "after": _window(out["proxy"], by_phase["after"]["t0"], by_phase["after"]["t1"], hold,
+                         flight.sent_mono),
         "targets": {"setpoint_rate_hz_min": SETPOINT_RATE_TARGET_HZ, "out_of_box": 0,
                     "crashes": 0},
     }
@@ -509,15 +569,18 @@ def _ack_flight(planner: Any, ground: Path, out_dir: Path, n: int) -> dict[str, 
     t_end = max((a for a in answered if a is not None),
                 default=float(t[-1]) if len(t) else 0.0) + STARTUP_TAIL_S
     startup = t[t <= t_end]
+    sent = np.asarray(flight.sent_mono)
     events = [(c[0], f"COMMAND_LONG {c[1]} try {c[2] + 1}") for c in proxy["commands"]] + [
         (a[0], f"ACK {a[1]} {'dropped' if a[3] else 'passed'}") for a in proxy["acks"]]
     return {
         "startup_gaps_ms": (np.diff(startup) * 1000.0).tolist(),
+        "send_gaps_ms": (np.diff(sent[(sent >= startup[0] - 0.1) & (sent <= t_end)])
+                         * 1000.0).tolist() if len(startup) else [],
         "startup_s": round(float(t_end - startup[0]), 2) if len(startup) else None,
         "acks_dropped": proxy["acks_dropped"],
         "command_retries": out["stats"].get("command_retries"),
         "largest_gap": largest_gaps(startup, events, float(t[0]) if len(t) else 0.0,
-                                    flight.sampler, top=1),
+                                    flight.sampler, flight.sent_mono, top=1),
         "engaged": res is not None and any(tr.target.name == "OFFBOARD"
                                            for tr in res.transitions),
         "armed_by_companion": any(e.endswith(" armed") for e in out["sim"].get("events", [])),
@@ -533,8 +596,10 @@ def part_ack_loss(planner: Any, tmp: Path, drops: tuple[int, ...], repeats: int
     for n in drops:
         runs = [_ack_flight(planner, ground, tmp / f"ack-{n}-{r}", n) for r in range(repeats)]
         gaps = [g for r in runs for g in r.pop("startup_gaps_ms")]
+        sent = [g for r in runs for g in r.pop("send_gaps_ms")]
         out[f"drop_{n}"] = {
             "startup_setpoint_gap_ms": {**percentiles(gaps), "n": len(gaps)},
+            "startup_send_gap_ms": {**percentiles(sent), "n": len(sent)},
             "max_gap_ms_per_run": [r["largest_gap"][0]["gap_ms"] if r["largest_gap"] else None
                                    for r in runs],
             "over_target_runs": sum(1 for r in runs if r["largest_gap"]
@@ -583,7 +648,7 @@ def part_flood(planner: Any, tmp: Path, phase_s: float) -> dict[str, Any]:
         sel = (t_cyc >= v0) & (t_cyc < v1)
         delta = counter_delta(flight.stats_at(p["t1"]), flight.stats_at(p["t0"]))
         phases_out[p["name"]] = {
-            **_window(out["proxy"], p["t0"], p["t1"], hold),
+            **_window(out["proxy"], p["t0"], p["t1"], hold, flight.sent_mono),
             "samples_sent": p["sent"], "send_rate_hz": round(p["sent"] / p["duration_s"], 1),
             "cycle_ms": percentiles(cycle_ms[sel][np.isfinite(cycle_ms[sel])].tolist()),
             "perception_ms": percentiles(perception_ms[sel].tolist()),
