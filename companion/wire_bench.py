@@ -65,7 +65,7 @@ BENCH_THREADS = ("wire-sampler", "wire-stats", "wire-sim-watch", "MainThread")  
 # innermost frames of a thread that waits (Event/Condition, recvfrom, an idle worker)
 IDLE_LEAVES = frozenset({"threading.py:wait", "threading.py:wait_for", "link.py:_run",
                          "thread.py:_worker"})
-ACK_FLIGHT_S = 3.0  # simulated seconds after OFFBOARD of each start-up flight
+ACK_FLIGHT_S = 3.0  # seconds flown after OFFBOARD in each start-up flight
 FUZZ_RATE_HZ = 5000.0
 FLOOD_RATES_HZ = (5000.0, 50000.0)
 GROUND_SCENARIO = """name = "ground"
@@ -494,6 +494,16 @@ def _window(proxy: dict[str, Any], t0: float, t1: float, hold: np.ndarray,
             "hold_error_vertical_m": percentiles(vert)}
 
 
+def _ending(out: dict[str, Any]) -> dict[str, Any]:
+    """How the companion's run ended: outcome, reason and its safety transitions."""
+    res = out["result"]
+    if res is None:
+        return {"outcome": None, "reason": None, "transitions": []}
+    return {"outcome": res.outcome, "reason": res.reason,
+            "transitions": [f"{t.source.name} -> {t.target.name}: {t.reason}"
+                            for t in res.transitions]}
+
+
 def _mode_at(proxy: dict[str, Any], t: float) -> str | None:
     """The simulator's mode from its last heartbeat before ``t``."""
     from mavlink_io.px4 import px4_mode_name
@@ -533,7 +543,7 @@ def part_fuzz(planner: Any, tmp: Path, n_frames: int, quiet_s: float) -> dict[st
         "refusals": table["rows"], "refusals_missing": table["missing"],
         "kernel_drops": delta.get("kernel.autopilot_drops", 0)
         if "kernel.autopilot_drops" in after else None,
-        "counter_delta": delta, "crashed": out["crashed"],
+        "counter_delta": delta, "crashed": out["crashed"], "run": _ending(out),
         "callback_errors": out["stats"].get("link.callback_errors", 0),
         "commands_checked": box["checked"], "commands_out_of_box": box["violations"],
         "sim_setpoints_rejected": out["sim"].get("frames", {}).get("setpoints_rejected"),
@@ -555,11 +565,11 @@ def _ack_flight(planner: Any, ground: Path, out_dir: Path, n: int) -> dict[str, 
     from pymavlink.dialects.v20 import common as mavlink2
 
     engage = (mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM)
-    flight = Flight(FlightSpec(str(ground), drop_acks=n, start_on_ground=True,
-                               sim_duration_s=ACK_FLIGHT_S), planner, out_dir)
+    flight = Flight(FlightSpec(str(ground), drop_acks=n, start_on_ground=True), planner,
+                    out_dir)
     try:
-        flight.wait_offboard()
-        flight.sim_finished.wait(timeout=30.0)  # ACK_FLIGHT_S after OFFBOARD
+        if flight.wait_offboard():
+            flight.sim_finished.wait(timeout=ACK_FLIGHT_S)  # the companion stops it first
     finally:
         out = flight.finish()
     proxy, res = out["proxy"], out["result"]
@@ -661,8 +671,7 @@ def part_flood(planner: Any, tmp: Path, phase_s: float) -> dict[str, Any]:
             "profile": flight.sampler.report(p["t0"], p["t1"]),
         }
     return {"loadavg": os.getloadavg(), "ids": 60, "phases": phases_out,
-            "crashed": out["crashed"],
-            "outcome": None if out["result"] is None else out["result"].outcome,
+            "crashed": out["crashed"], "run": _ending(out),
             "targets": {"setpoint_rate_hz_min": SETPOINT_RATE_TARGET_HZ}}
 
 
