@@ -48,6 +48,7 @@ from companion.wire_fuzz import (
     refusal_table,
     sender_process,
 )
+from mavlink_io.autopilot import TYPE_MASK_ATTITUDE_THRUST
 
 logger = logging.getLogger(__name__)
 
@@ -58,7 +59,6 @@ STATS_PERIOD_S = 0.25
 SAMPLE_PERIOD_S = 0.005  # stack samples of the companion's threads during the flood
 QUAT_NORM_TOLERANCE = 1e-3  # a setpoint's quaternion further from unit is out of the box
 BOX_TOLERANCE_RAD = 1e-4  # float32 on the wire
-EXPECTED_TYPE_MASK = 7  # attitude + thrust
 PROJECT_DIRS = ("companion", "perception", "planner", "mavlink_io")
 RUNNER_THREAD = "wire-runner"
 BENCH_THREADS = ("wire-sampler", "wire-stats", "wire-sim-watch", "MainThread")  # not sampled
@@ -146,7 +146,7 @@ def box_violations(setpoints: list[tuple[float, ...]], pcfg: Any) -> dict[str, A
             problem = "quaternion not unit"
         elif not 0.0 <= thrust <= 1.0:
             problem = "throttle outside 0..1"
-        elif mask != EXPECTED_TYPE_MASK:
+        elif mask != TYPE_MASK_ATTITUDE_THRUST:
             problem = f"type_mask {mask}"
         else:
             tilt = np.asarray(world_tilt_from_attitude(*frames.planner_euler_from_quat_px4(q)))
@@ -348,7 +348,6 @@ class Flight:
         self.sampler = StackSampler()
         self.sampler.start()
         self.samples: list[tuple[float, dict[str, int], str, str]] = []
-        self._sampling = threading.Event()
         self.thread.start()
         threading.Thread(target=self._sample_stats, name="wire-stats", daemon=True).start()
 
@@ -416,9 +415,6 @@ class Flight:
                 return True
             time.sleep(0.05)
         return False
-
-    def vehicle_ms(self) -> float:
-        return time.monotonic() * 1000.0 + self.clock_offset.value
 
     def stats_at(self, t_mono: float) -> dict[str, int]:
         """The counters of the last sample at or before ``t_mono``."""
