@@ -668,6 +668,7 @@ def part_flood(planner: Any, tmp: Path, phase_s: float) -> dict[str, Any]:
         }
     return {"loadavg": os.getloadavg(), "ids": 60, "phases": phases_out,
             "crashed": out["crashed"], "run": _ending(out),
+            "sim_events": out["sim"].get("events", []),
             "targets": {"setpoint_rate_hz_min": SETPOINT_RATE_TARGET_HZ}}
 
 
