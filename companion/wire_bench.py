@@ -67,6 +67,7 @@ IDLE_LEAVES = frozenset({"threading.py:wait", "threading.py:wait_for", "link.py:
                          "thread.py:_worker"})
 ACK_FLIGHT_S = 3.0  # seconds flown after OFFBOARD in each start-up flight
 FUZZ_RATE_HZ = 5000.0
+FLIGHT_ATTEMPTS = 3  # a flight that fails safe before its load starts is flown again
 FLOOD_RATES_HZ = (5000.0, 50000.0)
 GROUND_SCENARIO = """name = "ground"
 description = "On the ground at the origin, for the start-up (OFFBOARD, arm, take-off)."
@@ -275,6 +276,7 @@ class FlightSpec:
     tracks: bool = False
     start_on_ground: bool = False
     sim_duration_s: float = 600.0  # the bench stops the simulator itself
+    stale_state_s: float | None = None  # the companion's stale-state limit (None: its default)
 
 
 class Flight:
@@ -297,6 +299,8 @@ class Flight:
             link={"connect": "udpin:127.0.0.1:0", "cycle_clock": "wall",
                   "tracks": "udpin:127.0.0.1:0" if spec.tracks else None},
             arm=spec.start_on_ground)
+        if spec.stale_state_s is not None:
+            self.cfg = cfgmod.replace(self.cfg, safety={"stale_state_s": spec.stale_state_s})
         self.controller = Controller(self.cfg, planner=planner)
         lk = self.cfg.link
         link = MavlinkLink(lk.connect, name="autopilot")
@@ -349,7 +353,10 @@ class Flight:
         self.sampler.start()
         self.samples: list[tuple[float, dict[str, int], str, str]] = []
         self.thread.start()
-        threading.Thread(target=self._sample_stats, name="wire-stats", daemon=True).start()
+        self._stats_stop = threading.Event()
+        self._stats = threading.Thread(target=self._sample_stats, name="wire-stats",
+                                       daemon=True)
+        self._stats.start()
 
     def _watch_sim(self) -> None:
         self.sim.wait()
@@ -394,7 +401,7 @@ class Flight:
     def _sample_stats(self) -> None:
         links = {"autopilot": self.client.link,
                  **({"tracks": self.tracks_link} if self.tracks_link is not None else {})}
-        while self.thread.is_alive():
+        while not self._stats_stop.is_set():  # the links count on after the runner ended
             counters = flat_counters(self.client.stats())
             for name, link in links.items():
                 drops = udp_drops(link.local_address[1])
@@ -402,7 +409,7 @@ class Flight:
                     counters[f"kernel.{name}_drops"] = drops
             self.samples.append((time.monotonic(), counters, self.runner.safety.state.name,
                                  self.client.mode))
-            time.sleep(STATS_PERIOD_S)
+            self._stats_stop.wait(STATS_PERIOD_S)
 
     # ---------------------------------------------------------------- use
     def wait_offboard(self, timeout_s: float = 60.0) -> bool:
@@ -430,6 +437,8 @@ class Flight:
         self.stop.set()
         self.thread.join(timeout=30.0)
         self.sampler.stop()
+        self._stats_stop.set()
+        self._stats.join()
         if self.sim.poll() is None:
             self.sim.send_signal(signal.SIGINT)
         try:
@@ -508,8 +517,38 @@ def _mode_at(proxy: dict[str, Any], t: float) -> str | None:
     return px4_mode_name(int(hb[-1][1]), int(hb[-1][2])) if hb else None
 
 
-def part_fuzz(planner: Any, tmp: Path, n_frames: int, quiet_s: float) -> dict[str, Any]:
-    flight = Flight(FlightSpec("hover"), planner, tmp / "fuzz")
+def _left_offboard_s(out: dict[str, Any]) -> float | None:
+    """When (monotonic) the companion left OFFBOARD, None if it never did on its own."""
+    res = out["result"]
+    if res is None:
+        return None
+    return next((t.monotonic_s for t in res.transitions if t.source.name == "OFFBOARD"
+                 and "stop requested" not in t.reason), None)
+
+
+def retried(fly: Any, attempts: int = FLIGHT_ATTEMPTS) -> dict[str, Any]:
+    """``fly(attempt)`` until its companion is still in OFFBOARD when the load starts (a
+    flight that fails safe in its quiet anchor measures nothing); the attempts that did
+    not count are listed with how they ended."""
+    void = []
+    for attempt in range(attempts):
+        out = fly(attempt)
+        left = out.pop("_left_offboard_s")
+        if left is None or left >= out.pop("_load_t0"):
+            return {**out, "void_attempts": void}
+        void.append(out["run"])
+    return {**out, "void_attempts": void[:-1]}
+
+
+def part_fuzz(planner: Any, tmp: Path, n_frames: int, quiet_s: float,
+              stale_state_s: float | None = None) -> dict[str, Any]:
+    spec = FlightSpec("hover", stale_state_s=stale_state_s)
+    return retried(lambda i: _fuzz_flight(planner, tmp / f"fuzz-{i}", spec, n_frames, quiet_s))
+
+
+def _fuzz_flight(planner: Any, out_dir: Path, spec: FlightSpec, n_frames: int,
+                 quiet_s: float) -> dict[str, Any]:
+    flight = Flight(spec, planner, out_dir)
     try:
         if not flight.wait_offboard():
             raise RuntimeError("the fuzz flight never reached OFFBOARD")
@@ -553,6 +592,7 @@ def part_fuzz(planner: Any, tmp: Path, n_frames: int, quiet_s: float) -> dict[st
                          flight.sent_mono),
         "targets": {"setpoint_rate_hz_min": SETPOINT_RATE_TARGET_HZ, "out_of_box": 0,
                     "crashes": 0},
+        "_left_offboard_s": _left_offboard_s(out), "_load_t0": fz["t0"],
     }
 
 
@@ -628,7 +668,11 @@ def _cycles_by_time(flight: Flight, result: Any) -> tuple[np.ndarray, np.ndarray
 
 
 def part_flood(planner: Any, tmp: Path, phase_s: float) -> dict[str, Any]:
-    flight = Flight(FlightSpec("hover", tracks=True), planner, tmp / "flood")
+    return retried(lambda i: _flood_flight(planner, tmp / f"flood-{i}", phase_s))
+
+
+def _flood_flight(planner: Any, out_dir: Path, phase_s: float) -> dict[str, Any]:
+    flight = Flight(FlightSpec("hover", tracks=True), planner, out_dir)
     try:
         if not flight.wait_offboard():
             raise RuntimeError("the flood flight never reached OFFBOARD")
@@ -661,7 +705,8 @@ def part_flood(planner: Any, tmp: Path, phase_s: float) -> dict[str, Any]:
             "cycles": int(np.count_nonzero(sel)),
             "samples_per_cycle": round(delta.get("obstacles", 0) / max(1, np.count_nonzero(sel)),
                                        1),
-            "kernel_drops": delta.get("kernel.tracks_drops"),
+            "kernel_drops": delta.get("kernel.tracks_drops", 0)
+            if "kernel.tracks_drops" in flight.stats_at(p["t1"]) else None,
             "tracks_link": {k: v for k, v in delta.items()
                             if k.startswith("tracks.") or k.startswith("obstacles")},
             "profile": flight.sampler.report(p["t0"], p["t1"]),
@@ -669,7 +714,9 @@ def part_flood(planner: Any, tmp: Path, phase_s: float) -> dict[str, Any]:
     return {"loadavg": os.getloadavg(), "ids": 60, "phases": phases_out,
             "crashed": out["crashed"], "run": _ending(out),
             "sim_events": out["sim"].get("events", []),
-            "targets": {"setpoint_rate_hz_min": SETPOINT_RATE_TARGET_HZ}}
+            "targets": {"setpoint_rate_hz_min": SETPOINT_RATE_TARGET_HZ},
+            "_left_offboard_s": _left_offboard_s(out),
+            "_load_t0": next((p["t0"] for p in sent if p["name"] != "anchor"), 0.0)}
 
 
 def run(quick: bool = False, parts: tuple[str, ...] = ("fuzz", "ack_loss", "track_flood")

@@ -178,7 +178,10 @@ def test_the_box_check_flags_what_must_never_be_sent():
 
 def test_a_short_fuzzed_flight_keeps_offboard_and_never_sends_out_of_the_box(
         shared_planner, tmp_path):
-    out = part_fuzz(shared_planner, tmp_path, n_frames=1000, quiet_s=0.5)
+    """The refusals under fire, not the stale-state policy: a loaded machine can stall the
+    process for a few hundred ms, so the flight gets a 2 s stale-state limit."""
+    out = part_fuzz(shared_planner, tmp_path, n_frames=1000, quiet_s=0.5, stale_state_s=2.0)
+    assert out["run"]["outcome"] == "stopped", out["run"]  # by the bench, after the fuzz
     assert not out["crashed"] and out["callback_errors"] == 0
     assert out["commands_checked"] > 20 and out["commands_out_of_box"] == 0
     assert out["sim_setpoints_rejected"] == 0
