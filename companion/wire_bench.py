@@ -289,8 +289,6 @@ class Flight:
         from mavlink_io.autopilot import AutopilotClient
         from mavlink_io.link import MavlinkLink
 
-        self.spec = spec
-        self.out_dir = out_dir
         out_dir.mkdir(parents=True, exist_ok=True)
         scenario = load_scenario(spec.scenario)
         self.hold_ned_m = (0.0, 0.0, -1.0) if spec.start_on_ground else scenario.hold_ned_m
@@ -344,7 +342,13 @@ class Flight:
         self.sim_finished = threading.Event()
         threading.Thread(target=self._watch_sim, name="wire-sim-watch", daemon=True).start()
         if spec.start_on_ground:
-            self._disarm_sim()
+            try:
+                self._disarm_sim()
+            except RuntimeError:
+                self.sim.kill()
+                self._proxy_stop.set()
+                self.client.close()
+                raise
         self.stop = threading.Event()
         self.result: Any = None
         self.error: BaseException | None = None

@@ -1,4 +1,5 @@
-"""Hostile and malformed MAVLink for the wire benchmark: frame kinds, their makers, a sender.
+"""The wire benchmark's wire side: hostile frame kinds and their makers, the paced sender,
+and the proxy that drops COMMAND_ACKs (the last two run as child processes of the bench).
 
 Each kind names the counter of the companion that must refuse it (``ClientStats`` flattened
 by :func:`flat_counters`: link counters as ``link.NAME``, tracks link as ``tracks.NAME``)
