@@ -23,48 +23,40 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import multiprocessing as mp
 import os
-import signal
-import subprocess
 import sys
 import tempfile
-import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from companion import config as cfgmod
 from companion.config import CompanionConfig
-from companion.demo import free_udp_port, load_scenario, percentiles
+from companion.demo import percentiles
+from companion.wire_flight import (
+    STATS_PERIOD_S,
+    Flight,
+    FlightSpec,
+    start_sender,
+)
 from companion.wire_fuzz import (
     Phase,
     counter_delta,
-    flat_counters,
-    proxy_process,
     refusal_table,
-    sender_process,
 )
-from mavlink_io.autopilot import TYPE_MASK_ATTITUDE_THRUST
+from companion.wire_measure import (
+    box_violations,
+    gap_stats_ms,
+    largest_gaps,
+    rate_hz,
+)
 
 logger = logging.getLogger(__name__)
 
 SETPOINT_RATE_TARGET_HZ = 19.0
 GAP_TARGET_MS = 100.0
 STARTUP_TAIL_S = 1.0  # the start-up window ends this long after the last engagement ACK
-STATS_PERIOD_S = 0.25
-SAMPLE_PERIOD_S = 0.005  # stack samples of the companion's threads during the flood
-QUAT_NORM_TOLERANCE = 1e-3  # a setpoint's quaternion further from unit is out of the box
-BOX_TOLERANCE_RAD = 1e-4  # float32 on the wire
-PROJECT_DIRS = ("companion", "perception", "planner", "mavlink_io")
-RUNNER_THREAD = "wire-runner"
-BENCH_THREADS = ("wire-sampler", "wire-stats", "wire-sim-watch", "MainThread")  # not sampled
-# innermost frames of a thread that waits (Event/Condition, recvfrom, an idle worker)
-IDLE_LEAVES = frozenset({"threading.py:wait", "threading.py:wait_for", "link.py:_run",
-                         "thread.py:_worker"})
 ACK_FLIGHT_S = 3.0  # seconds flown after OFFBOARD in each start-up flight
 FUZZ_RATE_HZ = 5000.0
 FLIGHT_ATTEMPTS = 3  # a flight that fails safe before its load starts is flown again
@@ -78,410 +70,6 @@ vehicle_radius_m = 0.1
 pos_ned_m = [0.0, 0.0, 0.0]
 yaw_rad = 0.0
 """
-
-
-def gap_stats_ms(t_s: np.ndarray) -> dict[str, float | int | None]:
-    """Percentiles of the time between consecutive arrivals (ms), and how many there were."""
-    gaps = np.diff(np.sort(np.asarray(t_s, dtype=float))) * 1000.0
-    return {**percentiles(gaps.tolist()), "n": len(t_s)}
-
-
-def udp_drops(port: int) -> int | None:
-    """Datagrams the kernel dropped at the UDP socket bound to ``port`` (a full receive
-    buffer), from /proc/net/udp; None where that is not available."""
-    try:
-        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
-    except OSError:
-        return None
-    for line in lines:
-        cols = line.split()
-        if len(cols) >= 13 and int(cols[1].rsplit(":", 1)[1], 16) == port:
-            return int(cols[-1])
-    return None
-
-
-def largest_gaps(t_s: np.ndarray, events: list[tuple[float, str]], t_ref: float,
-                 sampler: StackSampler | None = None, sent_mono: list[float] = (),
-                 top: int = 3) -> list[dict[str, Any]]:
-    """The ``top`` largest gaps between arrivals: start (s after ``t_ref``), length (ms),
-    the command events (COMMAND_LONG, ACK) within the gap or 0.1 s before it, the
-    companion's sends inside it (ms after its start), what its threads did (``sampler``)."""
-    t = np.sort(np.asarray(t_s, dtype=float))
-    if len(t) < 2:
-        return []
-    gaps = np.diff(t)
-    out = []
-    for i in np.argsort(-gaps)[:top]:
-        near = [f"{name} at {1000.0 * (te - t[i]):+.0f} ms" for te, name in events
-                if t[i] - 0.1 <= te <= t[i + 1]]
-        out.append({"at_s": round(float(t[i] - t_ref), 3),
-                    "gap_ms": round(1000.0 * float(gaps[i]), 1), "events": near,
-                    "sends_in_gap_ms": [round(1000.0 * (ts - t[i]), 1) for ts in sent_mono
-                                        if t[i] < ts < t[i + 1]],
-                    **({"threads": sampler.busy(t[i], t[i + 1])} if sampler else {})})
-    return out
-
-
-def rate_hz(t_s: np.ndarray, t0: float, t1: float) -> float | None:
-    """Arrivals per second within [t0, t1)."""
-    if t1 <= t0:
-        return None
-    return round(float(np.count_nonzero((t_s >= t0) & (t_s < t1))) / (t1 - t0), 2)
-
-
-def box_violations(setpoints: list[tuple[float, ...]], pcfg: Any) -> dict[str, Any]:
-    """Every setpoint checked: finite, unit quaternion, throttle 0..1, type mask 7 and the
-    world-frame tilt inside the planner's input box (u_min, u_max)."""
-    from companion.attitude import world_tilt_from_attitude
-    from mavlink_io import frames
-
-    lo = np.asarray(pcfg.u_min[1:], dtype=float) - BOX_TOLERANCE_RAD
-    hi = np.asarray(pcfg.u_max[1:], dtype=float) + BOX_TOLERANCE_RAD
-    bad: list[dict[str, Any]] = []
-    for row in setpoints:
-        q, thrust, mask = np.asarray(row[2:6], dtype=float), float(row[6]), int(row[7])
-        problem = None
-        if not (np.all(np.isfinite(q)) and np.isfinite(thrust)):
-            problem = "not finite"
-        elif abs(float(np.linalg.norm(q)) - 1.0) > QUAT_NORM_TOLERANCE:
-            problem = "quaternion not unit"
-        elif not 0.0 <= thrust <= 1.0:
-            problem = "throttle outside 0..1"
-        elif mask != TYPE_MASK_ATTITUDE_THRUST:
-            problem = f"type_mask {mask}"
-        else:
-            tilt = np.asarray(world_tilt_from_attitude(*frames.planner_euler_from_quat_px4(q)))
-            if np.any(tilt < lo) or np.any(tilt > hi):
-                problem = f"tilt {np.round(tilt, 4).tolist()} outside the box"
-        if problem is not None:
-            bad.append({"time_boot_ms": int(row[1]), "problem": problem})
-    return {"checked": len(setpoints), "violations": len(bad), "examples": bad[:5]}
-
-
-class StackSampler:
-    """Where the companion's threads are, every SAMPLE_PERIOD_S: innermost frame of the
-    project's packages and innermost frame overall. Samples need the GIL and the CPU, so a
-    thread that holds the GIL long, or a starved process, is seen less often: shares and
-    sample counts, not times."""
-
-    def __init__(self) -> None:
-        self.samples: list[tuple[float, str, str, str]] = []
-        self.sched: list[tuple[float, str, int, int]] = []  # on a CPU, waiting for one (ns)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="wire-sampler", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join()
-
-    def _run(self) -> None:
-        while not self._stop.wait(SAMPLE_PERIOD_S):
-            every = threading.enumerate()
-            threads = [t for t in every if not t.name.startswith(BENCH_THREADS)]
-            frames = sys._current_frames()
-            now = time.monotonic()
-            self.samples += [(now, t.name, *_where(frames[t.ident])) for t in threads
-                             if t.ident in frames]
-            steal = _steal_ms()
-            if steal is not None:
-                self.sched.append((now, "steal", steal, 0))
-            for t in every:  # the bench's threads too: one of them could be the hog
-                sched = _schedstat_ns(t.native_id)
-                if sched is not None:
-                    self.sched.append((now, t.name, *sched))
-
-    def report(self, t0: float, t1: float, top: int = 6) -> dict[str, Any]:
-        """Per thread: samples in [t0, t1) and the most frequent places (share)."""
-        rows = [r for r in self.samples if t0 <= r[0] < t1]
-        out: dict[str, Any] = {"sampler_ticks": len({r[0] for r in rows}),
-                               "ticks_expected": int((t1 - t0) / SAMPLE_PERIOD_S)}
-        for name in sorted({r[1] for r in rows}):
-            mine = [r for r in rows if r[1] == name]
-            out[name] = {}
-            for col, key in ((2, "project"), (3, "leaf")):
-                keys, counts = np.unique([r[col] for r in mine], return_counts=True)
-                out[name][key] = [[str(keys[i]), round(float(counts[i]) / len(mine), 3)]
-                                  for i in np.argsort(-counts)[:top]]
-        return out
-
-    def busy(self, t0: float, t1: float) -> dict[str, Any]:
-        """What each thread did in [t0, t1] when it was not waiting (for one gap)."""
-        rows = [r for r in self.samples
-                if t0 <= r[0] <= t1 and r[3].rsplit("/", 1)[-1] not in IDLE_LEAVES]
-        out: dict[str, Any] = {
-            "ticks": len({r[0] for r in self.samples if t0 <= r[0] <= t1}),
-            "ticks_expected": int((t1 - t0) / SAMPLE_PERIOD_S)}
-        sched: dict[str, Any] = {}
-        for name in sorted({r[1] for r in self.sched}):
-            before = [r for r in self.sched if r[1] == name and r[0] <= t0]
-            after = [r for r in self.sched if r[1] == name and r[0] >= t1]
-            if before and after:  # CPU time and run-queue wait around the gap
-                (ta, _, run_a, wait_a), (tb, _, run_b, wait_b) = before[-1], after[0]
-                scale = 1.0 if name == "steal" else 1e-6
-                sched[name] = [round(1000.0 * (tb - ta), 1), round((run_b - run_a) * scale, 1),
-                               round((wait_b - wait_a) * scale, 1)]
-        # per thread: span, on a CPU, waiting for one; "steal": span, hypervisor steal, 0
-        out["sched_ms"] = sched
-        for name in sorted({r[1] for r in rows}):
-            keys, counts = np.unique([f"{r[2]} > {r[3]}" for r in rows if r[1] == name],
-                                     return_counts=True)
-            out[name] = [[str(keys[i]), int(counts[i])] for i in np.argsort(-counts)[:2]]
-        return out
-
-
-def _steal_ms() -> int | None:
-    """CPU time the hypervisor took from this machine's CPUs, summed (ms, 10 ms steps),
-    from /proc/stat; None where that is not available."""
-    try:
-        cols = Path("/proc/stat").read_text().split("\n", 1)[0].split()
-        return int(cols[8]) * 1000 // os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return None
-
-
-def _schedstat_ns(native_id: int | None) -> tuple[int, int] | None:
-    """(time on a CPU, time runnable but waiting for one) of a thread of this process, ns,
-    from /proc/self/task/ID/schedstat (Linux); None where that is not available."""
-    if native_id is None:
-        return None
-    try:
-        run, wait, _ = Path(f"/proc/self/task/{native_id}/schedstat").read_text().split()
-    except (OSError, ValueError):
-        return None
-    return int(run), int(wait)
-
-
-def _where(frame: Any) -> tuple[str, str]:
-    def name(f: Any) -> str:
-        parts = Path(f.f_code.co_filename).parts
-        return f"{'/'.join(parts[-2:])}:{f.f_code.co_name}"
-
-    leaf = name(frame)
-    f = frame
-    while f is not None:
-        parts = Path(f.f_code.co_filename).parts
-        if len(parts) >= 2 and parts[-2] in PROJECT_DIRS:
-            return name(f), leaf
-        f = f.f_back
-    return leaf, leaf
-
-
-@dataclass(frozen=True)
-class FlightSpec:
-    scenario: str  # a scenario name or a TOML file
-    drop_acks: int = 0
-    tracks: bool = False
-    start_on_ground: bool = False
-    sim_duration_s: float = 600.0  # the bench stops the simulator itself
-    stale_state_s: float | None = None  # the companion's stale-state limit (None: its default)
-
-
-class Flight:
-    """The companion in this process, the simulator and the proxy as child processes."""
-
-    def __init__(self, spec: FlightSpec, planner: Any, out_dir: Path) -> None:
-        from companion.controller import Controller
-        from companion.flightlog import FlightLog
-        from companion.runner import Runner
-        from mavlink_io.autopilot import AutopilotClient
-        from mavlink_io.link import MavlinkLink
-
-        out_dir.mkdir(parents=True, exist_ok=True)
-        scenario = load_scenario(spec.scenario)
-        self.hold_ned_m = (0.0, 0.0, -1.0) if spec.start_on_ground else scenario.hold_ned_m
-        self.cfg = cfgmod.replace(
-            CompanionConfig(), mission={"hold_ned_m": self.hold_ned_m},
-            link={"connect": "udpin:127.0.0.1:0", "cycle_clock": "wall",
-                  "tracks": "udpin:127.0.0.1:0" if spec.tracks else None},
-            arm=spec.start_on_ground)
-        if spec.stale_state_s is not None:
-            self.cfg = cfgmod.replace(self.cfg, safety={"stale_state_s": spec.stale_state_s})
-        self.controller = Controller(self.cfg, planner=planner)
-        lk = self.cfg.link
-        link = MavlinkLink(lk.connect, name="autopilot")
-        self.tracks_link = MavlinkLink(lk.tracks, name="tracks") if lk.tracks else None
-        self.client = AutopilotClient(
-            link, tracks_link=self.tracks_link, tracks_clock=lk.tracks_clock,
-            obstacle_sysids=range(lk.obstacle_sysid_min, lk.obstacle_sysid_max + 1))
-        self.log_path = out_dir / "flight.csv"
-        self.log = FlightLog(self.log_path, horizon_steps=self.controller.pcfg.horizon_steps,
-                             meta={"scenario": scenario.name, "bench": "wire"})
-        self.runner = Runner(self.controller, self.client, self.log)
-        self.sent_mono: list[float] = []  # when the companion sent each setpoint
-        send = self.client.send_attitude_target
-
-        def timed_send(*args: Any, **kwargs: Any) -> bool:
-            self.sent_mono.append(time.monotonic())
-            return send(*args, **kwargs)
-
-        self.client.send_attitude_target = timed_send  # type: ignore[method-assign]
-        ctx = mp.get_context("spawn")
-        self.ctx = ctx
-        self.clock_offset = ctx.Value("d", float("nan"))  # vehicle ms minus monotonic ms
-        self.sim_port = free_udp_port()
-        self._proxy_conn, child = ctx.Pipe()
-        self._proxy_stop = ctx.Event()
-        self.proxy = ctx.Process(target=proxy_process, name="wire-proxy", args=(
-            ("127.0.0.1", self.sim_port), ("127.0.0.1", self.client.link.local_address[1]),
-            spec.drop_acks, self.clock_offset, self._proxy_stop, child), daemon=True)
-        self.proxy.start()
-        if not self._proxy_conn.poll(30.0):
-            raise RuntimeError("the proxy process did not start")
-        self.proxy_ports: dict[str, int] = self._proxy_conn.recv()
-        self.summary_path = out_dir / "sim_summary.json"
-        cmd = [sys.executable, "-m", "sim_bridge", "--scenario", str(scenario.path),
-               "--bind", f"127.0.0.1:{self.sim_port}",
-               "--target", f"127.0.0.1:{self.proxy_ports['sim_side']}",
-               "--duration", str(spec.sim_duration_s), "--summary-json", str(self.summary_path),
-               "--max-wall-s", str(spec.sim_duration_s + 60.0)]
-        self._sim_log = (out_dir / "sim.log").open("w", encoding="utf-8")
-        self.sim = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self._sim_log)
-        self.sim_finished = threading.Event()
-        threading.Thread(target=self._watch_sim, name="wire-sim-watch", daemon=True).start()
-        if spec.start_on_ground:
-            try:
-                self._disarm_sim()
-            except RuntimeError:
-                self.sim.kill()
-                self._proxy_stop.set()
-                self.client.close()
-                raise
-        self.stop = threading.Event()
-        self.result: Any = None
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._fly, name=RUNNER_THREAD, daemon=True)
-        self.sampler = StackSampler()
-        self.sampler.start()
-        self.samples: list[tuple[float, dict[str, int], str, str]] = []
-        self.thread.start()
-        self._stats_stop = threading.Event()
-        self._stats = threading.Thread(target=self._sample_stats, name="wire-stats",
-                                       daemon=True)
-        self._stats.start()
-
-    def _watch_sim(self) -> None:
-        self.sim.wait()
-        self.sim_finished.set()
-
-    def _disarm_sim(self) -> None:
-        """The simulator starts armed: disarm it on the ground, so the companion arms it."""
-        from pymavlink.dialects.v20 import common as mavlink2
-
-        mav = mavlink2.MAVLink(None, srcSystem=250, srcComponent=190)
-        parser = mavlink2.MAVLink(None)
-        msg = mavlink2.MAVLink_command_long_message(
-            1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0.0, 0, 0, 0, 0, 0, 0)
-        import socket
-
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            sock.bind(("127.0.0.1", 0))
-            sock.settimeout(0.2)
-            deadline = time.monotonic() + 20.0
-            while time.monotonic() < deadline:
-                sock.sendto(msg.pack(mav), ("127.0.0.1", self.sim_port))
-                end = time.monotonic() + 0.3
-                while time.monotonic() < end:
-                    try:
-                        data, _ = sock.recvfrom(65535)
-                    except TimeoutError:
-                        break
-                    for m in parser.parse_buffer(data) or []:
-                        if m.get_type() == "COMMAND_ACK" and m.command == msg.command:
-                            if m.result != mavlink2.MAV_RESULT_ACCEPTED:
-                                raise RuntimeError(f"simulator refused to disarm ({m.result})")
-                            return
-        raise RuntimeError("simulator did not answer the disarm command")
-
-    def _fly(self) -> None:
-        try:
-            self.result = self.runner.run(self.stop, sim_finished=self.sim_finished)
-        except BaseException as exc:  # counted as a crash by the bench
-            self.error = exc
-            logger.exception("runner failed")
-
-    def _sample_stats(self) -> None:
-        links = {"autopilot": self.client.link,
-                 **({"tracks": self.tracks_link} if self.tracks_link is not None else {})}
-        while not self._stats_stop.is_set():  # the links count on after the runner ended
-            counters = flat_counters(self.client.stats())
-            for name, link in links.items():
-                drops = udp_drops(link.local_address[1])
-                if drops is not None:
-                    counters[f"kernel.{name}_drops"] = drops
-            self.samples.append((time.monotonic(), counters, self.runner.safety.state.name,
-                                 self.client.mode))
-            self._stats_stop.wait(STATS_PERIOD_S)
-
-    # ---------------------------------------------------------------- use
-    def wait_offboard(self, timeout_s: float = 60.0) -> bool:
-        from companion.safety import FlightState
-
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and self.thread.is_alive():
-            if self.runner.safety.state == FlightState.OFFBOARD \
-                    and self.client.mode == "OFFBOARD":
-                return True
-            time.sleep(0.05)
-        return False
-
-    def stats_at(self, t_mono: float) -> dict[str, int]:
-        """The counters of the last sample at or before ``t_mono``."""
-        best = self.samples[0][1] if self.samples else {}
-        for t, counters, _, _ in self.samples:
-            if t > t_mono:
-                break
-            best = counters
-        return best
-
-    def finish(self) -> dict[str, Any]:
-        """Stop the companion (it asks for HOLD), then the simulator and the proxy."""
-        self.stop.set()
-        self.thread.join(timeout=30.0)
-        self.sampler.stop()
-        self._stats_stop.set()
-        self._stats.join()
-        if self.sim.poll() is None:
-            self.sim.send_signal(signal.SIGINT)
-        try:
-            self.sim.wait(timeout=20.0)
-        except subprocess.TimeoutExpired:
-            self.sim.kill()
-            self.sim.wait()
-        self._proxy_stop.set()
-        proxy = self._proxy_conn.recv() if self._proxy_conn.poll(30.0) else {}
-        self.proxy.join(timeout=10.0)
-        stats = self.client.stats()
-        alive = {t.name for t in threading.enumerate() if t.is_alive()}
-        readers_alive = all(f"mavlink-rx {n}" in alive for n in (
-            "autopilot", *(("tracks",) if self.tracks_link is not None else ())))
-        self.log.close(self.runner.safety.transitions)
-        self.controller.close()
-        self.client.close()
-        self._sim_log.close()
-        sim = json.loads(self.summary_path.read_text()) if self.summary_path.is_file() else {}
-        res = self.result
-        return {"proxy": proxy, "sim": sim, "stats": flat_counters(stats),
-                "result": res, "readers_alive": readers_alive,
-                "crashed": self.error is not None or res is None
-                or res.outcome == "internal_error" or not readers_alive,
-                "sim_exit_code": self.sim.returncode}
-
-
-def start_sender(flight: Flight, phases: tuple[Phase, ...], dest_port: int, seed: int
-                 ) -> tuple[Any, Any, Any]:
-    """A sender process, ready (its frames made) but waiting for ``go``."""
-    conn, child = flight.ctx.Pipe()
-    go = flight.ctx.Event()
-    proc = flight.ctx.Process(target=sender_process, name="wire-sender", daemon=True, args=(
-        phases, ("127.0.0.1", dest_port), ("127.0.0.1", flight.proxy_ports["inject"]),
-        flight.clock_offset, flight.hold_ned_m, seed, go, child))
-    proc.start()
-    if not conn.poll(60.0) or conn.recv() != "ready":
-        raise RuntimeError("the sender process did not get ready")
-    return proc, go, conn
 
 
 def _window(proxy: dict[str, Any], t0: float, t1: float, hold: np.ndarray,

@@ -17,12 +17,12 @@ from companion.wire_fuzz import (
     HEARTBEAT,
     KINDS,
     LOCAL_POSITION_NED,
-    AckDropProxy,
     FrameMaker,
     counter_delta,
     flat_counters,
     refusal_table,
 )
+from companion.wire_proxy import AckDropProxy
 from mavlink_io.autopilot import AutopilotClient
 from mavlink_io.frames import quat_px4_from_planner_euler
 from mavlink_io.link import MavlinkLink
@@ -133,10 +133,11 @@ def test_every_fuzz_kind_is_refused_and_counted_by_its_own_counter(pinned_client
         delta = counter_delta(flat_counters(client.stats()), before)
         table = refusal_table({kind.name: n}, delta)
         assert table["missing"] == 0, (kind.name, delta)
-        if kind.exact:
-            assert delta[counter] == n, (kind.name, delta)
-        queued = client.drain_obstacles()
-        assert len(queued) == (n if kind.name == "many_obstacle_ids" else 0), kind.name
+        if kind.exact:  # each frame counted once, by one of its counters
+            assert sum(delta.get(c, 0) for c in kind.counters) == n, (kind.name, delta)
+        queued = client.drain_obstacles()  # what was not coalesced is queued
+        assert len(queued) == (delta.get("obstacles", 0) if kind.name == "many_obstacle_ids"
+                               else 0), kind.name
         assert client.mode == "OFFBOARD" and client.reboots == 0, kind.name
         # nothing reached the vehicle's state: same position, no absurd stamp
         st = client.latest_state()
