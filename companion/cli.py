@@ -135,7 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="fly a vehicle over MAVLink",
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     run.add_argument("--connect", metavar="URL",
-                     help="autopilot link (default udpin:0.0.0.0:14540, PX4 SITL's)")
+                     help="autopilot link: udpin|udpout|tcpin|tcpout:HOST:PORT or "
+                          "serial:DEVICE:BAUD (default udpin:0.0.0.0:14540, PX4 SITL's)")
     run.add_argument("--tracks", metavar="URL", help="separate obstacle-tracks link")
     run.add_argument("--hold", metavar="N,E,D", help="hold point, PX4 local NED (m)")
     run.add_argument("--latency-ms", metavar="MS", dest="latency_ms_fixed",

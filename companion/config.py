@@ -17,6 +17,7 @@ from typing import Any
 
 from companion.delay import DelayConfig, EstimatorConfig, MarginConfig
 from companion.identification import IdentificationConfig
+from mavlink_io.link import LinkUrl
 from planner.baselines import VARIANTS
 
 MOTION_CLASSES = ("static", "linear", "projectile")
@@ -162,8 +163,10 @@ def validate(cfg: CompanionConfig) -> None:
     for name, url in (("link.connect", lk.connect), ("link.tracks", lk.tracks)):
         if url is None and name == "link.tracks":
             continue
-        if not isinstance(url, str) or not url.startswith(("udpin:", "udpout:")):
-            raise ConfigError(name, f"expected udpin:HOST:PORT or udpout:HOST:PORT, got {url!r}")
+        try:
+            LinkUrl.parse(url)
+        except ValueError as exc:
+            raise ConfigError(name, str(exc).removeprefix("url: ")) from None
     if not 1 <= lk.obstacle_sysid_min <= lk.obstacle_sysid_max <= 255:
         raise ConfigError("link.obstacle_sysid_min", "obstacle system ids must be 1..255, min<=max")
     if lk.tracks_clock not in TRACK_CLOCKS:

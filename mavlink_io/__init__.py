@@ -1,9 +1,11 @@
-"""The MAVLink wire: connections, typed decoding, command encoding, NED <-> NWU frames."""
+"""The MAVLink wire: connections (UDP, TCP, serial), typed decoding, command encoding,
+NED <-> NWU frames."""
 
 from .autopilot import AutopilotClient
 from .link import LinkUrl, MavlinkLink
 from .px4 import CommandDenied, CommandError, CommandTimeout, px4_mode_name, px4_mode_numbers
 from .records import ClientStats, LinkStats, ObstacleMeasurement, VehicleState
+from .transport import TransportStats
 
 __all__ = [
     "AutopilotClient",
@@ -15,6 +17,7 @@ __all__ = [
     "LinkUrl",
     "MavlinkLink",
     "ObstacleMeasurement",
+    "TransportStats",
     "VehicleState",
     "px4_mode_name",
     "px4_mode_numbers",

@@ -1,62 +1,122 @@
-"""One MAVLink 2 connection over UDP: own socket, robust parsing, one reader thread."""
+"""One MAVLink 2 connection (UDP, TCP or serial): robust parsing, pinning, one reader thread."""
 
 from __future__ import annotations
 
 import logging
-import socket
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import serial
 from pymavlink.dialects.v20 import common as mavlink2
 
 from . import signing as signing_mod
+from .framing import BAD_SIGNATURE, Framer
 from .records import LinkStats
 from .signing import SigningClock, SigningKey
+from .transport import (
+    NotConnectedError,
+    SerialTransport,
+    TcpInTransport,
+    TcpOutTransport,
+    Transport,
+    TransportStats,
+    UdpTransport,
+)
 
 logger = logging.getLogger(__name__)
 
 MessageCallback = Callable[[mavlink2.MAVLink_message, tuple[str, int]], None]
 
-_MAX_DATAGRAM = 65535
 _BAD_WARNING_PERIOD_S = 5.0
+NETWORK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout")
+SERIAL_SCHEME = "serial"
+URL_FORMS = ("udpin:HOST:PORT", "udpout:HOST:PORT", "tcpin:HOST:PORT", "tcpout:HOST:PORT",
+             "serial:DEVICE:BAUD")
+BAUD_RATES = serial.SerialBase.BAUDRATES  # the standard rates; others are refused
 
 
 @dataclass(frozen=True)
 class LinkUrl:
-    """Parsed connection URL: ``udpin:HOST:PORT`` (bind) or ``udpout:HOST:PORT`` (send)."""
+    """A parsed connection URL, one of ``URL_FORMS``.
+
+    ``udpin``/``tcpin`` bind (listen on) HOST:PORT, ``udpout``/``tcpout`` send to (connect
+    to) HOST:PORT, ``serial`` opens DEVICE at BAUD. DEVICE may contain ':' (the baud rate
+    is after the last one); HOST may not (IPv4 or a name).
+    """
 
     mode: str
-    host: str
-    port: int
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 0
 
     @classmethod
     def parse(cls, url: str) -> LinkUrl:
+        """The URL, or ValueError saying what is wrong with it."""
+        forms = " or ".join(repr(f) for f in URL_FORMS)
         if not isinstance(url, str):
             raise ValueError(f"url: expected a string like 'udpin:0.0.0.0:14540', got {url!r}")
         text = url.strip()
         if "://" in text:
             text = text.replace("://", ":", 1)
+        mode, _, rest = text.partition(":")
+        if mode == SERIAL_SCHEME:
+            device, sep, baud_text = rest.rpartition(":")
+            if not sep:
+                raise ValueError(f"url: expected 'serial:DEVICE:BAUD', got {url!r}")
+            if not device:
+                raise ValueError(f"url: missing serial device in {url!r}")
+            try:
+                baud = int(baud_text)
+            except ValueError:
+                raise ValueError(f"url: baud rate must be an integer, got {baud_text!r}") from None
+            if baud not in BAUD_RATES:
+                raise ValueError(f"url: baud rate {baud} is not a standard rate (e.g. 57600, "
+                                 f"115200, 921600) in {url!r}")
+            return cls(mode, device=device, baud=baud)
         parts = text.split(":")
         if len(parts) != 3:
-            raise ValueError(f"url: expected 'udpin:HOST:PORT' or 'udpout:HOST:PORT', got {url!r}")
+            raise ValueError(f"url: expected {forms}, got {url!r}")
         mode, host, port_text = parts
-        if mode not in ("udpin", "udpout"):
-            raise ValueError(f"url: scheme must be 'udpin' or 'udpout', got {mode!r} in {url!r}")
+        if mode not in NETWORK_SCHEMES:
+            raise ValueError(f"url: scheme must be one of {', '.join(NETWORK_SCHEMES)} or "
+                             f"{SERIAL_SCHEME}, got {mode!r} in {url!r}")
         if not host:
             raise ValueError(f"url: missing host in {url!r}")
         try:
             port = int(port_text)
         except ValueError:
             raise ValueError(f"url: port must be an integer, got {port_text!r}") from None
-        if not 0 <= port <= 65535 or (mode == "udpout" and port == 0):
+        if not 0 <= port <= 65535 or (mode.endswith("out") and port == 0):
             raise ValueError(f"url: port out of range: {port} in {url!r}")
         return cls(mode, host, port)
 
+    @property
+    def stream(self) -> bool:
+        """A byte stream (TCP, serial) rather than datagrams."""
+        return not self.mode.startswith("udp")
+
+    def __str__(self) -> str:
+        if self.mode == SERIAL_SCHEME:
+            return f"{self.mode}:{self.device}:{self.baud}"
+        return f"{self.mode}:{self.host}:{self.port}"
+
+
+def open_transport(url: LinkUrl, name: str, recv_timeout_s: float) -> Transport:
+    """The transport for ``url``; OSError (or ValueError) if it cannot be opened."""
+    if url.mode == SERIAL_SCHEME:
+        return SerialTransport(name, url.device, url.baud, recv_timeout_s)
+    if url.mode == "tcpin":
+        return TcpInTransport(name, url.host, url.port)
+    if url.mode == "tcpout":
+        return TcpOutTransport(name, url.host, url.port)
+    return UdpTransport(name, url.mode, url.host, url.port, recv_timeout_s)
+
 
 class MavlinkLink:
-    """A MAVLink 2 link over one UDP socket.
+    """A MAVLink 2 link over UDP, TCP or a serial line (see ``LinkUrl``).
 
     ``udpin:HOST:PORT`` binds HOST:PORT and pins the autopilot at its first valid HEARTBEAT
     (component ``autopilot_component`` of ``autopilot_system``; while the system is unknown,
@@ -64,8 +124,16 @@ class MavlinkLink:
     MAV_AUTOPILOT_INVALID fixes it), together with the address it came from: replies go
     there only. ``udpout:HOST:PORT`` binds an ephemeral port, sends to HOST:PORT and pins
     that address. Frames from any other address that claim the autopilot's system and
-    component are dropped and counted (``spoofed_frames``, one warning per address). A
-    reader thread parses every datagram and hands each good message to the listeners;
+    component are dropped and counted (``spoofed_frames``, one warning per address).
+
+    On a stream (``tcpout``, ``tcpin``, ``serial``) there is one peer, the connection: it is
+    the pin, and ``send`` goes to it. A lost connection is reopened by the reader thread
+    with a backoff (``transport_stats``); meanwhile ``send`` returns False (``tx_no_peer``)
+    and the companion sees its state go stale. ``tcpin`` pins the autopilot's host: after a
+    drop only that host may connect again (see ``TcpInTransport``). ``datagrams_rx`` counts
+    reads on a stream.
+
+    One reader thread parses what arrives and hands each good message to the listeners;
     malformed bytes are counted and logged, never raised. With ``signing`` every frame sent
     is signed and every frame received must carry a good signature (``bad_signatures``).
     An autopilot that comes back on another address is not followed: the companion sees its
@@ -92,6 +160,7 @@ class MavlinkLink:
         if not recv_timeout_s > 0:
             raise ValueError(f"recv_timeout_s: must be > 0, got {recv_timeout_s}")
         self.name = name or url
+        self._recv_timeout_s = recv_timeout_s
         self._autopilot_system = autopilot_system
         self._autopilot_component = autopilot_component
         self._lock = threading.Lock()
@@ -105,39 +174,37 @@ class MavlinkLink:
         self._encoder = mavlink2.MAVLink(None, srcSystem=source_system,
                                          srcComponent=source_component)
         self._parser = mavlink2.MAVLink(None)
-        self._parser.robust_parsing = True
+        self._framer = Framer(self._parser, stream=self.url.stream)
         self._clock: SigningClock | None = None
         if signing is not None:
             signing_mod.enable(self._encoder, self._parser, signing)
             self._clock = SigningClock(signing)
 
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            if self.url.mode == "udpin":
-                self._sock.bind((self.url.host, self.url.port))
-            else:
-                self._sock.bind(("0.0.0.0", 0))
-                self._peer = (socket.gethostbyname(self.url.host), self.url.port)
-        except OSError as exc:
-            self._sock.close()
+            self._transport = open_transport(self.url, self.name, recv_timeout_s)
+        except (OSError, ValueError) as exc:
             raise ValueError(f"url: cannot open {url!r}: {exc}") from exc
-        self._sock.settimeout(recv_timeout_s)
+        self._peer = None if self.url.stream else self._transport.peer()
+        self._pinned = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"mavlink-rx {self.name}",
                                         daemon=True)
         self._thread.start()
-        logger.info("link %s open on %s:%d", self.name, *self.local_address)
+        logger.info("link %s open on %s:%s", self.name, *self.local_address)
 
     # ------------------------------------------------------------------ public
     @property
     def local_address(self) -> tuple[str, int]:
-        """(host, port) the socket is bound to; port is the real one when 0 was asked."""
-        host, port = self._sock.getsockname()[:2]
-        return host, port
+        """(host, port) the socket is bound to; port is the real one when 0 was asked.
+        tcpout: the connected socket's, ("", 0) while down; serial: (device, baud)."""
+        return self._transport.local_address()
 
     @property
     def peer_address(self) -> tuple[str, int] | None:
-        """Where ``send`` goes: the udpout target or the autopilot's heartbeat address."""
+        """Where ``send`` goes: the udpout target or the autopilot's heartbeat address; on a
+        stream the connected peer (serial: (device, baud)), None while it is down."""
+        if self.url.stream:
+            return self._transport.peer()
         with self._lock:
             return self._peer
 
@@ -197,7 +264,10 @@ class MavlinkLink:
             buf = msg.pack(self._encoder)
             self._encoder.seq = (self._encoder.seq + 1) % 256
         try:
-            self._sock.sendto(buf, peer)
+            self._transport.send(buf, peer)
+        except NotConnectedError:  # the stream dropped since peer_address was read
+            self._count("tx_no_peer")
+            return False
         except OSError as exc:
             self._count("tx_errors")
             logger.warning("link %s: send to %s failed: %s", self.name, peer, exc)
@@ -209,17 +279,21 @@ class MavlinkLink:
         with self._lock:
             return LinkStats(**self._counts)
 
+    def transport_stats(self) -> TransportStats:
+        """Connections made and lost (streams; all zero for UDP)."""
+        return self._transport.stats()
+
     def close(self) -> None:
-        """Stop the reader thread (joined) and close the socket. Idempotent."""
+        """Stop the reader thread (joined) and close the transport. Idempotent."""
         if self._stop.is_set():
             return
         self._stop.set()
         if self._thread is not threading.current_thread():
             self._thread.join()
-        self._sock.close()
+        self._transport.close()
         if self._clock is not None:
             self._clock.save()
-        logger.info("link %s closed: %s", self.name, self.stats())
+        logger.info("link %s closed: %s %s", self.name, self.stats(), self.transport_stats())
 
     def __enter__(self) -> MavlinkLink:
         return self
@@ -233,38 +307,33 @@ class MavlinkLink:
             self._counts[key] += n
 
     def _run(self) -> None:
+        stream = self.url.stream
         while not self._stop.is_set():
             try:
-                data, addr = self._sock.recvfrom(_MAX_DATAGRAM)
-            except TimeoutError:
+                got = self._transport.receive(self._recv_timeout_s)
+            except Exception:  # a transport bug must not kill the reader either
+                logger.exception("link %s: receive failed", self.name)
+                self._stop.wait(self._recv_timeout_s)
                 continue
-            except OSError as exc:
-                if not self._stop.is_set():
-                    logger.warning("link %s: receive failed: %s", self.name, exc)
-                    self._stop.wait(0.1)
+            if got is None:
                 continue
-            self._handle_datagram(data, addr)
+            data, addr = got
+            if data or not stream:
+                self._handle_bytes(data, addr)
+            else:  # the connection ended: a frame it cut off is bad
+                cut = self._framer.flush()
+                self._handle_messages([cut] if cut is not None else [], addr)
 
-    def _handle_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+    def _handle_bytes(self, data: bytes, addr: tuple[str, int]) -> None:
         self._count("datagrams_rx")
         self._count("bytes_rx", len(data))
-        try:
-            msgs = self._parser.parse_buffer(data) or []
-        except Exception as exc:  # a parser bug must not kill the reader
-            msgs = []
-            self._count("bad_frames")
-            self._log_bad(addr, f"parser error {exc}")
-        leftover = self._parser.buf_len()
-        if leftover:
-            # A MAVLink frame never spans datagrams: what is left is a truncated frame.
-            self._count("bad_frames")
-            self._log_bad(addr, f"{leftover} truncated bytes")
-            self._parser.buf = bytearray()
-            self._parser.buf_index = 0
-            self._parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        self._handle_messages(self._framer.feed(data), addr)
+
+    def _handle_messages(self, msgs: list[mavlink2.MAVLink_message],
+                         addr: tuple[str, int]) -> None:
         for msg in msgs:
             if isinstance(msg, mavlink2.MAVLink_bad_data):
-                if msg.reason == "Invalid signature":
+                if msg.reason == BAD_SIGNATURE:
                     self._count("bad_signatures")  # unsigned, wrong key, old or replayed
                     logger.debug("link %s: frame with a bad signature from %s", self.name,
                                  addr)
@@ -304,6 +373,8 @@ class MavlinkLink:
 
     def _spoofed(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> bool:
         """A frame claiming the pinned autopilot's ids from another address (counted)."""
+        if self.url.stream:
+            return False  # one peer: the connection is the pin
         with self._lock:
             peer, system = self._peer, self._autopilot_system
             if peer is None or system is None or addr == peer \
@@ -334,6 +405,10 @@ class MavlinkLink:
             if self.url.mode == "udpin" and self._peer is None:
                 logger.info("link %s: autopilot pinned at %s", self.name, addr)
                 self._peer = addr
+            pin_stream = self.url.stream and not self._pinned
+            self._pinned = self._pinned or pin_stream
+        if pin_stream:
+            self._transport.pin(addr)
 
 
 def _check_id(value: int, name: str) -> None:
