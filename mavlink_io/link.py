@@ -13,6 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from . import signing as signing_mod
 from .framing import BAD_SIGNATURE, Framer
+from .ratelimit import RateLimitedLog
 from .records import LinkStats
 from .signing import SigningClock, SigningKey
 from .transport import (
@@ -170,6 +171,7 @@ class MavlinkLink:
         self._peer: tuple[str, int] | None = None
         self._spoof_warned: set[tuple[str, int]] = set()
         self._next_bad_warning_s = 0.0
+        self._rlog = RateLimitedLog(logger)
 
         self._encoder = mavlink2.MAVLink(None, srcSystem=source_system,
                                          srcComponent=source_component)
@@ -270,7 +272,7 @@ class MavlinkLink:
             return False
         except OSError as exc:
             self._count("tx_errors")
-            logger.warning("link %s: send to %s failed: %s", self.name, peer, exc)
+            self._rlog.warning("tx", "link %s: send to %s failed: %s", self.name, peer, exc)
             return False
         self._count("frames_tx")
         return True

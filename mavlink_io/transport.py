@@ -8,7 +8,9 @@ connection is logged once per outage (rate-limited) and counted in ``TransportSt
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import select
 import socket
 import threading
@@ -222,9 +224,9 @@ class StreamTransport(Transport):
             self._up(*opened)
 
     def _up(self, conn: Any, peer: Address) -> None:
+        self._count("connects")  # counted before anyone can see the connection
         with self._write_lock:
             self._conn, self._peer = conn, peer
-        self._count("connects")
         self._backoff_s = RECONNECT_MIN_S
         down = self._down_since_s
         self._down_since_s = None
@@ -235,11 +237,11 @@ class StreamTransport(Transport):
             logger.info("link %s: connected to %s", self.name, peer)
 
     def _lost(self, reason: str) -> None:
+        self._count("outages")
         with self._write_lock:
             conn, self._conn = self._conn, None
         if conn is not None:
             self._close_conn(conn)
-        self._count("outages")
         now = time.monotonic()
         self._down_since_s = now
         self._retry_at_s = now + RECONNECT_MIN_S
@@ -272,7 +274,20 @@ class SerialTransport(StreamTransport):
         return first + conn.read(waiting) if waiting else first
 
     def _write(self, conn: serial.Serial, data: bytes) -> None:
-        conn.write(data)
+        if not hasattr(conn, "fileno"):  # not POSIX: pyserial's write and its timeout
+            conn.write(data)
+            return
+        # pyserial's write() raises a timeout for bytes that went out when the thread was
+        # descheduled past the timeout (a loaded machine); its POSIX fd is non-blocking
+        fd = conn.fileno()
+        deadline = time.monotonic() + STREAM_WRITE_TIMEOUT_S
+        view = memoryview(data)
+        while view:
+            with contextlib.suppress(BlockingIOError):
+                view = view[os.write(fd, view):]
+            left_s = max(0.0, deadline - time.monotonic())
+            if view and not select.select([], [fd], [], left_s)[1]:
+                raise TimeoutError(f"serial write timed out, {len(view)} bytes unsent")
 
     def _close_conn(self, conn: serial.Serial) -> None:
         try:
@@ -363,8 +378,8 @@ class TcpInTransport(_TcpStream):
         if allowed and (self._conn is None or self._pinned_host is not None):
             _tune_tcp(sock)
             return sock, peer
+        self._count("refused_peers")  # counted before the peer can see the close
         sock.close()
-        self._count("refused_peers")
         self._rlog.warning("refused", "link %s: connection from %s refused (%s)", self.name,
                            peer, "serving one peer at a time" if allowed else
                            f"the autopilot is at {self._pinned_host}")

@@ -4,9 +4,9 @@ The companion opens the pty's slave (through a symlink, ``serial:LINK:BAUD``) as
 a flight controller's TELEM port; the relay writes every datagram from the simulator into
 the master and sends each MAVLink frame read from it to the simulator as one datagram, so
 the simulator's lockstep sees its peer as on UDP. ``unplug`` closes the pty and removes
-the symlink (a USB device going away), ``plug`` makes a new one. A pty has no baud rate
-and no line noise; bytes the companion does not read in time are dropped (counted).
-POSIX only.
+the symlink (a USB device going away), ``plug`` makes a new one (as a process: SIGUSR1,
+SIGUSR2). A pty has no baud rate and no line noise; bytes the companion does not read in
+time are dropped (counted). POSIX only.
 """
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ import argparse
 import errno
 import logging
 import os
-import queue
 import select
 import signal
 import sys
 import threading
 import tty
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,7 +57,8 @@ class SerialRelay:
         self._slave: int | None = None
         self._parser = mavlink2.MAVLink(None)
         self._parser.robust_parsing = True
-        self._calls: queue.Queue[tuple[Callable[[], None], threading.Event]] = queue.Queue()
+        # run by the relay loop; a deque, not a Queue: signal handlers append to it
+        self._calls: deque[tuple[Callable[[], None], threading.Event]] = deque()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._plug()
@@ -79,8 +80,13 @@ class SerialRelay:
             fn()
             return
         done = threading.Event()
-        self._calls.put((fn, done))
+        self._calls.append((fn, done))
         done.wait()
+
+    def handle_signal(self, signum: int, _frame: object) -> None:
+        """SIGUSR1 unplugs, SIGUSR2 plugs (done by the relay loop)."""
+        fn = self._unplug if signum == signal.SIGUSR1 else self._plug
+        self._calls.append((fn, threading.Event()))
 
     def _plug(self) -> None:
         if self._master is not None:
@@ -120,13 +126,17 @@ class SerialRelay:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
+        self.close()
+
+    def close(self) -> None:
+        """Remove the device and the socket (the loop must not be running)."""
         self._unplug()
         self.sock.close()
 
     def run(self) -> None:
         while not self._stop.is_set():
-            while not self._calls.empty():
-                fn, done = self._calls.get()
+            while self._calls:
+                fn, done = self._calls.popleft()
                 fn()
                 done.set()
             fds = [self.sock] + ([self._master] if self._master is not None else [])
@@ -192,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"serial relay: error: {exc}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, lambda *_: relay.request_stop())
+    signal.signal(signal.SIGUSR1, relay.handle_signal)  # unplug
+    signal.signal(signal.SIGUSR2, relay.handle_signal)  # plug
     print(f"serial relay: {args.link} <-> UDP port {relay.port} <-> simulator at "
           f"{args.sim}", file=sys.stderr, flush=True)
     try:
@@ -199,8 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        relay._unplug()
-        relay.sock.close()
+        relay.close()
     return 0
 
 

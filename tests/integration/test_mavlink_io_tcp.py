@@ -2,7 +2,6 @@
 
 import socket
 import threading
-import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
@@ -89,8 +88,8 @@ def test_tcpout_reconnects_when_the_peer_comes_back():
             assert companion.peer_address is None
             assert not companion.send(heartbeat())
             assert companion.stats().tx_no_peer >= 1
-            time.sleep(0.5)
-            assert companion.transport_stats().connect_failures >= 1  # still retrying
+            assert wait_until(lambda: companion.transport_stats().connect_failures >= 2,
+                              WAIT_S)  # still retrying
             seen = Collector()
             with MavlinkLink(f"tcpin:127.0.0.1:{port}", name="ap again") as back:
                 back.add_listener(seen)
@@ -143,7 +142,7 @@ def test_tcpin_serves_one_peer_at_a_time_before_the_autopilot_is_known():
         second = tcp_client(port)
         assert second.recv(64) == b""
         assert link.peer_address == first.getsockname()
-        assert link.transport_stats().refused_peers == 1
+        assert wait_until(lambda: link.transport_stats().refused_peers == 1, WAIT_S)
         first.close()
         second.close()
 
