@@ -1,5 +1,6 @@
 """MavlinkLink over loopback TCP: tcpout to tcpin both ways, drops, reconnects, refusals."""
 
+import hashlib
 import socket
 import threading
 
@@ -7,6 +8,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_io import MavlinkLink
+from mavlink_io.signing import SigningKey
 from tests.helpers import wait_until
 
 pytestmark = pytest.mark.timeout(60)
@@ -187,3 +189,23 @@ def test_the_autopilot_connecting_again_replaces_its_half_open_connection():
         assert msg.x == 5.0
         stale.close()
         fresh.close()
+
+
+def test_signed_links_over_tcp_refuse_unsigned_frames():
+    key = SigningKey(hashlib.sha256(b"tcp key").digest())
+    seen = Collector()
+    with MavlinkLink("tcpin:127.0.0.1:0", signing=key, name="ap") as ap:
+        ap.add_listener(seen)
+        port = ap.local_address[1]
+        with MavlinkLink(f"tcpout:127.0.0.1:{port}", signing=key) as companion:
+            assert wait_until(lambda: companion.peer_address is not None, WAIT_S)
+            assert wait_until(lambda: ap.peer_address is not None, WAIT_S)
+            for i in range(20):
+                assert companion.send(position(float(i)))
+            assert wait_until(lambda: len(seen.xs()) == 20, WAIT_S)
+        assert wait_until(lambda: ap.transport_stats().outages == 1, WAIT_S)
+        plain = tcp_client(port)  # the signed peer has gone; an unsigned one comes
+        plain.sendall(packed(position(99.0)) * 3)
+        assert wait_until(lambda: ap.stats().bad_signatures == 3, WAIT_S)
+        assert seen.xs() == [float(i) for i in range(20)]
+        plain.close()
