@@ -210,7 +210,7 @@ class StreamTransport(Transport):
             return
         try:
             opened = self._connect(timeout_s)
-        except OSError as exc:
+        except (OSError, ValueError) as exc:  # pyserial raises both
             self._count("connect_failures")
             self._retry_at_s = time.monotonic() + self._backoff_s
             self._backoff_s = min(2.0 * self._backoff_s, RECONNECT_MAX_S)
@@ -372,7 +372,11 @@ class TcpInTransport(_TcpStream):
 
     def _accept(self) -> tuple[socket.socket, Address] | None:
         """The waiting connection if its host may connect, else None (refused)."""
-        sock, addr = self._listener.accept()
+        try:
+            sock, addr = self._listener.accept()
+        except OSError as exc:  # e.g. the peer reset before accept: not our connection
+            logger.debug("link %s: accept failed: %s", self.name, exc)
+            return None
         peer = (addr[0], addr[1])
         allowed = self._pinned_host in (None, peer[0])
         if allowed and (self._conn is None or self._pinned_host is not None):
