@@ -137,7 +137,7 @@ class Flight:
         self.relay.send_signal(signal.SIGUSR2)
 
     def fly(self):
-        self.result = self.runner.run(sim_finished=self.finished)
+        self.result = self.runner.run(ended=self.finished.is_set)
         return self.result
 
     def close(self):
