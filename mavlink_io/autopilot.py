@@ -14,7 +14,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from . import frames
-from .commands import ACK_TIMEOUT_S, COMMAND_ATTEMPTS, CommandChannel
+from .commands import AutopilotCommands, CommandChannel
 from .link import MavlinkLink
 from .plausible import (
     MAX_ABS_POSITION_M,
@@ -26,7 +26,6 @@ from .plausible import (
 )
 from .px4 import (
     px4_mode_name,
-    px4_mode_numbers,
 )
 from .ratelimit import RateLimitedLog
 from .records import ClientStats, ObstacleMeasurement, VehicleState
@@ -39,7 +38,7 @@ COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
 
 
-class AutopilotClient:
+class AutopilotClient(AutopilotCommands):
     """Talks to one PX4 autopilot over ``link``; obstacle tracks on it or on ``tracks_link``.
 
     The client takes ownership of the links: ``close()`` closes them. ``system_id`` is the
@@ -275,46 +274,6 @@ class AutopilotClient:
         sent = self._link.send(msg)
         self._count("setpoints_sent" if sent else "setpoints_unsent")
         return sent
-
-    def set_mode(self, mode: str, *, timeout_s: float = ACK_TIMEOUT_S,
-                 attempts: int = COMMAND_ATTEMPTS) -> None:
-        """MAV_CMD_DO_SET_MODE to "OFFBOARD", "HOLD" (AUTO.LOITER), "LAND" (AUTO.LAND), ..."""
-        main, sub = px4_mode_numbers(mode)
-        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.armed:
-            base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-        self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, (float(base), float(main), float(sub)),
-                          timeout_s=timeout_s, attempts=attempts)
-
-    def arm(self, *, timeout_s: float = ACK_TIMEOUT_S, attempts: int = COMMAND_ATTEMPTS) -> None:
-        self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,),
-                          timeout_s=timeout_s, attempts=attempts)
-
-    def disarm(self, *, force: bool = False, timeout_s: float = ACK_TIMEOUT_S,
-               attempts: int = COMMAND_ATTEMPTS) -> None:
-        params = (0.0, 21196.0) if force else (0.0,)
-        self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params,
-                          timeout_s=timeout_s, attempts=attempts)
-
-    def set_message_interval(self, message_id: int, rate_hz: float, *,
-                             timeout_s: float = ACK_TIMEOUT_S,
-                             attempts: int = COMMAND_ATTEMPTS) -> None:
-        """MAV_CMD_SET_MESSAGE_INTERVAL: ask for ``message_id`` at ``rate_hz`` (0: stop)."""
-        if not (math.isfinite(rate_hz) and rate_hz >= 0):
-            raise ValueError(f"rate_hz: must be finite and >= 0, got {rate_hz!r}")
-        interval_us = -1.0 if rate_hz == 0 else 1e6 / rate_hz
-        self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
-                          (float(message_id), interval_us), timeout_s=timeout_s,
-                          attempts=attempts)
-
-    def command_long(self, command: int, params: Iterable[float] = (), *,
-                     timeout_s: float = ACK_TIMEOUT_S, attempts: int = COMMAND_ATTEMPTS) -> None:
-        """Send COMMAND_LONG and wait for its ACK; retries on silence (confirmation = try).
-
-        Raises CommandDenied on DENIED/FAILED/UNSUPPORTED/... at once (TEMPORARILY_REJECTED
-        is retried), CommandTimeout when no ACK came after ``attempts`` tries.
-        """
-        self._commands.command_long(command, params, timeout_s=timeout_s, attempts=attempts)
 
     def close(self) -> None:
         """Stop the heartbeat thread and close the links. Idempotent."""

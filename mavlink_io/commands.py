@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from .px4 import CommandDenied, CommandTimeout, enum_name
+from .px4 import CommandDenied, CommandTimeout, enum_name, px4_mode_numbers
 
 logger = logging.getLogger(__name__)
 
@@ -102,3 +103,50 @@ class CommandChannel:
                 if remaining <= 0:
                     return None
                 self._cond.wait(remaining)
+
+
+class AutopilotCommands:
+    """The autopilot commands of AutopilotClient, over its CommandChannel ``_commands``."""
+
+    _commands: CommandChannel
+    armed: bool
+
+    def set_mode(self, mode: str, *, timeout_s: float = ACK_TIMEOUT_S,
+                 attempts: int = COMMAND_ATTEMPTS) -> None:
+        """MAV_CMD_DO_SET_MODE to "OFFBOARD", "HOLD" (AUTO.LOITER), "LAND" (AUTO.LAND), ..."""
+        main, sub = px4_mode_numbers(mode)
+        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, (float(base), float(main), float(sub)),
+                          timeout_s=timeout_s, attempts=attempts)
+
+    def arm(self, *, timeout_s: float = ACK_TIMEOUT_S, attempts: int = COMMAND_ATTEMPTS) -> None:
+        self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,),
+                          timeout_s=timeout_s, attempts=attempts)
+
+    def disarm(self, *, force: bool = False, timeout_s: float = ACK_TIMEOUT_S,
+               attempts: int = COMMAND_ATTEMPTS) -> None:
+        params = (0.0, 21196.0) if force else (0.0,)
+        self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, params,
+                          timeout_s=timeout_s, attempts=attempts)
+
+    def set_message_interval(self, message_id: int, rate_hz: float, *,
+                             timeout_s: float = ACK_TIMEOUT_S,
+                             attempts: int = COMMAND_ATTEMPTS) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: ask for ``message_id`` at ``rate_hz`` (0: stop)."""
+        if not (math.isfinite(rate_hz) and rate_hz >= 0):
+            raise ValueError(f"rate_hz: must be finite and >= 0, got {rate_hz!r}")
+        interval_us = -1.0 if rate_hz == 0 else 1e6 / rate_hz
+        self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                          (float(message_id), interval_us), timeout_s=timeout_s,
+                          attempts=attempts)
+
+    def command_long(self, command: int, params: Iterable[float] = (), *,
+                     timeout_s: float = ACK_TIMEOUT_S, attempts: int = COMMAND_ATTEMPTS) -> None:
+        """Send COMMAND_LONG and wait for its ACK; retries on silence (confirmation = try).
+
+        Raises CommandDenied on DENIED/FAILED/UNSUPPORTED/... at once (TEMPORARILY_REJECTED
+        is retried), CommandTimeout when no ACK came after ``attempts`` tries.
+        """
+        self._commands.command_long(command, params, timeout_s=timeout_s, attempts=attempts)
