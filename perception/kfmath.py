@@ -1,9 +1,8 @@
-"""Per-configuration constants and small linear algebra shared by all tracks."""
+"""Per-configuration constants shared by all tracks: step coefficients and horizon terms."""
 
 from __future__ import annotations
 
 import logging
-import math
 
 import numpy as np
 
@@ -12,6 +11,7 @@ from perception.classes import (
     drag_transition,
     horizon_covariance_terms,
     phi_psi,
+    phi_psi_scalar,
     white_noise_q,
 )
 from perception.config import TrackerConfig
@@ -19,15 +19,29 @@ from perception.records import MotionClass
 
 logger = logging.getLogger(__name__)
 
+# step coefficients kept per interval: steady sample rates repeat a few intervals
+_STEP_CACHE_SIZE = 64
+
+StepCoefs = tuple[tuple[float, ...], ...]
+
 
 class ModelCache:
-    """Per-configuration constants shared by all tracks (horizon terms, r_s profile)."""
+    """Per-configuration constants shared by all tracks (horizon terms, r_s profile).
+
+    ``step_coefs(dt)`` are the arguments of ``AxisFilters.predict`` for both hypotheses:
+    constant velocity on filters 0-2, the drag transition with gravity on 3-5, and the
+    piecewise white-noise acceleration Q of each. The horizon terms are per axis (every
+    covariance here is diagonal across axes): the position coefficient c_j of F^j
+    (``c_cv``, ``c_b``) and the accumulated process noise Q_j (``qd_cv``, ``qd_b``),
+    each (n + 1, 3).
+    """
 
     def __init__(self, cfg: TrackerConfig) -> None:
         n = cfg.horizon_steps
         self.cfg = cfg
-        self.R = np.eye(3) * cfg.meas_noise_m**2
+        self.meas_var_m2 = cfg.meas_noise_m**2
         self.drag = np.asarray(cfg.drag_per_s, dtype=float)
+        self.drag_t = tuple(float(v) for v in self.drag)
         self.var_cv = cfg.cv_accel_noise_m_s2**2
         self.var_bal = cfg.projectile_accel_noise_m_s2**2
         self.tau_h = np.arange(n + 1) * cfg.ts_s
@@ -35,78 +49,50 @@ class ModelCache:
         self.k_sigma = {c: cfg.cov_inflation_k_sigma_by_class[c.value] for c in MotionClass}
         self.zero_margin = np.zeros(n + 1)
         self.zero_margin.setflags(write=False)
-        f_cv = cv_transition(cfg.ts_s)
-        phi, q = horizon_covariance_terms(f_cv, white_noise_q(cfg.ts_s, self.var_cv), n)
-        self.w_cv, self.q_cv_pos = cov_weights(phi), q[:, :3, :3].reshape(n + 1, 9).copy()
-        f_b, _ = drag_transition(cfg.ts_s, self.drag, cfg.gravity_m_s2)
-        phi, q = horizon_covariance_terms(f_b, white_noise_q(cfg.ts_s, self.var_bal), n)
-        self.w_b, self.q_b_pos = cov_weights(phi), q[:, :3, :3].reshape(n + 1, 9).copy()
-        self.u_gravity = np.array([0.0, 0.0, -cfg.gravity_m_s2])
         self.coef_h = phi_psi(self.tau_h, self.drag)
-        self.mirror_z = np.array([[1.0, 1.0, -1.0], [1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
-        self.drag_t = tuple(float(v) for v in self.drag)
-        # flat indices into the stacked 12x12 F, 12x3 B and 12x12 Q
-        r3 = np.arange(3)
-        self.f_idx = np.concatenate([r3 * 12 + r3 + 3, (r3 + 6) * 12 + r3 + 9,
-                                     (r3 + 9) * 12 + r3 + 9])
-        self.b_idx = np.concatenate([(r3 + 6) * 3 + r3, (r3 + 9) * 3 + r3])
-        qi = []
-        for off in (0, 6):
-            pp = (r3 + off) * 12 + r3 + off
-            pv = np.concatenate([(r3 + off) * 12 + r3 + off + 3, (r3 + off + 3) * 12 + r3 + off])
-            vv = (r3 + off + 3) * 12 + r3 + off + 3
-            qi.append((pp, pv, vv))
-        self.q_idx = np.concatenate([qi[0][0], qi[0][1], qi[0][2], qi[1][0], qi[1][1], qi[1][2]])
-        self.s_idx = np.array([(r + o) * 12 + c + o for o in (0, 6) for r in range(3)
-                               for c in range(3)])
+        self.c_cv, self.qd_cv = _horizon_diag(cv_transition(cfg.ts_s),
+                                              white_noise_q(cfg.ts_s, self.var_cv), n)
+        self.c_b, self.qd_b = _horizon_diag(
+            drag_transition(cfg.ts_s, self.drag, cfg.gravity_m_s2)[0],
+            white_noise_q(cfg.ts_s, self.var_bal), n)
+        self._steps: dict[float, StepCoefs] = {}
+
+    def step_coefs(self, dt: float) -> StepCoefs:
+        """(a, d, up, uv, qpp, qpv, qvv) of both hypotheses over ``dt`` (cached)."""
+        co = self._steps.get(dt)
+        if co is not None:
+            return co
+        dec, phi, psi = phi_psi_scalar(dt, self.drag_t)
+        g = self.cfg.gravity_m_s2
+        d2, d3, d4 = dt * dt, 0.5 * dt**3, 0.25 * dt**4
+        vc, vb = self.var_cv, self.var_bal
+        co = ((dt, dt, dt, *phi), (1.0, 1.0, 1.0, *dec),
+              (0.0, 0.0, 0.0, 0.0, 0.0, -psi[2] * g), (0.0, 0.0, 0.0, 0.0, 0.0, -phi[2] * g),
+              (d4 * vc,) * 3 + (d4 * vb,) * 3, (d3 * vc,) * 3 + (d3 * vb,) * 3,
+              (d2 * vc,) * 3 + (d2 * vb,) * 3)
+        if len(self._steps) >= _STEP_CACHE_SIZE:
+            self._steps.clear()
+        self._steps[dt] = co
+        return co
 
 
-def cov_weights(phi: np.ndarray) -> np.ndarray:
-    """Weights W (n, 4, 9) with pos_cov_j = sum_k W[j, k] * blocks_k(P) + Q_j.
+def _horizon_diag(f: np.ndarray, q: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis position coefficient of F^j and diagonal of Q_j, j = 0..steps."""
+    phis, qs = horizon_covariance_terms(f, q, steps)
+    return (np.einsum("jii->ji", phis[:, :3, 3:]).copy(),
+            np.einsum("jii->ji", qs[:, :3, :3]).copy())
 
-    For transitions whose position rows are [I, diag(c_j)] (constant velocity: c = t,
-    linear drag: c = phi(t)), the position covariance of step j is
-    Ppp + Ppv diag(c) + diag(c) Pvp + diag(c) Pvv diag(c), element-wise in c.
+
+def horizon_pos_cov(c: np.ndarray, qd: np.ndarray, ppp: list[float], ppv: list[float],
+                    pvv: list[float]) -> np.ndarray:
+    """Position covariances (n, 3, 3) over the horizon from per-axis [p, v] covariances.
+
+    Axis a at step j: Ppp + 2 c_ja Ppv + c_ja^2 Pvv + Q_j (the rows [1, c_j] of F^j);
+    zero across axes.
     """
-    c = np.einsum("jii->ji", phi[:, :3, 3:])  # (n, 3)
-    ca = np.repeat(c[:, :, None], 3, axis=2).reshape(-1, 9)  # c_a for element (a, b)
-    cb = np.repeat(c[:, None, :], 3, axis=1).reshape(-1, 9)  # c_b
-    w = np.empty((phi.shape[0], 4, 9))
-    w[:, 0] = 1.0  # Ppp
-    w[:, 1] = cb  # Ppv diag(c)
-    w[:, 2] = ca  # diag(c) Pvp
-    w[:, 3] = ca * cb  # diag(c) Pvv diag(c)
-    return w
-
-
-def pos_cov(w: np.ndarray, p6: np.ndarray, q: np.ndarray) -> np.ndarray:
-    blocks = p6.reshape(2, 3, 2, 3).transpose(0, 2, 1, 3).reshape(4, 9)
-    return (np.einsum("jkm,km->jm", w, blocks) + q).reshape(-1, 3, 3)
-
-
-def _inv3_rows(a: list[list[float]]) -> list[list[float]] | None:
-    """Rows of the inverse of a 3x3 matrix by cofactors (None if singular)."""
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a
-    c00 = a11 * a22 - a12 * a21
-    c01 = a12 * a20 - a10 * a22
-    c02 = a10 * a21 - a11 * a20
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    if det == 0.0 or not math.isfinite(det):
-        return None
-    r = 1.0 / det
-    return [
-        [c00 * r, (a02 * a21 - a01 * a22) * r, (a01 * a12 - a02 * a11) * r],
-        [c01 * r, (a00 * a22 - a02 * a20) * r, (a02 * a10 - a00 * a12) * r],
-        [c02 * r, (a01 * a20 - a00 * a21) * r, (a00 * a11 - a01 * a10) * r],
-    ]
-
-
-def inv_blocks(a: np.ndarray) -> np.ndarray:
-    """Inverse of the block-diagonal 6x6 innovation covariance (filterpy's ``inv`` hook)."""
-    rows = a.tolist()
-    top = _inv3_rows([r[:3] for r in rows[:3]])
-    bot = _inv3_rows([r[3:] for r in rows[3:]])
-    if top is None or bot is None:
-        return np.linalg.inv(a)
-    z = [0.0, 0.0, 0.0]
-    return np.array([t + z for t in top] + [z + b for b in bot])
+    var = c * (2.0 * np.asarray(ppv) + c * np.asarray(pvv))
+    var += qd
+    var += np.asarray(ppp)
+    out = np.zeros((c.shape[0], 3, 3))
+    out.reshape(-1, 9)[:, ::4] = var
+    return out

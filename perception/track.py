@@ -1,7 +1,7 @@
-"""One obstacle track: filterpy Kalman filtering, gating, class selection, prediction.
+"""One obstacle track: Kalman filtering, gating, class selection, prediction.
 
 Two hypothesis filters on [x, y, z, vx, vy, vz] (NWU, z up), both fed every accepted sample
-(stacked in one filterpy ``KalmanFilter``):
+(as six per-axis filters, ``perception.axiskf``):
 
 * constant velocity (CV): the reference of the static and linear hypotheses;
 * projectile: exact linear-drag transition with gravity as control input and the floor
@@ -31,35 +31,30 @@ import math
 from collections import deque
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
+from perception.axiskf import AxisFilters
 from perception.classes import (
     ProjectileModel,
-    cv_transition,
-    drag_transition,
-    phi_psi_scalar,
     projectile_at,
     projectile_one,
     projectile_positions,
     projectile_states,
-    white_noise_q,
 )
 from perception.fresh import FreshFit, fit_fresh
-from perception.kfmath import ModelCache, inv_blocks, pos_cov
+from perception.kfmath import ModelCache, horizon_pos_cov
 from perception.margins import uncertainty_margin_m
 from perception.records import MotionClass, ObstaclePrediction
 
 logger = logging.getLogger(__name__)
 
 _ORDER = (MotionClass.STATIC, MotionClass.LINEAR, MotionClass.PROJECTILE)
+CV, PROJ = 0, 1  # hypothesis index in AxisFilters
 
 
 class Track:
     """State of one obstacle id; ``update`` with one sample, ``predict`` at a time.
 
-    The two hypothesis filters run as one filterpy ``KalmanFilter`` with the states
-    stacked, ``x = [x_cv (6), x_projectile (6)]``, block-diagonal F, Q, H, R and P (the
-    same as two independent filters fed the same sample, at half the call overhead).
+    Not thread-safe: the caller serialises ``update`` and ``predict`` (``Tracker``).
     """
 
     def __init__(self, obstacle_id: int, t_s: float, pos_m: np.ndarray,
@@ -73,27 +68,14 @@ class Track:
             restitution_tangential=cfg.restitution_tangential,
             rest_speed_m_s=cfg.rest_speed_m_s,
         )
-        self._j_bounce = np.diag([1.0, 1.0, -1.0, cfg.restitution_tangential,
-                                  cfg.restitution_tangential, -cfg.restitution])
-        kf = KalmanFilter(dim_x=12, dim_z=6)
-        kf.H = np.zeros((6, 12))
-        kf.H[:3, :3] = kf.H[3:, 6:9] = np.eye(3)
-        kf.R = np.kron(np.eye(2), cache.R)
-        kf.inv = inv_blocks
-        self.kf = kf
-        self._set_state(pos_m, np.zeros(3), cfg.init_vel_std_m_s)
+        et = cfg.restitution_tangential
+        self._bounce_gain = ((1.0, 1.0, -1.0), (et, et, -cfg.restitution))  # J on (p, v)
+        self.kf = AxisFilters()
+        self._save = AxisFilters()
+        self._set_state(pos_m.tolist(), [0.0, 0.0, 0.0], cfg.init_vel_std_m_s)
         # classification window: (t_s, z, v_cv, v_projectile, velocity weight), oldest first
         self._hist: deque[tuple] = deque(maxlen=cfg.window_m + 1)
-        # scratch buffers (no per-call allocation of matrices)
-        self._f = np.eye(12)
-        self._b = np.zeros((12, 3))
-        self._q = np.zeros((12, 12))
-        self._fcv6 = np.eye(6)
-        self._fb6 = np.eye(6)
-        self._q6 = np.zeros((6, 6))
-        self._b6 = np.zeros((6, 3))
-        self._save_x = np.zeros(12)
-        self._save_p = np.zeros((12, 12))
+        self._span = 0.0  # sum over the window's past samples of |tau_j| + w_j
         self.t_last_s = t_s
         self.motion_class = MotionClass.STATIC
         self.class_errors: dict[str, float] = {}
@@ -111,91 +93,66 @@ class Track:
         self._gated_z: list[np.ndarray] = []
         self.samples = 1
         self.class_changes = 0
-        self._push(t_s, pos_m, 1.0)
+        self._push(t_s, tuple(pos_m.tolist()), 1.0)
 
     # ------------------------------------------------------------------ filter views
 
     @property
     def x_cv(self) -> np.ndarray:
-        """Constant-velocity filter state [p, v]."""
-        return self.kf.x[:6]
+        """Constant-velocity filter state [p, v] (a copy)."""
+        return self.kf.state_array(CV)
 
     @property
     def x_proj(self) -> np.ndarray:
-        """Projectile filter state [p, v]."""
-        return self.kf.x[6:]
+        """Projectile filter state [p, v] (a copy)."""
+        return self.kf.state_array(PROJ)
 
     @property
     def p_cv(self) -> np.ndarray:
-        return self.kf.P[:6, :6]
+        return self.kf.cov_array(CV)
 
     @property
     def p_proj(self) -> np.ndarray:
-        return self.kf.P[6:, 6:]
+        return self.kf.cov_array(PROJ)
 
-    def _set_state(self, pos: np.ndarray, vel: np.ndarray, vel_std: float) -> None:
-        x = np.empty(12)
-        x[0:3] = x[6:9] = pos
-        x[3:6] = x[9:12] = vel
-        self.kf.x = x
-        var = [self.cache.cfg.meas_noise_m**2] * 3 + [vel_std**2] * 3
-        self.kf.P = np.diag(var * 2)
+    def _set_state(self, pos: list[float], vel: list[float], vel_std: float) -> None:
+        r = self.cache.meas_var_m2
+        self.kf.set(pos * 2, vel * 2, [r] * 6, [0.0] * 6, [vel_std**2] * 6)
 
     # ------------------------------------------------------------------ filtering
 
-    def _predict(self, dt: float, x_prev: np.ndarray) -> None:
-        c = self.cache
-        f, b, q = self._f, self._b, self._q
-        # the same matrices as cv_transition, drag_transition and white_noise_q (blocks of
-        # the stacked filter), written with one flat assignment each
-        dec, phi, psi = phi_psi_scalar(dt, c.drag_t)
-        f.flat[c.f_idx] = (dt, dt, dt, *phi, *dec)
-        b.flat[c.b_idx] = (*psi, *phi)
-        d2, d3, d4 = dt * dt, 0.5 * dt**3, 0.25 * dt**4
-        vc, vb = c.var_cv, c.var_bal
-        q.flat[c.q_idx] = ((d4 * vc,) * 3 + (d3 * vc,) * 6 + (d2 * vc,) * 3
-                           + (d4 * vb,) * 3 + (d3 * vb,) * 6 + (d2 * vb,) * 3)
+    def _predict(self, dt: float, prev: AxisFilters) -> None:
+        """Both hypotheses over dt from ``prev`` (the state before the step)."""
         kf = self.kf
-        kf.predict(u=c.u_gravity, B=b, F=f, Q=q)
+        kf.predict(*self.cache.step_coefs(dt))
         plane = self.model.plane_z_m
-        if kf.x[8] < plane or x_prev[8] < plane:
-            states, t_bounce = projectile_states(x_prev[6:], np.array([dt]), self.model)
-            kf.x[6:] = states[0]
+        if kf.p[5] < plane or prev.p[5] < plane:
+            states, t_bounce = projectile_states(prev.state_array(PROJ), np.array([dt]),
+                                                 self.model)
+            kf.p[3:6] = states[0, :3].tolist()
+            kf.v[3:6] = states[0, 3:].tolist()
             if t_bounce is not None:
-                j = self._j_bounce
-                kf.P[6:, 6:] = j @ kf.P[6:, 6:] @ j.T
-                kf.P[11, 11] += (c.cfg.restitution_std * x_prev[11]) ** 2
+                kf.reflect(PROJ, *self._bounce_gain)
+                kf.pvv[5] += (self.cache.cfg.restitution_std * prev.v[5]) ** 2
 
-    def _innovations(self, z: np.ndarray, dt: float) -> tuple[bool, float, bool, float]:
+    def _innovations(self, z: tuple[float, float, float], dt: float
+                     ) -> tuple[bool, float, bool, float]:
         """Gate test and squared Mahalanobis distance of z against both priors.
 
         Returns (outside_cv, d2_cv, outside_projectile, d2_projectile).
         """
         cfg = self.cache.cfg
         kf = self.kf
-        x = kf.x.tolist()
-        zx, zy, zz = z.tolist()
-        blocks = kf.P.ravel()[self.cache.s_idx].tolist()  # the two 3x3 position blocks
-        r = cfg.meas_noise_m**2
+        r = self.cache.meas_var_m2
         allow0 = min(cfg.gate_speed_m_s * dt, cfg.gate_max_m)
         out = []
-        for k in (0, 1):
-            y0, y1, y2 = zx - x[6 * k], zy - x[6 * k + 1], zz - x[6 * k + 2]
-            s00, s01, s02, s10, s11, s12, s20, s21, s22 = blocks[9 * k:9 * k + 9]
-            s00 += r
-            s11 += r
-            s22 += r
-            allow = allow0 + cfg.gate_sigma * math.sqrt(max(s00, s11, s22))
-            c00 = s11 * s22 - s12 * s21
-            c01 = s12 * s20 - s10 * s22
-            c02 = s10 * s21 - s11 * s20
-            det = s00 * c00 + s01 * c01 + s02 * c02
-            # y^T adj(S) y / det(S)
-            q = (y0 * (c00 * y0 + (s02 * s21 - s01 * s22) * y1 + (s01 * s12 - s02 * s11) * y2)
-                 + y1 * (c01 * y0 + (s00 * s22 - s02 * s20) * y1 + (s02 * s10 - s00 * s12) * y2)
-                 + y2 * (c02 * y0 + (s01 * s20 - s00 * s21) * y1 + (s00 * s11 - s01 * s10) * y2))
+        for k in (CV, PROJ):
+            i = 3 * k
+            y0, y1, y2 = z[0] - kf.p[i], z[1] - kf.p[i + 1], z[2] - kf.p[i + 2]
+            s0, s1, s2 = kf.ppp[i] + r, kf.ppp[i + 1] + r, kf.ppp[i + 2] + r
+            allow = allow0 + cfg.gate_sigma * math.sqrt(max(s0, s1, s2))
             out.append(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2) > allow)
-            out.append(q / det if det > 0.0 else math.inf)
+            out.append(y0 * y0 / s0 + y1 * y1 / s1 + y2 * y2 / s2)
         return out[0], out[1], out[2], out[3]
 
     def update(self, t_s: float, z: np.ndarray) -> tuple[bool, str | None, str | None]:
@@ -203,13 +160,13 @@ class Track:
         cfg = self.cache.cfg
         kf = self.kf
         dt = t_s - self.t_last_s
-        np.copyto(self._save_x, kf.x)
-        np.copyto(self._save_p, kf.P)
-        self._predict(dt, self._save_x)
-        out_c, d2_c, out_b, d2_b = self._innovations(z, dt)
+        zt = tuple(z.tolist())
+        save = self._save
+        save.copy_from(kf)
+        self._predict(dt, save)
+        out_c, d2_c, out_b, d2_b = self._innovations(zt, dt)
         if out_c and out_b:
-            kf.x = self._save_x.copy()
-            kf.P = self._save_p.copy()
+            kf.copy_from(save)
             if self._gated_t:
                 # a persistent jump is a run of gated samples consistent with each other
                 dtg = t_s - self._gated_t[-1]
@@ -231,7 +188,7 @@ class Track:
             self._gated_t.clear()
             self._gated_z.clear()
         if self._fresh is not None:
-            self._fresh.append((t_s, tuple(z.tolist())))
+            self._fresh.append((t_s, zt))
             started = self._fresh_start(t_s)
             if len(self._fresh) >= cfg.fresh_samples:
                 self._fresh = None
@@ -252,16 +209,14 @@ class Track:
         infl_b = man_b or (follow and d2_b > cfg.onset_follow_d2)
         if infl_c or infl_b:
             # manoeuvre: that filter forgets its velocity before this step
-            kf.x = self._save_x.copy()
-            kf.P = self._save_p.copy()
+            kf.copy_from(save)
             vinf = cfg.onset_vel_std_m_s**2
-            for k, hit in ((3, infl_c), (9, infl_b)):
-                if hit:
-                    kf.P[k, k] += vinf
-                    kf.P[k + 1, k + 1] += vinf
-                    kf.P[k + 2, k + 2] += vinf
-            self._predict(dt, self._save_x)
-        kf.update(np.concatenate((z, z)))
+            if infl_c:
+                kf.inflate_velocity(CV, vinf)
+            if infl_b:
+                kf.inflate_velocity(PROJ, vinf)
+            self._predict(dt, save)
+        kf.update(zt, self.cache.meas_var_m2)
         self.t_last_s = t_s
         self.samples += 1
         event = None
@@ -279,12 +234,11 @@ class Track:
             wv = 0.0
         elif len(self._hist) >= 2:
             self._onset_from_rest = False
-        self._push(t_s, z, wv)
+        self._push(t_s, zt, wv)
         if self.motion_class is MotionClass.STATIC:
             # an object at rest is not in free flight: the projectile filter restarts from
             # the constant-velocity one, so a release starts from an unbiased state
-            kf.x[6:] = kf.x[:6]
-            kf.P[6:, 6:] = kf.P[:6, :6]
+            kf.hypothesis_to(CV, PROJ)
         return True, None, event
 
     def _reinit(self, t_s: float, z: np.ndarray) -> None:
@@ -298,7 +252,8 @@ class Track:
                 vel *= cfg.gate_speed_m_s / speed
         # a run that moves fast (a throw seen through a dropout) restarts like an onset
         moving = float(np.linalg.norm(vel)) > cfg.release_speed_m_s
-        self._set_state(z, vel, cfg.onset_vel_std_m_s if moving else cfg.init_vel_std_m_s)
+        self._set_state(z.tolist(), vel.tolist(),
+                        cfg.onset_vel_std_m_s if moving else cfg.init_vel_std_m_s)
         self._onset_from_rest = moving and self.motion_class is MotionClass.STATIC and (
             self.samples > cfg.window_m + 1)
         self._window_from_onset = moving
@@ -312,7 +267,7 @@ class Track:
         self.t_last_s = t_s
         self.samples += 1
         self._hist.clear()
-        self._push(t_s, z, 0.0)
+        self._push(t_s, tuple(z.tolist()), 0.0)
 
     def _fresh_start(self, t_s: float) -> bool:
         """Fit of a fresh track (see ``perception.fresh``); True when it restarts the filters.
@@ -339,10 +294,8 @@ class Track:
 
     def _start_from_fit(self, fit: FreshFit, t_s: float) -> None:
         """Both filters and the window's past velocities from the fresh-track fit."""
-        self.kf.x = np.array([*fit.pos_cv, *fit.vel_cv, *fit.pos_proj, *fit.vel_proj])
-        block = np.kron(np.array([[fit.var_pos_m2, fit.cov_pv], [fit.cov_pv, fit.var_vel_m2_s2]]),
-                        np.eye(3))
-        self.kf.P = np.kron(np.eye(2), block)
+        self.kf.set([*fit.pos_cv, *fit.pos_proj], [*fit.vel_cv, *fit.vel_proj],
+                    [fit.var_pos_m2] * 6, [fit.cov_pv] * 6, [fit.var_vel_m2_s2] * 6)
         past = list(self._hist)
         self._hist.clear()
         vel_cv = list(fit.vel_cv)
@@ -354,9 +307,9 @@ class Track:
 
     # ------------------------------------------------------------------ classification
 
-    def _push(self, t_s: float, z: np.ndarray, wv: float) -> None:
-        x = self.kf.x.tolist()
-        self._hist.append((t_s, tuple(z.tolist()), x[3:6], x[9:12], wv))
+    def _push(self, t_s: float, z: tuple[float, float, float], wv: float) -> None:
+        v = self.kf.v
+        self._hist.append((t_s, z, v[0:3], v[3:6], wv))
         self._classify()
 
     def window_errors(self) -> dict[str, float]:
@@ -371,14 +324,14 @@ class Track:
         n = len(h)
         if n < 2:
             return {}
-        x = self.kf.x.tolist()
-        pcx, pcy, pcz, vcx, vcy, vcz = x[:6]
+        pcx, pcy, pcz, vcx, vcy, vcz = self.kf.state(CV)
         t_now = h[-1][0]
         past = [h[i] for i in range(n - 2, -1, -1)]  # newest first
         taus = [r[0] - t_now for r in past]
-        proj = projectile_at(tuple(x[6:]), taus, self.model)
+        x_proj = self.kf.state(PROJ)
+        proj = projectile_at(tuple(x_proj), taus, self.model)
         if proj is None:
-            proj = projectile_states(self.kf.x[6:], np.array(taus), self.model)[0].tolist()
+            proj = projectile_states(np.array(x_proj), np.array(taus), self.model)[0].tolist()
         sq = math.sqrt
         e_s = e_l = e_p = 0.0
         span = 0.0
@@ -402,7 +355,6 @@ class Track:
         prev = self.motion_class
         errs = self.window_errors()
         self.class_errors = errs
-        x = self.kf.x
         vx, vy, vz = self._hist[-1][2]
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if not errs:
@@ -432,7 +384,7 @@ class Track:
                 if scores[best] + cfg.switch_margin * (len(h) - 1) >= cur:
                     new = prev
             if (len(h) == 2 and self._onset_from_rest and speed > cfg.release_speed_m_s
-                    and x[2] > self.model.plane_z_m):
+                    and self.kf.p[2] > self.model.plane_z_m):
                 # prior of a release: an onset from rest that the next sample confirms
                 # (no new onset) at a throwing speed is taken as a throw; the window
                 # (with the hysteresis) decides from there
@@ -467,37 +419,33 @@ class Track:
         # never extrapolate backwards by more than the timeout (a caller clock error)
         dt_a = max(t_s - self.t_last_s, -cfg.track_timeout_s)
         cls = self.motion_class
+        kf = self.kf
+        if dt_a > 0.0:  # the covariances at t_s (the means follow each class's model)
+            kf = AxisFilters()
+            kf.copy_from(self.kf)
+            kf.predict(*c.step_coefs(dt_a))
         if cls is MotionClass.PROJECTILE:
-            x0 = self.kf.x[6:]
-            x_a = projectile_one(x0, dt_a, self.model) if dt_a != 0.0 else x0.copy()
+            x0 = self.kf.state_array(PROJ)
+            x_a = projectile_one(x0, dt_a, self.model) if dt_a != 0.0 else x0
             pos, t_b, vz_in = projectile_positions(x_a, c.tau_h, self.model, c.coef_h)
             vel = x_a[3:].copy()
-            p_a = self.kf.P[6:, 6:]
-            if dt_a > 0.0:
-                f, _ = drag_transition(dt_a, c.drag, cfg.gravity_m_s2, self._fb6, self._b6)
-                p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_bal, self._q6)
-            cov = pos_cov(c.w_b, p_a, c.q_b_pos)
+            cov = horizon_pos_cov(c.c_b, c.qd_b, kf.ppp[3:6], kf.ppv[3:6], kf.pvv[3:6])
             if t_b is not None:
-                # after the bounce z is mirrored (z-x, z-y covariances change sign) and the
-                # restitution uncertainty grows the z variance
+                # after the bounce the restitution uncertainty grows the z variance (z is
+                # mirrored, which leaves this axis-diagonal covariance unchanged)
                 k = int(np.searchsorted(c.tau_h, t_b))
-                tail = cov[k:]
-                tail *= c.mirror_z
-                tail[:, 2, 2] += ((cfg.restitution_std * vz_in) * (c.tau_h[k:] - t_b)) ** 2
+                cov[k:, 2, 2] += ((cfg.restitution_std * vz_in) * (c.tau_h[k:] - t_b)) ** 2
         elif cls is MotionClass.LINEAR:
-            x_a = self.kf.x[:6].copy()
+            x_a = self.kf.state_array(CV)
             x_a[:3] += dt_a * x_a[3:]
             pos = x_a[:3] + np.multiply.outer(c.tau_h, x_a[3:])
-            vel = x_a[3:].copy()
-            p_a = self.kf.P[:6, :6]
-            if dt_a > 0.0:
-                f = cv_transition(dt_a, self._fcv6)
-                p_a = f @ p_a @ f.T + white_noise_q(dt_a, c.var_cv, self._q6)
-            cov = pos_cov(c.w_cv, p_a, c.q_cv_pos)
+            vel = x_a[3:]
+            cov = horizon_pos_cov(c.c_cv, c.qd_cv, kf.ppp[0:3], kf.ppv[0:3], kf.pvv[0:3])
         else:
-            pos = np.repeat(self.kf.x[None, :3], c.tau_h.shape[0], axis=0)
+            pos = np.repeat(np.array([self.kf.p[0:3]]), c.tau_h.shape[0], axis=0)
             vel = np.zeros(3)
-            cov = np.repeat(self.kf.P[None, :3, :3], c.tau_h.shape[0], axis=0)
+            cov = np.zeros((c.tau_h.shape[0], 3, 3))
+            cov.reshape(-1, 9)[:, ::4] = self.kf.ppp[0:3]
         radius = self.radius_m()
         k_sigma = c.k_sigma[cls]
         if k_sigma <= 0.0:

@@ -160,43 +160,6 @@ def test_packaged_default_toml_matches_defaults():
     assert cfg == TrackerConfig()
 
 
-def test_stacked_filter_matrices_are_the_block_functions():
-    from perception.classes import cv_transition
-    from perception.kfmath import ModelCache
-    from perception.track import Track
-
-    cache = ModelCache(TrackerConfig(drag_per_s=(0.1, 0.2, 0.3)))
-    track = Track(1, 0.0, np.array([0.0, 0.0, 1.0]), cache)
-    dt = 0.023
-    track._predict(dt, track.kf.x.copy())
-    f = np.zeros((12, 12))
-    f[:6, :6] = cv_transition(dt)
-    fb, bb = drag_transition(dt, cache.drag, G)
-    f[6:, 6:] = fb
-    b = np.zeros((12, 3))
-    b[6:] = bb
-    q = np.zeros((12, 12))
-    q[:6, :6] = white_noise_q(dt, cache.var_cv)
-    q[6:, 6:] = white_noise_q(dt, cache.var_bal)
-    np.testing.assert_allclose(track._f, f, atol=1e-15)
-    np.testing.assert_allclose(track._b, b, atol=1e-15)
-    np.testing.assert_allclose(track._q, q, atol=1e-15)
-
-
-def test_horizon_covariance_weights_equal_the_matrix_propagation():
-    from perception.classes import cv_transition, horizon_covariance_terms
-    from perception.kfmath import cov_weights, pos_cov
-
-    rng = np.random.default_rng(0)
-    a = rng.normal(size=(6, 6))
-    p = a @ a.T
-    for f in (cv_transition(0.05), drag_transition(0.05, np.array([0.1, 0.2, 0.3]), G)[0]):
-        phi, q = horizon_covariance_terms(f, white_noise_q(0.05, 4.0), 40)
-        ref = phi[:, :3, :] @ p @ phi[:, :3, :].transpose(0, 2, 1) + q[:, :3, :3]
-        got = pos_cov(cov_weights(phi), p, q[:, :3, :3].reshape(41, 9))
-        np.testing.assert_allclose(got, ref, atol=1e-12)
-
-
 def test_bench_json_shape():
     from perception.bench import run
 
