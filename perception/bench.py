@@ -15,8 +15,12 @@ Seeded synthetic tracks (``perception.synthetic``: quadratic-drag truth, irregul
   samples from the first detection to the first projectile class; walkers first seen
   mid-walk at 100 Hz and at 30 Hz (``synthetic.pedestrian_midwalk``): tracks with any
   projectile sample and such samples;
-* ``timing_ms``: update + classify + predict per track and per frame for 1 and 8 tracks
-  (one frame = one sample of every track, then one ``predict`` of all), median and p99;
+* ``timing_ms``: update + classify + predict per track and per cycle for 1, 2 and 8
+  tracks, median and p99; one cycle = one sample of every track (``tracks_n``) or five
+  (``tracks_n_x5``, 100 Hz tracking at a 50 ms cycle), then one ``predict`` of all; each
+  ``update`` alone (``ingest_us``) and the ``predict`` per track; the per-axis filter step
+  against filterpy's 12-state filter (``filter_step_us``) and a 6x6 matmul as anchors;
+  the load average before and after;
 * ``tracker``: gated / re-initialised counts.
 """
 
@@ -32,8 +36,12 @@ import sys
 import time
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
+from perception.axiskf import AxisFilters
+from perception.classes import cv_transition, drag_transition, white_noise_q
 from perception.config import TrackerConfig
+from perception.kfmath import ModelCache
 from perception.records import Measurement, MotionClass
 from perception.synthetic import (
     INFLIGHT_PHASES,
@@ -48,6 +56,10 @@ from perception.tracker import Tracker
 logger = logging.getLogger(__name__)
 
 HORIZONS_S = (0.5, 1.0, 2.0)
+TIMED_TRACKS = (1, 2, 8)
+# at 100 Hz tracking a 50 ms planner cycle ingests about five samples per track
+SAMPLES_PER_CYCLE = 5
+TARGET_PER_TRACK_MS = 0.1  # p99 of update + classify + predict per track and cycle
 
 
 def run_track(tr: SyntheticTrack, cfg: TrackerConfig) -> dict:
@@ -149,44 +161,104 @@ def inflight(cfg: TrackerConfig, seeds: int, seed: int) -> dict:
     return out
 
 
-def timing(cfg: TrackerConfig, n_tracks: int, seed: int, repeats: int) -> dict:
-    """Per-frame and per-track time of update + classify + predict, in ms.
+def _q(a: list[float], scale: float = 1.0) -> dict:
+    """Median and p99 of ``a`` times ``scale``, rounded."""
+    v = np.asarray(a) * scale
+    return {"median": round(float(np.median(v)), 4), "p99": round(float(np.percentile(v, 99)), 4)}
 
-    One frame = one sample of each of ``n_tracks`` tracks, then one ``predict`` of all.
-    With one track each synthetic kind is timed on its own; with 8 the kinds are mixed.
+
+def timing(cfg: TrackerConfig, n_tracks: int, seed: int, repeats: int,
+           samples_per_cycle: int = 1) -> dict:
+    """Time of update + classify + predict per track and per cycle, in ms.
+
+    One cycle = ``samples_per_cycle`` samples of each of ``n_tracks`` tracks, then one
+    ``predict`` of all. With one track each synthetic kind is timed on its own; with more
+    the kinds are mixed. Each ``update`` (the per-sample ingest) and each ``predict`` of
+    the cycle are also timed on their own (``ingest_us``, ``predict_per_track_us``).
     """
-    per_frame: list[float] = []
+    per_cycle: list[float] = []
+    ingest_us: list[float] = []
+    predict_us: list[float] = []
     per_kind: dict[str, list[float]] = {}
+    clock = time.perf_counter
     for r in range(repeats):
         base = all_tracks(seed + 10 * r)
         groups = ([[tr] for tr in base] if n_tracks == 1
                   else [[base[k % len(base)] for k in range(n_tracks)]])
         for tracks in groups:
             n = min(len(tr.t_s) for tr in tracks)
-            frames = [[Measurement(200 + k, float(tr.t_s[i]), tr.pos_m[i])
-                       for k, tr in enumerate(tracks)] for i in range(n)]
+            cycles = [[Measurement(200 + k, float(tr.t_s[i]), tr.pos_m[i])
+                       for i in range(j, min(j + samples_per_cycle, n))
+                       for k, tr in enumerate(tracks)]
+                      for j in range(0, n, samples_per_cycle)]
             trk = Tracker(cfg)
-            for i, ms in enumerate(frames):
-                t_frame = max(m.t_s for m in ms)
-                t0 = time.perf_counter()
+            for c, ms in enumerate(cycles):
+                t_cycle = max(m.t_s for m in ms)
+                t0 = clock()
                 for meas in ms:
+                    t1 = clock()
                     trk.update(meas)
-                trk.predict(t_frame)
-                if i > 0:  # the first frame creates the tracks
-                    per_frame.append((time.perf_counter() - t0) * 1e3)
+                    if c > 0:
+                        ingest_us.append((clock() - t1) * 1e6)
+                t1 = clock()
+                trk.predict(t_cycle)
+                t2 = clock()
+                if c > 0:  # the first cycle creates the tracks
+                    predict_us.append((t2 - t1) * 1e6 / n_tracks)
+                    per_cycle.append((t2 - t0) * 1e3)
                     if n_tracks == 1:
-                        per_kind.setdefault(tracks[0].name, []).append(per_frame[-1])
-    a = np.asarray(per_frame)
+                        per_kind.setdefault(tracks[0].name, []).append(per_cycle[-1])
     out = {
-        "frames": int(a.size),
-        "frame_ms": {"median": round(float(np.median(a)), 4),
-                     "p99": round(float(np.percentile(a, 99)), 4)},
-        "per_track_ms": {"median": round(float(np.median(a)) / n_tracks, 4),
-                         "p99": round(float(np.percentile(a, 99)) / n_tracks, 4)},
+        "cycles": len(per_cycle),
+        "samples_per_cycle": samples_per_cycle,
+        "cycle_ms": _q(per_cycle),
+        "per_track_ms": _q(per_cycle, 1.0 / n_tracks),
+        "ingest_us": _q(ingest_us),
+        "predict_per_track_us": _q(predict_us),
     }
     if per_kind:
         out["per_kind_median_ms"] = {k: round(float(np.median(v)), 4)
                                      for k, v in per_kind.items()}
+    return out
+
+
+def filter_step_us() -> dict:
+    """One predict + update of both hypotheses: the per-axis filters against filterpy's
+    12-state ``KalmanFilter`` on the same stacked matrices (the anchor of the timings)."""
+    cache = ModelCache(TrackerConfig())
+    af = AxisFilters()
+    af.set([0.0, 0.0, 1.0] * 2, [1.0, 0.0, 2.0] * 2, [1e-4] * 6, [0.0] * 6, [1.0] * 6)
+    dt, z = 0.01, (0.01, 0.0, 1.02)
+    kf = KalmanFilter(dim_x=12, dim_z=6)
+    kf.H = np.zeros((6, 12))
+    kf.H[:3, :3] = kf.H[3:, 6:9] = np.eye(3)
+    kf.R = np.eye(6) * cache.meas_var_m2
+    f = np.eye(12)
+    f[:6, :6] = cv_transition(dt)
+    b = np.zeros((12, 3))
+    f[6:, 6:], b[6:] = drag_transition(dt, cache.drag, cache.cfg.gravity_m_s2)
+    q = np.zeros((12, 12))
+    q[:6, :6] = white_noise_q(dt, cache.var_cv)
+    q[6:, 6:] = white_noise_q(dt, cache.var_bal)
+    u, zz = np.array([0.0, 0.0, -cache.cfg.gravity_m_s2]), np.array(z * 2)
+
+    def axis() -> None:
+        af.predict(*cache.step_coefs(dt))
+        af.update(z, cache.meas_var_m2)
+
+    def stacked() -> None:
+        kf.predict(u=u, B=b, F=f, Q=q)
+        kf.update(zz)
+
+    out = {}
+    for name, fn in (("axis_filters", axis), ("filterpy_12_state", stacked)):
+        best = math.inf
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for _ in range(1000):
+                fn()
+            best = min(best, (time.perf_counter() - t0) / 1000)
+        out[name] = round(best * 1e6, 3)
     return out
 
 
@@ -200,6 +272,21 @@ def machine_reference_us() -> float:
             a @ a
         best = min(best, (time.perf_counter() - t0) / 2000)
     return round(best * 1e6, 3)
+
+
+def timing_all(cfg: TrackerConfig, seed: int, repeats: int) -> dict:
+    """Timings for 1, 2 and 8 tracks, one sample per cycle and ``SAMPLES_PER_CYCLE``."""
+    load_before = os.getloadavg()
+    out: dict = {f"tracks_{n}": timing(cfg, n, seed, repeats) for n in TIMED_TRACKS}
+    out.update({f"tracks_{n}_x{SAMPLES_PER_CYCLE}": timing(cfg, n, seed, repeats,
+                                                           SAMPLES_PER_CYCLE)
+                for n in TIMED_TRACKS})
+    out["target_per_track_ms"] = TARGET_PER_TRACK_MS
+    out["filter_step_us"] = filter_step_us()
+    out["numpy_matmul_6x6_us"] = machine_reference_us()
+    out["loadavg_1_5_15"] = {"before": [round(v, 2) for v in load_before],
+                             "after": [round(v, 2) for v in os.getloadavg()]}
+    return out
 
 
 def run(seeds: int = 20, seed: int = 0, timing_repeats: int = 5,
@@ -255,10 +342,7 @@ def run(seeds: int = 20, seed: int = 0, timing_repeats: int = 5,
         "classification": classification,
         "prediction_error_m": prediction,
         "inflight": inflight(cfg, seeds, seed),
-        "timing_ms": {"tracks_1": timing(cfg, 1, seed, timing_repeats),
-                      "tracks_8": timing(cfg, 8, seed, timing_repeats),
-                      "target_per_track_ms": 0.2,
-                      "numpy_matmul_6x6_us": machine_reference_us()},
+        "timing_ms": timing_all(cfg, seed, timing_repeats),
         "tracker": tracker,
     }
 

@@ -332,20 +332,20 @@ class Track:
         proj = projectile_at(tuple(x_proj), taus, self.model)
         if proj is None:
             proj = projectile_states(np.array(x_proj), np.array(taus), self.model)[0].tolist()
-        sq = math.sqrt
+        hyp = math.hypot
         e_s = e_l = e_p = 0.0
         span = 0.0
         for (_, (zx, zy, zz), (ax, ay, az), (bx, by, bz), w), tau, xp in zip(
                 past, taus, proj, strict=True):
-            e_s += sq((zx - pcx) ** 2 + (zy - pcy) ** 2 + (zz - pcz) ** 2)
-            e_l += sq((zx - pcx - vcx * tau) ** 2 + (zy - pcy - vcy * tau) ** 2
-                      + (zz - pcz - vcz * tau) ** 2)
-            e_p += sq((zx - xp[0]) ** 2 + (zy - xp[1]) ** 2 + (zz - xp[2]) ** 2)
+            dx, dy, dz = zx - pcx, zy - pcy, zz - pcz
+            e_s += hyp(dx, dy, dz)
+            e_l += hyp(dx - vcx * tau, dy - vcy * tau, dz - vcz * tau)
+            e_p += hyp(zx - xp[0], zy - xp[1], zz - xp[2])
             span += w - tau
             if w > 0.0:
-                e_s += w * sq(ax * ax + ay * ay + az * az)
-                e_l += w * sq((ax - vcx) ** 2 + (ay - vcy) ** 2 + (az - vcz) ** 2)
-                e_p += w * sq((bx - xp[3]) ** 2 + (by - xp[4]) ** 2 + (bz - xp[5]) ** 2)
+                e_s += w * hyp(ax, ay, az)
+                e_l += w * hyp(ax - vcx, ay - vcy, az - vcz)
+                e_p += w * hyp(bx - xp[3], by - xp[4], bz - xp[5])
         self._span = span
         return {"static": e_s, "linear": e_l, "projectile": e_p}
 
