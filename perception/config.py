@@ -94,7 +94,7 @@ class TrackerConfig:
     release_speed_m_s: float = 2.0
     # a fresh track whose fitted speed minus inflight_speed_sigma standard deviations
     # exceeds release_speed_m_s is taken as a throw first seen in flight
-    inflight_speed_sigma: float = 3.0
+    inflight_speed_sigma: float = 2.0
     # samples of a new track fitted by least squares to start it moving (perception.fresh)
     fresh_samples: int = 12
     # radii and clearance

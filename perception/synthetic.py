@@ -7,6 +7,7 @@ The truth is deliberately not the tracker's model: balls fly with quadratic air 
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -178,6 +179,16 @@ INFLIGHT_PHASES = ("ascending", "apex", "descending", "pre_bounce", "post_bounce
 THROWS_V0 = ((4.0, 0.5, 4.5), (3.0, 0.3, 2.0))
 
 
+@functools.lru_cache(maxsize=64)
+def _inflight_truth(v0: tuple[float, float, float]
+                    ) -> tuple[np.ndarray, np.ndarray, tuple[float, ...]]:
+    """The truth of a throw from 1.2 m released at 0 (shared by every seed and phase)."""
+    ts, pos, bounces = ball_truth(np.array([0.0, 0.0, 1.2]), np.asarray(v0), 0.0, 4.0)
+    ts.setflags(write=False)
+    pos.setflags(write=False)
+    return ts, pos, tuple(bounces)
+
+
 def inflight_ball(seed: int = 0, oid: int = 105, phase: str = "ascending",
                   v0: tuple[float, float, float] = THROWS_V0[0], noise_m: float = 0.005,
                   rate_hz: float = 100.0, duration_s: float = 0.5) -> SyntheticTrack:
@@ -192,8 +203,7 @@ def inflight_ball(seed: int = 0, oid: int = 105, phase: str = "ascending",
     if phase not in INFLIGHT_PHASES:
         raise ValueError(f"phase must be one of {INFLIGHT_PHASES}, got {phase!r}")
     rng = np.random.default_rng(seed)
-    p0 = np.array([0.0, 0.0, 1.2])
-    ts, pos, bounces = ball_truth(p0, np.asarray(v0, float), 0.0, 4.0)
+    ts, pos, bounces = _inflight_truth(tuple(float(v) for v in v0))
     t_apex = float(ts[np.argmax(pos[: np.searchsorted(ts, bounces[0]), 2])])
     u = rng.uniform
     t_first = {
