@@ -37,47 +37,40 @@ class ProjectileModel:
     max_bounces: int = 4
 
 
-def phi_psi(tau: np.ndarray, drag: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Integrals of the linear-drag solution per axis, shape (n, 3) each.
+def drag_terms(t: float, b: float) -> tuple[float, float, float]:
+    """The scalar kernel of the linear-drag solution on one axis at offset t.
 
-    v(t) = decay v0 + phi c,  p(t) = p0 + phi v0 + psi c, with decay = exp(-B t),
-    phi = (1 - exp(-B t)) / B, psi = (t - phi) / B (t and t^2 / 2 when B = 0).
+    v(t) = decay v0 + phi c,  p(t) = p0 + phi v0 + psi c, with decay = exp(-b t),
+    phi = (1 - exp(-b t)) / b, psi = (t - phi) / b (1, t and t^2 / 2 when b = 0); c is the
+    constant acceleration of that axis.
     """
+    if b > 0.0:
+        phi = -math.expm1(-b * t) / b
+        return math.exp(-b * t), phi, (t - phi) / b
+    return 1.0, t, 0.5 * t * t
+
+
+def phi_psi(tau: np.ndarray, drag: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The vector kernel: ``drag_terms`` at offsets ``tau`` for three axes, (n, 3) each."""
     tau = np.asarray(tau, dtype=float)[:, None]
     b = np.asarray(drag, dtype=float)
-    if b.min() > 0.0:
-        decay = np.exp(tau * -b)
-        phi = (1.0 - decay) / b
-        return decay, phi, (tau - phi) / b
     nz = b > 0.0
     b_safe = np.where(nz, b, 1.0)
-    decay = np.where(nz, np.exp(-tau * b), 1.0)
-    phi = np.where(nz, -np.expm1(-tau * b_safe) / b_safe, tau)
+    bt = tau * -b_safe
+    decay = np.where(nz, np.exp(bt), 1.0)
+    phi = np.where(nz, -np.expm1(bt) / b_safe, tau)
     psi = np.where(nz, (tau - phi) / b_safe, 0.5 * tau * tau)
     return decay, phi, psi
 
 
 def phi_psi_scalar(dt: float, drag: tuple[float, float, float]) -> tuple[tuple, tuple, tuple]:
-    """``phi_psi`` for one offset with plain floats (no array allocation)."""
+    """``drag_terms`` of three axes at one offset, as (decay, phi, psi) triples."""
     b0, b1, b2 = drag
-    if b0 == b1 == b2 and b0 > 0.0:
-        e = math.exp(-b0 * dt)
-        f = -math.expm1(-b0 * dt) / b0
-        p = (dt - f) / b0
+    if b0 == b1 == b2:
+        e, f, p = drag_terms(dt, b0)
         return (e, e, e), (f, f, f), (p, p, p)
-    dec, ph, ps = [], [], []
-    for b in drag:
-        if b > 0.0:
-            e = math.exp(-b * dt)
-            f = -math.expm1(-b * dt) / b
-            dec.append(e)
-            ph.append(f)
-            ps.append((dt - f) / b)
-        else:
-            dec.append(1.0)
-            ph.append(dt)
-            ps.append(0.5 * dt * dt)
-    return tuple(dec), tuple(ph), tuple(ps)
+    t0, t1, t2 = drag_terms(dt, b0), drag_terms(dt, b1), drag_terms(dt, b2)
+    return (t0[0], t1[0], t2[0]), (t0[1], t1[1], t2[1]), (t0[2], t1[2], t2[2])
 
 
 def free_flight(x0: np.ndarray, tau: np.ndarray, gravity_m_s2: float,
@@ -129,12 +122,8 @@ def linear_states(x0: np.ndarray, tau: np.ndarray) -> np.ndarray:
 
 
 def _z_and_vz(t: float, z0: float, vz0: float, b: float, g: float) -> tuple[float, float]:
-    if b > 0.0:
-        e = math.exp(-b * t)
-        phi = -math.expm1(-b * t) / b
-        psi = (t - phi) / b
-        return z0 + phi * vz0 - g * psi, e * vz0 - g * phi
-    return z0 + vz0 * t - 0.5 * g * t * t, vz0 - g * t
+    decay, phi, psi = drag_terms(t, b)
+    return z0 + phi * vz0 - g * psi, decay * vz0 - g * phi
 
 
 def contact_time(x0: np.ndarray | list[float], a: float, c: float,
@@ -334,59 +323,23 @@ def projectile_one(x0: np.ndarray, dt: float, model: ProjectileModel) -> np.ndar
 
 
 def projectile_at(x0: tuple[float, ...], taus: list[float],
-                  model: ProjectileModel) -> list[tuple[float, ...]] | None:
+                  model: ProjectileModel) -> list[list[float]] | None:
     """Free-flight projectile states at a few offsets in plain floats (no arrays).
 
     Returns None when the start or any state lies below the bounce plane (the caller then
     uses ``projectile_states``, which handles the contact).
     """
-    g = model.gravity_m_s2
     plane = model.plane_z_m
-    px, py, pz, vx, vy, vz = x0
-    if pz < plane:
+    if x0[2] < plane:
         return None
-    bx, by, bz = model.drag_per_s
-    iso = bx == by == bz and bx > 0.0
+    x = list(x0)
     out = []
     for t in taus:
-        if iso:
-            ez = math.exp(-bz * t)
-            fz = (1.0 - ez) / bz
-            sz = (t - fz) / bz
-            ex = ey = ez
-            fx = fy = fz
-            z = pz + fz * vz - sz * g
-            if z < plane:
-                return None
-            out.append((px + fx * vx, py + fy * vy, z, ex * vx, ey * vy, ez * vz - fz * g))
-            continue
-        if bx > 0.0:
-            ex = math.exp(-bx * t)
-            fx = (1.0 - ex) / bx
-        else:
-            ex, fx = 1.0, t
-        if by > 0.0:
-            ey = math.exp(-by * t)
-            fy = (1.0 - ey) / by
-        else:
-            ey, fy = 1.0, t
-        if bz > 0.0:
-            ez = math.exp(-bz * t)
-            fz = (1.0 - ez) / bz
-            sz = (t - fz) / bz
-        else:
-            ez, fz, sz = 1.0, t, 0.5 * t * t
-        z = pz + fz * vz - sz * g
-        if z < plane:
+        xt = _flight_floats(x, t, model.gravity_m_s2, model.drag_per_s)
+        if xt[2] < plane:
             return None
-        out.append((px + fx * vx, py + fy * vy, z, ex * vx, ey * vy, ez * vz - fz * g))
+        out.append(xt)
     return out
-
-
-def e_traj(pred: np.ndarray, hist: np.ndarray) -> float:
-    """Eq. 12: sum over samples of |position error| + |velocity error| (Euclidean)."""
-    d = pred - hist
-    return float(np.sqrt((d[:, :3] ** 2).sum(1)).sum() + np.sqrt((d[:, 3:] ** 2).sum(1)).sum())
 
 
 # ---------------------------------------------------------------- Kalman filter matrices

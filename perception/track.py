@@ -35,6 +35,7 @@ import numpy as np
 from perception.axiskf import AxisFilters
 from perception.classes import (
     ProjectileModel,
+    linear_states,
     projectile_at,
     projectile_one,
     projectile_positions,
@@ -436,9 +437,8 @@ class Track:
                 k = int(np.searchsorted(c.tau_h, t_b))
                 cov[k:, 2, 2] += ((cfg.restitution_std * vz_in) * (c.tau_h[k:] - t_b)) ** 2
         elif cls is MotionClass.LINEAR:
-            x_a = self.kf.state_array(CV)
-            x_a[:3] += dt_a * x_a[3:]
-            pos = x_a[:3] + np.multiply.outer(c.tau_h, x_a[3:])
+            x_a = linear_states(self.kf.state_array(CV), [dt_a])[0]
+            pos = linear_states(x_a, c.tau_h)[:, :3]
             vel = x_a[3:]
             cov = horizon_pos_cov(c.c_cv, c.qd_cv, kf.ppp[0:3], kf.ppv[0:3], kf.pvv[0:3])
         else:

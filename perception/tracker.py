@@ -24,6 +24,11 @@ class Tracker:
 
     Time is the measurement clock (seconds). Bad samples are refused with a reason and
     counted; nothing raises to the caller from ``update``.
+
+    Not thread-safe: ``update`` (one call per sample as it arrives, ~30 us), ``expire``,
+    ``set_focus`` and ``predict`` (once per cycle, ~30 us per track) change or read the
+    same tracks, so a caller feeding samples from a reader thread and predicting from the
+    cycle thread must hold one lock around every call.
     """
 
     def __init__(self, config: TrackerConfig | None = None) -> None:
@@ -123,10 +128,6 @@ class Tracker:
             del self._tracks[k]
         self._expired += len(stale)
         return len(stale)
-
-    def remove(self, obstacle_id: int) -> bool:
-        """Forget a track; True if it existed."""
-        return self._tracks.pop(obstacle_id, None) is not None
 
     @property
     def track_ids(self) -> tuple[int, ...]:

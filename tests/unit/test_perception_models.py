@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from filterpy.common import Q_discrete_white_noise
@@ -170,3 +172,38 @@ def test_bench_json_shape():
     assert {"0.5s", "1s", "2s"} <= set(out["prediction_error_m"]["bounce"])
     for k in ("tracks_1", "tracks_8"):
         assert {"median", "p99"} == set(out["timing_ms"][k]["per_track_ms"])
+
+
+def _explicit_drag(t: float, b: float, p0: float, v0: float, c: float) -> tuple[float, float]:
+    """dv/dt = c - b v integrated by hand: (position, velocity) at t."""
+    if b == 0.0:
+        return p0 + v0 * t + 0.5 * c * t * t, v0 + c * t
+    e = math.exp(-b * t)
+    return (p0 + v0 * (1.0 - e) / b + c * (t / b - (1.0 - e) / (b * b)),
+            v0 * e + c * (1.0 - e) / b)
+
+
+@pytest.mark.parametrize("b", [0.0, 0.05, 0.1, 0.7, 3.0])
+def test_drag_kernels_equal_the_explicit_solution(b):
+    from perception.classes import drag_terms, phi_psi, phi_psi_scalar
+
+    taus = np.array([-0.9, -0.03, 0.0, 0.011, 0.05, 0.4, 2.0])
+    vec = phi_psi(taus, np.array([b, 0.0, 2.0 * b]))
+    for i, t in enumerate(taus):
+        decay, phi, psi = drag_terms(float(t), b)
+        p_ref, v_ref = _explicit_drag(float(t), b, 0.3, -1.7, -9.81)
+        assert 0.3 + phi * -1.7 + psi * -9.81 == pytest.approx(p_ref, rel=1e-9, abs=1e-12)
+        assert decay * -1.7 + phi * -9.81 == pytest.approx(v_ref, rel=1e-9, abs=1e-12)
+        for k, bk in enumerate((b, 0.0, 2.0 * b)):
+            one = drag_terms(float(t), bk)
+            np.testing.assert_allclose([vec[0][i, k], vec[1][i, k], vec[2][i, k]], one,
+                                       rtol=1e-13, atol=1e-15)
+        trip = phi_psi_scalar(float(t), (b, 0.0, 2.0 * b))
+        np.testing.assert_allclose(np.array(trip), np.array([v[i] for v in vec]),
+                                   rtol=1e-13, atol=1e-15)
+
+
+def test_drag_kernel_is_continuous_at_zero_drag():
+    from perception.classes import drag_terms
+
+    np.testing.assert_allclose(drag_terms(0.8, 1e-6), drag_terms(0.8, 0.0), rtol=1e-6)
