@@ -21,7 +21,6 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-_EPS_Z = 1e-9
 
 
 @dataclass(frozen=True)
@@ -162,27 +161,67 @@ def contact_time(x0: np.ndarray | list[float], a: float, c: float,
     return t
 
 
-def _reflect(x: np.ndarray, model: ProjectileModel, backward: bool) -> np.ndarray:
-    """Velocity across a bounce: forward post from pre, backward pre from post."""
-    y = x.copy()
-    y[2] = model.plane_z_m
+def _reflect(x: list[float], model: ProjectileModel, backward: bool) -> list[float]:
+    """State across a bounce, on the plane: forward post from pre, backward pre from post."""
     en, et = model.restitution, model.restitution_tangential
     if backward:
-        y[3:5] = x[3:5] / et if et > 0 else 0.0
-        y[5] = -x[5] / en if en > 0 else 0.0
+        kt = 1.0 / et if et > 0 else 0.0
+        kn = -1.0 / en if en > 0 else 0.0
     else:
-        y[3:5] = x[3:5] * et
-        y[5] = -x[5] * en
-    return y
+        kt, kn = et, -en
+    return [x[0], x[1], model.plane_z_m, x[3] * kt, x[4] * kt, x[5] * kn]
 
 
-def _resting(x: np.ndarray, tau: np.ndarray, model: ProjectileModel) -> np.ndarray:
-    x = x.copy()
-    x[5] = 0.0
-    out = free_flight(x, tau, 0.0, np.asarray(model.drag_per_s))
-    out[:, 2] = model.plane_z_m
-    out[:, 5] = 0.0
-    return out
+def _rest(x: list[float], model: ProjectileModel) -> list[float]:
+    """On the plane at rest: no normal velocity (the tangential one decays with drag)."""
+    return [x[0], x[1], model.plane_z_m, x[3], x[4], 0.0]
+
+
+def bounce_chain(x0: np.ndarray | list[float], t_end: float, model: ProjectileModel
+                 ) -> tuple[list[tuple[float, list[float], bool]], float | None, float]:
+    """Flight segments of the projectile from offset 0 to ``t_end`` (< 0: backward).
+
+    Each segment is (start offset, state there, gravity on); a segment at rest on the
+    plane carries no gravity. The start is clamped to the bounce plane (the floor is
+    solid); after ``max_bounces`` + 1 contacts the ball rests. Returns the segments, the
+    offset of the first bounce met (None if none) and the normal speed at it. z is
+    concave in time, so a segment still above the plane at ``t_end`` has no contact
+    before it.
+    """
+    g, plane, rest = model.gravity_m_s2, model.plane_z_m, model.rest_speed_m_s
+    backward = t_end < 0.0
+    x = [float(v) for v in x0]
+    first: float | None = None
+    vz_first = 0.0
+    if x[2] < plane:
+        x[2] = plane
+        if (x[5] > 0.0) if backward else (x[5] < 0.0):
+            first, vz_first = 0.0, abs(x[5])
+            x = _reflect(x, model, backward)
+    resting = x[2] <= plane + 1e-6 and abs(x[5]) < rest
+    if resting:
+        x = _rest(x, model)
+    segs = [(0.0, x, not resting)]
+    t = 0.0
+    bz = model.drag_per_s[2]
+    while not resting:
+        if len(segs) > model.max_bounces + 1:
+            segs[-1] = (t, _rest(x, model), False)
+            break
+        z_end, _ = _z_and_vz(t_end - t, x[2], x[5], bz, g)
+        if z_end >= plane:
+            break
+        tc = contact_time(x, 0.0, t_end - t, model)
+        xc = _flight_floats(x, tc, g, model.drag_per_s)
+        if first is None:
+            first, vz_first = t + tc, abs(xc[5])
+        x = _reflect(xc, model, backward)
+        t += tc
+        resting = abs(xc[5] if backward else x[5]) < rest
+        if resting:
+            x = _rest(x, model)
+        segs.append((t, x, not resting))
+    return segs, first, vz_first
 
 
 def projectile_states(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
@@ -190,57 +229,12 @@ def projectile_states(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
                       ) -> tuple[np.ndarray, float | None]:
     """Projectile class (eq. 11) with floor bounces, at monotonic offsets ``tau``.
 
-    ``tau`` is ascending and >= 0 (forward) or descending and <= 0 (backward). The start
-    is clamped to the bounce plane (the floor is solid). Returns the states (n, 6) and the
-    offset of the first bounce met (None if none). ``coef`` may carry precomputed
-    ``phi_psi(tau, drag)`` for the first flight segment.
+    ``tau`` is ascending and >= 0 (forward) or descending and <= 0 (backward). Returns
+    the states (n, 6) and the offset of the first bounce met (None if none). ``coef``
+    may carry precomputed ``phi_psi(tau, drag)`` (used when there is no bounce).
     """
-    tau = np.asarray(tau, dtype=float).reshape(-1)
-    n = tau.shape[0]
-    out = np.empty((n, 6))
-    if n == 0:
-        return out, None
-    backward = bool(tau[-1] < 0.0 or (n > 1 and tau[0] > tau[-1]))
-    drag = np.asarray(model.drag_per_s, dtype=float)
-    g, plane = model.gravity_m_s2, model.plane_z_m
-    x = np.array(x0, dtype=float)
-    first: float | None = None
-    resting = False
-    if x[2] < plane:
-        x[2] = plane
-        if (x[5] > 0.0) if backward else (x[5] < 0.0):
-            x = _reflect(x, model, backward)
-            first = 0.0
-    if x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s:
-        resting = True
-    t_off = 0.0
-    start = 0
-    for _ in range(model.max_bounces + 1):
-        rel = tau[start:] - t_off
-        if resting:
-            out[start:] = _resting(x, rel, model)
-            return out, first
-        X = free_flight(x, rel, g, drag, coef if (start == 0 and t_off == 0.0) else None)
-        below = np.flatnonzero(X[:, 2] < plane - _EPS_Z)
-        if below.size == 0:
-            out[start:] = X
-            return out, first
-        i = int(below[0])
-        a = float(rel[i - 1]) if i > 0 else 0.0
-        tc = contact_time(x, a, float(rel[i]), model)
-        out[start:start + i] = X[:i]
-        xc = free_flight_one(x, tc, g, model.drag_per_s)
-        x = _reflect(xc, model, backward)
-        if first is None:
-            first = t_off + tc
-        t_off += tc
-        start += i
-        post_vz = xc[5] if backward else x[5]
-        if abs(post_vz) < model.rest_speed_m_s:
-            resting = True
-    rel = tau[start:] - t_off
-    out[start:] = _resting(x, rel, model)
-    return out, first
+    states, first, _ = _projectile(x0, tau, model, coef, with_vel=True)
+    return states, first
 
 
 def projectile_positions(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
@@ -248,67 +242,43 @@ def projectile_positions(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel
                          ) -> tuple[np.ndarray, float | None, float]:
     """Forward projectile positions (n, 3) at ascending ``tau >= 0`` with floor bounces.
 
-    The positions-only twin of ``projectile_states`` for the horizon: the bounce chain is
-    found with scalar math, then all positions are evaluated in one vectorised pass.
     Returns the positions, the offset of the first bounce (None if none) and the normal
-    speed at it. ``coef`` may carry precomputed ``phi_psi(tau, drag)``.
+    speed at it.
     """
-    tau = np.asarray(tau, dtype=float)
-    g, plane = model.gravity_m_s2, model.plane_z_m
-    drag = np.asarray(model.drag_per_s, dtype=float)
-    x = np.array(x0, dtype=float)
-    first: float | None = None
-    vz_first = 0.0
-    if x[2] < plane:
-        x[2] = plane
-        if x[5] < 0.0:
-            first, vz_first = 0.0, -float(x[5])
-            x = _reflect(x, model, False)
-    resting = x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s
-    if not resting and first is None:
-        # z is concave in time: no contact if it is still above the plane at the end
-        z_end, _ = _z_and_vz(float(tau[-1]), float(x[2]), float(x[5]), float(drag[2]), g)
-        if z_end >= plane:
-            _, phi, psi = coef if coef is not None else phi_psi(tau, drag)
-            out = x[:3] + phi * x[3:]
-            out[:, 2] -= g * psi[:, 2]
-            return out, None, 0.0
-    # bounce chain with plain floats: segment start offsets and states; resting segments
-    # carry no gravity
-    t_end = float(tau[-1])
-    xs = x.tolist()
-    seg_t, seg_x, seg_g = [0.0], [xs], [0.0 if resting else 1.0]
-    t = 0.0
-    bz = float(drag[2])
-    drag_t = model.drag_per_s
-    en, et = model.restitution, model.restitution_tangential
-    while not resting and len(seg_t) <= model.max_bounces + 1:
-        z_end, _ = _z_and_vz(t_end - t, xs[2], xs[5], bz, g)
-        if z_end >= plane:
-            break
-        tc = contact_time(xs, 0.0, t_end - t, model)
-        xc = _flight_floats(xs, tc, g, drag_t)
-        if first is None:
-            first, vz_first = t + tc, abs(xc[5])
-        xs = [xc[0], xc[1], plane, xc[3] * et, xc[4] * et, -xc[5] * en]
-        t += tc
-        resting = abs(xs[5]) < model.rest_speed_m_s
-        if resting:
-            xs[5] = 0.0
-        seg_t.append(t)
-        seg_x.append(xs)
-        seg_g.append(0.0 if resting else 1.0)
-    if len(seg_t) > model.max_bounces + 1 and not resting:
-        seg_x[-1] = [*seg_x[-1][:5], 0.0]
-        seg_g[-1] = 0.0
-    # one table row per segment: [start offset, state (6), gravity]; one gather per sample
-    table = np.array([[ts, *xs_, gs * g] for ts, xs_, gs in zip(seg_t, seg_x, seg_g,
-                                                              strict=True)])
-    rows = table[np.searchsorted(table[:, 0], tau, side="right") - 1]
-    _, phi, psi = phi_psi(tau - rows[:, 0], drag)
-    out = rows[:, 1:4] + phi * rows[:, 4:7]
-    out[:, 2] -= rows[:, 7] * psi[:, 2]
-    np.maximum(out[:, 2], plane, out=out[:, 2])
+    pos, first, vz_first = _projectile(x0, tau, model, coef, with_vel=False)
+    return pos, first, vz_first
+
+
+def _projectile(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
+                coef: tuple[np.ndarray, np.ndarray, np.ndarray] | None, *, with_vel: bool
+                ) -> tuple[np.ndarray, float | None, float]:
+    """The bounce chain in plain floats, then every state (or position) in one pass."""
+    tau = np.asarray(tau, dtype=float).reshape(-1)
+    n = tau.shape[0]
+    if n == 0:
+        return np.empty((0, 6 if with_vel else 3)), None, 0.0
+    backward = bool(tau[-1] < 0.0 or (n > 1 and tau[0] > tau[-1]))
+    segs, first, vz_first = bounce_chain(x0, float(tau[-1]), model)
+    g = model.gravity_m_s2
+    if len(segs) == 1:
+        x = np.array(segs[0][1])
+        out = free_flight(x, tau, g if segs[0][2] else 0.0, model.drag_per_s,
+                          coef if segs[0][2] else None)
+        if not with_vel:
+            out = out[:, :3]
+    else:
+        # one table row per segment: [start offset, state (6), gravity]; one gather
+        table = np.array([[ts, *xs, g if on else 0.0] for ts, xs, on in segs])
+        key = -table[:, 0] if backward else table[:, 0]
+        rows = table[np.searchsorted(key, -tau if backward else tau, side="right") - 1]
+        decay, phi, psi = phi_psi(tau - rows[:, 0], model.drag_per_s)
+        out = np.empty((n, 6 if with_vel else 3))
+        out[:, :3] = rows[:, 1:4] + phi * rows[:, 4:7]
+        out[:, 2] -= rows[:, 7] * psi[:, 2]
+        if with_vel:
+            out[:, 3:] = decay * rows[:, 4:7]
+            out[:, 5] -= rows[:, 7] * phi[:, 2]
+    np.maximum(out[:, 2], model.plane_z_m, out=out[:, 2])
     return out, first, vz_first
 
 
@@ -319,7 +289,7 @@ def projectile_one(x0: np.ndarray, dt: float, model: ProjectileModel) -> np.ndar
         x = free_flight_one(x0, dt, model.gravity_m_s2, model.drag_per_s)
         if x[2] >= plane:
             return x
-    return projectile_states(x0, np.array([dt]), model)[0][0]
+    return _projectile(x0, np.array([dt]), model, None, with_vel=True)[0][0]
 
 
 def projectile_at(x0: tuple[float, ...], taus: list[float],
