@@ -41,15 +41,15 @@ def _frozen_map(value: Any, name: str, key_type: type) -> Mapping:
 class TrackerConfig:
     """Parameters of the obstacle tracker (frame NWU, z up; SI units).
 
-    Filter: two filterpy Kalman filter hypotheses per track on [x, y, z, vx, vy, vz], one
-    constant velocity (static and linear classes), one with gravity and linear drag as
-    input and the floor bounce (projectile class). Process noise is filterpy's piecewise
-    white-noise acceleration with the given standard deviations. ``radius_by_id`` wins over
-    ``radius_by_class`` (latched at the first full-window classification), which wins
-    over ``default_radius_m``. The clearance at horizon step j is
-    radius + r_s(j) + min(k_class * sigma_j, ``cov_margin_max_m``), sigma_j the predicted
-    position standard deviation (``perception.margins``), k_class from
-    ``cov_inflation_k_sigma_by_class`` (all three classes; 0 = no margin).
+    Filter: two Kalman filter hypotheses per track on [x, y, z, vx, vy, vz] (per axis,
+    ``perception.axiskf``), one constant velocity (static and linear classes), one with
+    gravity and linear drag as input and the floor bounce (projectile class). Process
+    noise is filterpy's piecewise white-noise acceleration with the given standard
+    deviations. ``radius_by_id`` wins over ``radius_by_class`` (latched at the first
+    full-window classification), which wins over ``default_radius_m``. The clearance at
+    horizon step j is radius + r_s(j) + min(k_class * sigma_j, ``cov_margin_max_m``),
+    sigma_j the predicted position standard deviation (``perception.margins``), k_class
+    from ``cov_inflation_k_sigma_by_class`` (all three classes; 0 = no margin).
     """
 
     ts_s: float = 0.05
