@@ -21,7 +21,6 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-_EPS_Z = 1e-9
 
 
 @dataclass(frozen=True)
@@ -37,47 +36,40 @@ class ProjectileModel:
     max_bounces: int = 4
 
 
-def phi_psi(tau: np.ndarray, drag: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Integrals of the linear-drag solution per axis, shape (n, 3) each.
+def drag_terms(t: float, b: float) -> tuple[float, float, float]:
+    """The scalar kernel of the linear-drag solution on one axis at offset t.
 
-    v(t) = decay v0 + phi c,  p(t) = p0 + phi v0 + psi c, with decay = exp(-B t),
-    phi = (1 - exp(-B t)) / B, psi = (t - phi) / B (t and t^2 / 2 when B = 0).
+    v(t) = decay v0 + phi c,  p(t) = p0 + phi v0 + psi c, with decay = exp(-b t),
+    phi = (1 - exp(-b t)) / b, psi = (t - phi) / b (1, t and t^2 / 2 when b = 0); c is the
+    constant acceleration of that axis.
     """
+    if b > 0.0:
+        phi = -math.expm1(-b * t) / b
+        return math.exp(-b * t), phi, (t - phi) / b
+    return 1.0, t, 0.5 * t * t
+
+
+def phi_psi(tau: np.ndarray, drag: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The vector kernel: ``drag_terms`` at offsets ``tau`` for three axes, (n, 3) each."""
     tau = np.asarray(tau, dtype=float)[:, None]
     b = np.asarray(drag, dtype=float)
-    if b.min() > 0.0:
-        decay = np.exp(tau * -b)
-        phi = (1.0 - decay) / b
-        return decay, phi, (tau - phi) / b
     nz = b > 0.0
     b_safe = np.where(nz, b, 1.0)
-    decay = np.where(nz, np.exp(-tau * b), 1.0)
-    phi = np.where(nz, -np.expm1(-tau * b_safe) / b_safe, tau)
+    bt = tau * -b_safe
+    decay = np.where(nz, np.exp(bt), 1.0)
+    phi = np.where(nz, -np.expm1(bt) / b_safe, tau)
     psi = np.where(nz, (tau - phi) / b_safe, 0.5 * tau * tau)
     return decay, phi, psi
 
 
 def phi_psi_scalar(dt: float, drag: tuple[float, float, float]) -> tuple[tuple, tuple, tuple]:
-    """``phi_psi`` for one offset with plain floats (no array allocation)."""
+    """``drag_terms`` of three axes at one offset, as (decay, phi, psi) triples."""
     b0, b1, b2 = drag
-    if b0 == b1 == b2 and b0 > 0.0:
-        e = math.exp(-b0 * dt)
-        f = -math.expm1(-b0 * dt) / b0
-        p = (dt - f) / b0
+    if b0 == b1 == b2:
+        e, f, p = drag_terms(dt, b0)
         return (e, e, e), (f, f, f), (p, p, p)
-    dec, ph, ps = [], [], []
-    for b in drag:
-        if b > 0.0:
-            e = math.exp(-b * dt)
-            f = -math.expm1(-b * dt) / b
-            dec.append(e)
-            ph.append(f)
-            ps.append((dt - f) / b)
-        else:
-            dec.append(1.0)
-            ph.append(dt)
-            ps.append(0.5 * dt * dt)
-    return tuple(dec), tuple(ph), tuple(ps)
+    t0, t1, t2 = drag_terms(dt, b0), drag_terms(dt, b1), drag_terms(dt, b2)
+    return (t0[0], t1[0], t2[0]), (t0[1], t1[1], t2[1]), (t0[2], t1[2], t2[2])
 
 
 def free_flight(x0: np.ndarray, tau: np.ndarray, gravity_m_s2: float,
@@ -129,12 +121,8 @@ def linear_states(x0: np.ndarray, tau: np.ndarray) -> np.ndarray:
 
 
 def _z_and_vz(t: float, z0: float, vz0: float, b: float, g: float) -> tuple[float, float]:
-    if b > 0.0:
-        e = math.exp(-b * t)
-        phi = -math.expm1(-b * t) / b
-        psi = (t - phi) / b
-        return z0 + phi * vz0 - g * psi, e * vz0 - g * phi
-    return z0 + vz0 * t - 0.5 * g * t * t, vz0 - g * t
+    decay, phi, psi = drag_terms(t, b)
+    return z0 + phi * vz0 - g * psi, decay * vz0 - g * phi
 
 
 def contact_time(x0: np.ndarray | list[float], a: float, c: float,
@@ -173,27 +161,67 @@ def contact_time(x0: np.ndarray | list[float], a: float, c: float,
     return t
 
 
-def _reflect(x: np.ndarray, model: ProjectileModel, backward: bool) -> np.ndarray:
-    """Velocity across a bounce: forward post from pre, backward pre from post."""
-    y = x.copy()
-    y[2] = model.plane_z_m
+def _reflect(x: list[float], model: ProjectileModel, backward: bool) -> list[float]:
+    """State across a bounce, on the plane: forward post from pre, backward pre from post."""
     en, et = model.restitution, model.restitution_tangential
     if backward:
-        y[3:5] = x[3:5] / et if et > 0 else 0.0
-        y[5] = -x[5] / en if en > 0 else 0.0
+        kt = 1.0 / et if et > 0 else 0.0
+        kn = -1.0 / en if en > 0 else 0.0
     else:
-        y[3:5] = x[3:5] * et
-        y[5] = -x[5] * en
-    return y
+        kt, kn = et, -en
+    return [x[0], x[1], model.plane_z_m, x[3] * kt, x[4] * kt, x[5] * kn]
 
 
-def _resting(x: np.ndarray, tau: np.ndarray, model: ProjectileModel) -> np.ndarray:
-    x = x.copy()
-    x[5] = 0.0
-    out = free_flight(x, tau, 0.0, np.asarray(model.drag_per_s))
-    out[:, 2] = model.plane_z_m
-    out[:, 5] = 0.0
-    return out
+def _rest(x: list[float], model: ProjectileModel) -> list[float]:
+    """On the plane at rest: no normal velocity (the tangential one decays with drag)."""
+    return [x[0], x[1], model.plane_z_m, x[3], x[4], 0.0]
+
+
+def bounce_chain(x0: np.ndarray | list[float], t_end: float, model: ProjectileModel
+                 ) -> tuple[list[tuple[float, list[float], bool]], float | None, float]:
+    """Flight segments of the projectile from offset 0 to ``t_end`` (< 0: backward).
+
+    Each segment is (start offset, state there, gravity on); a segment at rest on the
+    plane carries no gravity. The start is clamped to the bounce plane (the floor is
+    solid); after ``max_bounces`` + 1 contacts the ball rests. Returns the segments, the
+    offset of the first bounce met (None if none) and the normal speed at it. z is
+    concave in time, so a segment still above the plane at ``t_end`` has no contact
+    before it.
+    """
+    g, plane, rest = model.gravity_m_s2, model.plane_z_m, model.rest_speed_m_s
+    backward = t_end < 0.0
+    x = [float(v) for v in x0]
+    first: float | None = None
+    vz_first = 0.0
+    if x[2] < plane:
+        x[2] = plane
+        if (x[5] > 0.0) if backward else (x[5] < 0.0):
+            first, vz_first = 0.0, abs(x[5])
+            x = _reflect(x, model, backward)
+    resting = x[2] <= plane + 1e-6 and abs(x[5]) < rest
+    if resting:
+        x = _rest(x, model)
+    segs = [(0.0, x, not resting)]
+    t = 0.0
+    bz = model.drag_per_s[2]
+    while not resting:
+        if len(segs) > model.max_bounces + 1:
+            segs[-1] = (t, _rest(x, model), False)
+            break
+        z_end, _ = _z_and_vz(t_end - t, x[2], x[5], bz, g)
+        if z_end >= plane:
+            break
+        tc = contact_time(x, 0.0, t_end - t, model)
+        xc = _flight_floats(x, tc, g, model.drag_per_s)
+        if first is None:
+            first, vz_first = t + tc, abs(xc[5])
+        x = _reflect(xc, model, backward)
+        t += tc
+        resting = abs(xc[5] if backward else x[5]) < rest
+        if resting:
+            x = _rest(x, model)
+        segs.append((t, x, not resting))
+    return segs, first, vz_first
 
 
 def projectile_states(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
@@ -201,57 +229,12 @@ def projectile_states(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
                       ) -> tuple[np.ndarray, float | None]:
     """Projectile class (eq. 11) with floor bounces, at monotonic offsets ``tau``.
 
-    ``tau`` is ascending and >= 0 (forward) or descending and <= 0 (backward). The start
-    is clamped to the bounce plane (the floor is solid). Returns the states (n, 6) and the
-    offset of the first bounce met (None if none). ``coef`` may carry precomputed
-    ``phi_psi(tau, drag)`` for the first flight segment.
+    ``tau`` is ascending and >= 0 (forward) or descending and <= 0 (backward). Returns
+    the states (n, 6) and the offset of the first bounce met (None if none). ``coef``
+    may carry precomputed ``phi_psi(tau, drag)`` (used when there is no bounce).
     """
-    tau = np.asarray(tau, dtype=float).reshape(-1)
-    n = tau.shape[0]
-    out = np.empty((n, 6))
-    if n == 0:
-        return out, None
-    backward = bool(tau[-1] < 0.0 or (n > 1 and tau[0] > tau[-1]))
-    drag = np.asarray(model.drag_per_s, dtype=float)
-    g, plane = model.gravity_m_s2, model.plane_z_m
-    x = np.array(x0, dtype=float)
-    first: float | None = None
-    resting = False
-    if x[2] < plane:
-        x[2] = plane
-        if (x[5] > 0.0) if backward else (x[5] < 0.0):
-            x = _reflect(x, model, backward)
-            first = 0.0
-    if x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s:
-        resting = True
-    t_off = 0.0
-    start = 0
-    for _ in range(model.max_bounces + 1):
-        rel = tau[start:] - t_off
-        if resting:
-            out[start:] = _resting(x, rel, model)
-            return out, first
-        X = free_flight(x, rel, g, drag, coef if (start == 0 and t_off == 0.0) else None)
-        below = np.flatnonzero(X[:, 2] < plane - _EPS_Z)
-        if below.size == 0:
-            out[start:] = X
-            return out, first
-        i = int(below[0])
-        a = float(rel[i - 1]) if i > 0 else 0.0
-        tc = contact_time(x, a, float(rel[i]), model)
-        out[start:start + i] = X[:i]
-        xc = free_flight_one(x, tc, g, model.drag_per_s)
-        x = _reflect(xc, model, backward)
-        if first is None:
-            first = t_off + tc
-        t_off += tc
-        start += i
-        post_vz = xc[5] if backward else x[5]
-        if abs(post_vz) < model.rest_speed_m_s:
-            resting = True
-    rel = tau[start:] - t_off
-    out[start:] = _resting(x, rel, model)
-    return out, first
+    states, first, _ = _projectile(x0, tau, model, coef, with_vel=True)
+    return states, first
 
 
 def projectile_positions(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
@@ -259,67 +242,43 @@ def projectile_positions(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel
                          ) -> tuple[np.ndarray, float | None, float]:
     """Forward projectile positions (n, 3) at ascending ``tau >= 0`` with floor bounces.
 
-    The positions-only twin of ``projectile_states`` for the horizon: the bounce chain is
-    found with scalar math, then all positions are evaluated in one vectorised pass.
     Returns the positions, the offset of the first bounce (None if none) and the normal
-    speed at it. ``coef`` may carry precomputed ``phi_psi(tau, drag)``.
+    speed at it.
     """
-    tau = np.asarray(tau, dtype=float)
-    g, plane = model.gravity_m_s2, model.plane_z_m
-    drag = np.asarray(model.drag_per_s, dtype=float)
-    x = np.array(x0, dtype=float)
-    first: float | None = None
-    vz_first = 0.0
-    if x[2] < plane:
-        x[2] = plane
-        if x[5] < 0.0:
-            first, vz_first = 0.0, -float(x[5])
-            x = _reflect(x, model, False)
-    resting = x[2] <= plane + 1e-6 and abs(x[5]) < model.rest_speed_m_s
-    if not resting and first is None:
-        # z is concave in time: no contact if it is still above the plane at the end
-        z_end, _ = _z_and_vz(float(tau[-1]), float(x[2]), float(x[5]), float(drag[2]), g)
-        if z_end >= plane:
-            _, phi, psi = coef if coef is not None else phi_psi(tau, drag)
-            out = x[:3] + phi * x[3:]
-            out[:, 2] -= g * psi[:, 2]
-            return out, None, 0.0
-    # bounce chain with plain floats: segment start offsets and states; resting segments
-    # carry no gravity
-    t_end = float(tau[-1])
-    xs = x.tolist()
-    seg_t, seg_x, seg_g = [0.0], [xs], [0.0 if resting else 1.0]
-    t = 0.0
-    bz = float(drag[2])
-    drag_t = model.drag_per_s
-    en, et = model.restitution, model.restitution_tangential
-    while not resting and len(seg_t) <= model.max_bounces + 1:
-        z_end, _ = _z_and_vz(t_end - t, xs[2], xs[5], bz, g)
-        if z_end >= plane:
-            break
-        tc = contact_time(xs, 0.0, t_end - t, model)
-        xc = _flight_floats(xs, tc, g, drag_t)
-        if first is None:
-            first, vz_first = t + tc, abs(xc[5])
-        xs = [xc[0], xc[1], plane, xc[3] * et, xc[4] * et, -xc[5] * en]
-        t += tc
-        resting = abs(xs[5]) < model.rest_speed_m_s
-        if resting:
-            xs[5] = 0.0
-        seg_t.append(t)
-        seg_x.append(xs)
-        seg_g.append(0.0 if resting else 1.0)
-    if len(seg_t) > model.max_bounces + 1 and not resting:
-        seg_x[-1] = [*seg_x[-1][:5], 0.0]
-        seg_g[-1] = 0.0
-    # one table row per segment: [start offset, state (6), gravity]; one gather per sample
-    table = np.array([[ts, *xs_, gs * g] for ts, xs_, gs in zip(seg_t, seg_x, seg_g,
-                                                              strict=True)])
-    rows = table[np.searchsorted(table[:, 0], tau, side="right") - 1]
-    _, phi, psi = phi_psi(tau - rows[:, 0], drag)
-    out = rows[:, 1:4] + phi * rows[:, 4:7]
-    out[:, 2] -= rows[:, 7] * psi[:, 2]
-    np.maximum(out[:, 2], plane, out=out[:, 2])
+    pos, first, vz_first = _projectile(x0, tau, model, coef, with_vel=False)
+    return pos, first, vz_first
+
+
+def _projectile(x0: np.ndarray, tau: np.ndarray, model: ProjectileModel,
+                coef: tuple[np.ndarray, np.ndarray, np.ndarray] | None, *, with_vel: bool
+                ) -> tuple[np.ndarray, float | None, float]:
+    """The bounce chain in plain floats, then every state (or position) in one pass."""
+    tau = np.asarray(tau, dtype=float).reshape(-1)
+    n = tau.shape[0]
+    if n == 0:
+        return np.empty((0, 6 if with_vel else 3)), None, 0.0
+    backward = bool(tau[-1] < 0.0 or (n > 1 and tau[0] > tau[-1]))
+    segs, first, vz_first = bounce_chain(x0, float(tau[-1]), model)
+    g = model.gravity_m_s2
+    if len(segs) == 1:
+        x = np.array(segs[0][1])
+        out = free_flight(x, tau, g if segs[0][2] else 0.0, model.drag_per_s,
+                          coef if segs[0][2] else None)
+        if not with_vel:
+            out = out[:, :3]
+    else:
+        # one table row per segment: [start offset, state (6), gravity]; one gather
+        table = np.array([[ts, *xs, g if on else 0.0] for ts, xs, on in segs])
+        key = -table[:, 0] if backward else table[:, 0]
+        rows = table[np.searchsorted(key, -tau if backward else tau, side="right") - 1]
+        decay, phi, psi = phi_psi(tau - rows[:, 0], model.drag_per_s)
+        out = np.empty((n, 6 if with_vel else 3))
+        out[:, :3] = rows[:, 1:4] + phi * rows[:, 4:7]
+        out[:, 2] -= rows[:, 7] * psi[:, 2]
+        if with_vel:
+            out[:, 3:] = decay * rows[:, 4:7]
+            out[:, 5] -= rows[:, 7] * phi[:, 2]
+    np.maximum(out[:, 2], model.plane_z_m, out=out[:, 2])
     return out, first, vz_first
 
 
@@ -330,63 +289,27 @@ def projectile_one(x0: np.ndarray, dt: float, model: ProjectileModel) -> np.ndar
         x = free_flight_one(x0, dt, model.gravity_m_s2, model.drag_per_s)
         if x[2] >= plane:
             return x
-    return projectile_states(x0, np.array([dt]), model)[0][0]
+    return _projectile(x0, np.array([dt]), model, None, with_vel=True)[0][0]
 
 
 def projectile_at(x0: tuple[float, ...], taus: list[float],
-                  model: ProjectileModel) -> list[tuple[float, ...]] | None:
+                  model: ProjectileModel) -> list[list[float]] | None:
     """Free-flight projectile states at a few offsets in plain floats (no arrays).
 
     Returns None when the start or any state lies below the bounce plane (the caller then
     uses ``projectile_states``, which handles the contact).
     """
-    g = model.gravity_m_s2
     plane = model.plane_z_m
-    px, py, pz, vx, vy, vz = x0
-    if pz < plane:
+    if x0[2] < plane:
         return None
-    bx, by, bz = model.drag_per_s
-    iso = bx == by == bz and bx > 0.0
+    x = list(x0)
     out = []
     for t in taus:
-        if iso:
-            ez = math.exp(-bz * t)
-            fz = (1.0 - ez) / bz
-            sz = (t - fz) / bz
-            ex = ey = ez
-            fx = fy = fz
-            z = pz + fz * vz - sz * g
-            if z < plane:
-                return None
-            out.append((px + fx * vx, py + fy * vy, z, ex * vx, ey * vy, ez * vz - fz * g))
-            continue
-        if bx > 0.0:
-            ex = math.exp(-bx * t)
-            fx = (1.0 - ex) / bx
-        else:
-            ex, fx = 1.0, t
-        if by > 0.0:
-            ey = math.exp(-by * t)
-            fy = (1.0 - ey) / by
-        else:
-            ey, fy = 1.0, t
-        if bz > 0.0:
-            ez = math.exp(-bz * t)
-            fz = (1.0 - ez) / bz
-            sz = (t - fz) / bz
-        else:
-            ez, fz, sz = 1.0, t, 0.5 * t * t
-        z = pz + fz * vz - sz * g
-        if z < plane:
+        xt = _flight_floats(x, t, model.gravity_m_s2, model.drag_per_s)
+        if xt[2] < plane:
             return None
-        out.append((px + fx * vx, py + fy * vy, z, ex * vx, ey * vy, ez * vz - fz * g))
+        out.append(xt)
     return out
-
-
-def e_traj(pred: np.ndarray, hist: np.ndarray) -> float:
-    """Eq. 12: sum over samples of |position error| + |velocity error| (Euclidean)."""
-    d = pred - hist
-    return float(np.sqrt((d[:, :3] ** 2).sum(1)).sum() + np.sqrt((d[:, 3:] ** 2).sum(1)).sum())
 
 
 # ---------------------------------------------------------------- Kalman filter matrices
