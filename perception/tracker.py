@@ -44,6 +44,9 @@ class Tracker:
         self._created = 0
         self._evicted = 0
         self._focus: np.ndarray | None = None
+        # the track farthest from the focus and its distance, found once per focus and per
+        # change of the track set: a flood of new ids costs one comparison per sample
+        self._farthest: tuple[int, float] | None = None
 
     # ------------------------------------------------------------------ step methods
 
@@ -51,18 +54,23 @@ class Tracker:
         """The point tracks threaten (the vehicle); when the tracker is full, a new track
         nearer to it than the farthest track takes that one's place. None: first come."""
         self._focus = None if pos_m is None else np.asarray(pos_m, dtype=float).copy()
+        self._farthest = None
 
     def _make_room(self, pos: np.ndarray) -> bool:
         """Drop the track farthest from the focus if the new sample is nearer to it."""
         if self._focus is None or not self._tracks:
             return False
-        dist = {k: float(np.linalg.norm(tr.x_cv[:3] - self._focus))
-                for k, tr in self._tracks.items()}
-        far = max(dist, key=dist.__getitem__)
-        if float(np.linalg.norm(pos - self._focus)) >= dist[far]:
+        if self._farthest is None or self._farthest[0] not in self._tracks:
+            dist = {k: float(np.linalg.norm(tr.x_cv[:3] - self._focus))
+                    for k, tr in self._tracks.items()}
+            far_id = max(dist, key=dist.__getitem__)
+            self._farthest = (far_id, dist[far_id])
+        far, far_m = self._farthest
+        if float(np.linalg.norm(pos - self._focus)) >= far_m:
             return False
-        logger.debug("track %d dropped for a nearer one (%.1f m away)", far, dist[far])
+        logger.debug("track %d dropped for a nearer one (%.1f m away)", far, far_m)
         del self._tracks[far]
+        self._farthest = None
         self._evicted += 1
         return True
 
@@ -89,6 +97,7 @@ class Tracker:
             if len(self._tracks) >= self.config.max_tracks and not self._make_room(pos):
                 return self._reject("too_many_tracks", meas)
             self._tracks[oid] = Track(oid, t_s, np.array(pos, dtype=float), self._cache)
+            self._farthest = None
             self._created += 1
             self._accepted += 1
             return UpdateResult(True, None, "new_track")
@@ -123,6 +132,8 @@ class Tracker:
         """Drop tracks whose last sample is older than ``track_timeout_s``."""
         stale = [k for k, tr in self._tracks.items()
                  if t_s - tr.t_last_s > self.config.track_timeout_s]
+        if stale:
+            self._farthest = None
         for k in stale:
             logger.info("track %d: expired at %.3f s", k, t_s)
             del self._tracks[k]

@@ -263,3 +263,20 @@ def test_a_full_tracker_keeps_the_tracks_nearest_the_vehicle():
     tr.set_focus(None)  # without a focus: first come, first served
     assert not tr.update(Measurement(obstacle_id=101, t_s=0.02,
                                      pos_m=np.array([1.0, 0.0, 1.0]))).accepted
+
+
+def test_eviction_follows_the_focus_as_it_moves():
+    """The farthest track is found again when the vehicle moves and when tracks change."""
+    tr = Tracker(TrackerConfig(max_tracks=2))
+    tr.set_focus(np.zeros(3))
+    assert tr.update(Measurement(obstacle_id=150, t_s=0.0, pos_m=np.array([10.0, 0, 1]))).accepted
+    assert tr.update(Measurement(obstacle_id=151, t_s=0.0, pos_m=np.array([-5.0, 0, 1]))).accepted
+    assert not tr.update(Measurement(obstacle_id=160, t_s=0.01,
+                                     pos_m=np.array([0.0, 20.0, 1.0]))).accepted  # 150 farthest
+    tr.set_focus(np.array([12.0, 0.0, 1.0]))  # now 151 is the farthest (17 m)
+    assert tr.update(Measurement(obstacle_id=161, t_s=0.02,
+                                 pos_m=np.array([12.0, 3.0, 1.0]))).accepted
+    assert set(tr.track_ids) == {150, 161}
+    # 161 (3 m) is the farthest now, so an id 5 m away stays out
+    assert not tr.update(Measurement(obstacle_id=162, t_s=0.03,
+                                     pos_m=np.array([12.0, -5.0, 1.0]))).accepted
