@@ -49,10 +49,6 @@ def heading_tilt_from_world(phi_w_rad: float, theta_w_rad: float,
     return tilt_from_direction(d_h)
 
 
-def wrap_pi(angle_rad: float) -> float:
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
-
-
 @dataclass(frozen=True)
 class ThrustMap:
     """throttle = hover_throttle * (T / g)^(1 / exponent), clipped to [0, 1].
