@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -23,6 +24,10 @@ _DUE_TOLERANCE_S = 0.006
 _OFFBOARD_CONFIRM_S = 3.0  # heartbeats come at 1 Hz
 _STEP_COMPLETE_WAIT_S = 1.0  # vehicle clock: the longest wait for a step's last message
 _POSITION_PATTERN_STEPS = 10  # ... and the steps over which "position with every step" is told
+# On the wall clock the interpreter hands the GIL between threads this often (Python's
+# default is 5 ms): the cycle waits at most this long for a reader or ingest thread busy
+# with a flood of samples.
+GIL_SWITCH_INTERVAL_S = 0.0005
 _INGEST_WAIT_S = 0.1  # the ingest worker's longest wait for samples (its stop latency)
 OFFBOARD_ATTEMPTS = 3  # OFFBOARD/arm refusals (or lost ACKs) before the run is refused
 
@@ -290,6 +295,9 @@ class Runner:
         self._ended = ended or (lambda: False)
         loop = self._wait_for_autopilot()
         end = _End("stopped", "stopped")
+        switch_s = sys.getswitchinterval()
+        if self.cfg.link.cycle_clock == "wall":
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         try:
             self._start_ingest()
             while (cycle_end := self._cycle(loop, hold_on_stop)) is None:
@@ -304,6 +312,7 @@ class Runner:
                 self._request_failsafe_mode(end.reason)
         finally:
             self._stop_workers()
+            sys.setswitchinterval(switch_s)
         return self._finish(end, loop.last_ms)
 
     def _quit(self) -> bool:
