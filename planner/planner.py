@@ -8,13 +8,17 @@ Plan.status values:
 Any status may end in "+u0_projected" when the final guard had to move u0 into the input
 box or the rate window of u_prev. Only "ok" has plan.ok == True.
 A fallback back-end runs only while half the deadline is left and is built with that half
-as its own time cap, so a failing step returns within about one deadline.
+as its own time cap, so a failing step returns within about one deadline. Fallbacks that
+the disk cache (planner.cache) holds are loaded in a background thread once the primary
+is ready (about 0.1 s); a primary failure before then waits for them only while a
+fallback would still have its half of the deadline. Others are built at once.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, replace
@@ -77,6 +81,7 @@ class Planner:
         self.cfg = cfg = config or PlannerConfig()
         self.problem = backends[0].problem if backends else Problem(cfg)
         self.layout = self.problem.layout
+        pending: list[str] = []
         if backends is None:
             primary = DEFAULT_BACKEND if cfg.backend == "auto" else cfg.backend
             names = [primary] + [b for b in cfg.fallback_backends if b != primary]
@@ -84,10 +89,12 @@ class Planner:
                 if b not in BACKEND_CLASSES:
                     raise ValueError(f"backend: {b!r} is not installed (alpaqa_panoc needs the "
                                      "optional extra: pip install 'dynobs-nmpc[alpaqa]')")
-            # a fallback only runs with half the deadline left and is capped to that half
+            # fallbacks the disk cache holds are loaded in the background (deserialising
+            # leaves the interpreter free); building one anew would hold it, so it is done now
             half = replace(cfg, deadline_ms=FALLBACK_SHARE * cfg.deadline_ms)
+            pending = [b for b in names[1:] if BACKEND_CLASSES[b].is_cached(half)]
             backends = [BACKEND_CLASSES[b](cfg if i == 0 else half, self.problem)
-                        for i, b in enumerate(names)]
+                        for i, b in enumerate(names) if i == 0 or b not in pending]
         if not backends:
             raise ValueError("backends: need at least one back-end")
         self.backends = backends
@@ -98,7 +105,14 @@ class Planner:
         self._dmax = np.array([np.inf, cfg.dphi_max_rad, cfg.dtheta_max_rad])
         self._v_prev: np.ndarray | None = None
         self._model: ModelParams | None = None
-        self._warm_up()
+        self._warm_up(self.backends)
+        self.stats.clear()
+        # fallbacks are built (from the disk cache, or anew) while the primary already plans
+        self._loader: threading.Thread | None = None
+        if pending:
+            self._loader = threading.Thread(target=self._load_fallbacks, args=(pending,),
+                                            name="planner-fallbacks", daemon=True)
+            self._loader.start()
 
     # ------------------------------------------------------------------ public
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
@@ -129,7 +143,7 @@ class Planner:
         used = self.backends[0].name
         reason = ""
         iterate: np.ndarray | None = None  # primary's unfinished iterate, to warm start from
-        for i, be in enumerate(self.backends):
+        for i, be in enumerate(self._backends_for(t0, deadline)):
             left = deadline - (time.perf_counter() - t0) * 1e3
             if i > 0 and left < FALLBACK_SHARE * deadline:
                 break
@@ -168,6 +182,13 @@ class Planner:
         solve_ms = (time.perf_counter() - t0) * 1e3
         return self._plan(res, u0_safe, ok, status, solve_ms, used)
 
+    def wait_ready(self, timeout_s: float | None = None) -> bool:
+        """Wait until the fallback back-ends are built; True when they are."""
+        if self._loader is not None:
+            self._loader.join(timeout_s)
+            return not self._loader.is_alive()
+        return True
+
     def reset(self) -> None:
         """Forget the warm start (e.g. after the companion re-engages)."""
         self._v_prev = None
@@ -175,6 +196,27 @@ class Planner:
             be.reset()
 
     # ----------------------------------------------------------------- helpers
+    def _backends_for(self, t0: float, deadline_ms: float):
+        """The primary, then the fallbacks (waiting for them while time for one is left)."""
+        yield self.backends[0]
+        if self._loader is not None and self._loader.is_alive():
+            left = deadline_ms - (time.perf_counter() - t0) * 1e3
+            self._loader.join(max(left - FALLBACK_SHARE * deadline_ms, 0.0) / 1e3)
+        yield from list(self.backends[1:])
+
+    def _load_fallbacks(self, names: list[str]) -> None:
+        """Build, exercise and append the fallbacks, each capped to FALLBACK_SHARE of the
+        deadline (runs in a thread; the list append is atomic)."""
+        half = replace(self.cfg, deadline_ms=FALLBACK_SHARE * self.cfg.deadline_ms)
+        for name in names:  # after the ones built at once: the fallback order may change
+            try:
+                be = BACKEND_CLASSES[name](half, self.problem)
+                self._warm_up([be])
+            except Exception:  # the primary plans on; a missing fallback shifts the plan
+                logger.exception("fallback back-end %s not built", name)
+                continue
+            self.backends.append(be)
+
     def _run(self, be: Backend, guess: np.ndarray, p: np.ndarray, left_ms: float
              ) -> BackendResult:
         try:
@@ -301,9 +343,9 @@ class Planner:
                     max_rate_violation_rad=float(res.max_rate_violation_rad),
                     backend=backend)
 
-    def _warm_up(self) -> None:
-        """First solves at start-up (hover, then an obstacle), on every back-end."""
-        cfg = self.cfg
+    def _warm_up(self, backends: list[Backend]) -> None:
+        """First solves (hover, then an obstacle) on each back-end, from hover guesses."""
+        cfg, lay = self.cfg, self.layout
         n1 = cfg.horizon_steps + 1
         x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
         u = np.asarray(cfg.u_ref, dtype=float)
@@ -314,11 +356,15 @@ class Planner:
         p_free = self.problem.pack(x, u, x, *self.problem.pack_obstacles(obs, clr, act))
         act[0] = True
         p_obs = self.problem.pack(x, u, x, *self.problem.pack_obstacles(obs, clr, act))
-        for be in self.backends:
+        guess = lay.stack(np.tile(np.concatenate([x, u]), (lay.n + 1, 1)),
+                          np.tile(np.concatenate([u, [0.0]]), (lay.n, 1)))
+        for be in backends:
             for p in (p_free, p_obs):
-                r = self._run(be, self._guess(x, u), p, 1e3)
+                try:
+                    r = be.solve(guess.copy(), p, 1e3, shift_duals=False)
+                except Exception:
+                    logger.exception("warm-up solve of %s raised", be.name)
+                    continue
                 if not r.ok:
                     logger.warning("warm-up solve of %s: %s", be.name, r.reason)
             be.reset()
-        self._v_prev = None
-        self.stats.clear()

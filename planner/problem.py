@@ -18,11 +18,13 @@ Constraint vector per stage: dynamics (11 rows) then rate (2 rows) then obstacle
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 
 import casadi as ca
 import numpy as np
 
+from planner.cache import BUILD_LOCK, Bundle, default_cache
 from planner.config import PlannerConfig
 from planner.model import NTHETA, NU, NX, ModelParams, euler_ca
 
@@ -71,39 +73,100 @@ class Layout:
         return np.concatenate([body.ravel(), z[-1]])
 
 
+@dataclass(frozen=True)
+class ParamOffsets:
+    """Where each block of the parameter vector p starts (c and r column-major, casadi)."""
+
+    n: int  # horizon
+    m: int  # obstacle slots
+
+    x0: int = 0
+
+    @property
+    def u_prev(self) -> int:
+        return NX
+
+    @property
+    def x_ref(self) -> int:
+        return NX + NU
+
+    @property
+    def theta(self) -> int:
+        return 2 * NX + NU
+
+    @property
+    def c(self) -> int:
+        """Obstacle centres c[N, 3M]."""
+        return 2 * NX + NU + NTHETA
+
+    @property
+    def r(self) -> int:
+        """Clearances r[N, M]."""
+        return self.c + 3 * self.n * self.m
+
+    @property
+    def active(self) -> int:
+        """Active flags [M]."""
+        return self.r + self.n * self.m
+
+    @property
+    def size(self) -> int:
+        return self.active + self.m
+
+
+# Built on first use (a Problem whose Functions come from the disk cache never builds them).
+_SYMBOLIC = frozenset({"v", "p", "x0", "u_prev", "x_ref", "theta", "c", "r", "active", "zs",
+                       "ws", "cost", "g", "lbg", "ubg", "lbx", "ubx", "_g_parts",
+                       "_obstacle_rows"})
+
+
 class Problem:
     """Symbolic NMPC: cost, constraints and their bounds as functions of runtime parameters.
 
     Parameters (all numeric at solve time): x0[8], u_prev[3], x_ref[8], the model
     parameters theta[7] (ModelParams.as_vector order, so identified values need no rebuild),
     centres c[N, 3M] and clearances r[N, M] for prediction steps j = 1..N, active[M] in {0, 1}.
-    ``o_obstacles`` is the offset of c in p; r and active follow it.
+    ``offsets`` names where each block starts. The symbolic expressions (v, p, cost, g, ...)
+    are built on first access; evaluate_function() and bounds_function() come from the
+    disk cache (planner.cache) when it holds them.
     """
 
     def __init__(self, cfg: PlannerConfig) -> None:
         self.cfg = cfg
         n, m = cfg.horizon_steps, cfg.max_obstacles
         self.layout = Layout(n, m)
-        lay = self.layout
+        self.offsets = ParamOffsets(n, m)
         self._theta_default = ModelParams.from_config(cfg).as_vector()
+        self.o_obstacles = self.offsets.c
+        self.n_p = self.offsets.size
+        self.equality = ([True] * NZ + [False] * self.layout.ng_stage) * n
+        self._functions: dict[str, ca.Function] = {}
+
+    def __getattr__(self, name: str):
+        if name in _SYMBOLIC and "_symbolic_built" not in self.__dict__:
+            self._build_symbolic()
+            return self.__dict__[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def _build_symbolic(self) -> None:
+        with BUILD_LOCK:
+            if "_symbolic_built" not in self.__dict__:
+                self._build_symbolic_locked()
+                self.__dict__["_symbolic_built"] = True
+
+    def _build_symbolic_locked(self) -> None:
+        cfg = self.cfg
+        n, m = cfg.horizon_steps, cfg.max_obstacles
+        lay, off = self.layout, self.offsets
         self.v = ca.SX.sym("v", lay.n_var)
-        self.o_obstacles = 2 * NX + NU + NTHETA
-        self.n_p = self.o_obstacles + n * 4 * m + m
         self.p = ca.SX.sym("p", self.n_p)
-        o = 0
-        self.x0 = self.p[o: o + NX]
-        o += NX
-        self.u_prev = self.p[o: o + NU]
-        o += NU
-        self.x_ref = self.p[o: o + NX]
-        o += NX
-        self.theta = self.p[o: o + NTHETA]
-        o += NTHETA
-        self.c = ca.reshape(self.p[o: o + n * 3 * m], n, 3 * m)
-        o += n * 3 * m
-        self.r = ca.reshape(self.p[o: o + n * m], n, m)
-        o += n * m
-        self.active = self.p[o: o + m]
+        self.x0 = self.p[off.x0: off.x0 + NX]
+        self.u_prev = self.p[off.u_prev: off.u_prev + NU]
+        self.x_ref = self.p[off.x_ref: off.x_ref + NX]
+        self.theta = self.p[off.theta: off.theta + NTHETA]
+        self.c = ca.reshape(self.p[off.c: off.r], n, 3 * m)
+        self.r = ca.reshape(self.p[off.r: off.active], n, m)
+        self.active = self.p[off.active: off.size]
 
         qx = ca.diag(ca.DM(cfg.q_x))
         qu = ca.diag(ca.DM(cfg.q_u))
@@ -150,7 +213,6 @@ class Problem:
         self._g_parts = g_parts
         self.g = ca.vertcat(*g_parts)
         self.lbg = ca.vertcat(*lbg_parts)
-        self.equality = ([True] * NZ + [False] * lay.ng_stage) * n
         self.ubg = ca.vertcat(*ubg_parts)
 
         # variable bounds: z_0 = [x0, u_prev]; u_k in the box; s_k >= 0; other states free
@@ -201,10 +263,18 @@ class Problem:
                 row += 1
         return ca.vertcat(*parts)
 
+    def _cached(self, name: str, build: Callable[[], ca.Function]) -> ca.Function:
+        f = self._functions.get(name)
+        if f is None:
+            with BUILD_LOCK:
+                f = self._functions[name] = default_cache().get_or_build(
+                    f"problem_{name}", asdict(self.cfg), lambda: Bundle({name: build()})
+                ).functions[name]
+        return f
+
     def bounds_function(self) -> ca.Function:
         """(p) -> (lbx, ubx, lbg, ubg)."""
-        return ca.Function("bounds", [self.p], [self.lbx, self.ubx, self.lbg, self.ubg],
-                           ["p"], ["lbx", "ubx", "lbg", "ubg"])
+        return self._cached("bounds", self._bounds_function)
 
     def evaluate_function(self) -> ca.Function:
         """(v, p) -> (u_traj[N*3], x_roll[(N+1)*8], clearance violation, rate violation, cost).
@@ -212,6 +282,13 @@ class Problem:
         x_roll is the forward-Euler rollout of the plan's inputs from x0 (what the plan
         really predicts); violations are measured on it against the exact spheres.
         """
+        return self._cached("evaluate", self._evaluate_function)
+
+    def _bounds_function(self) -> ca.Function:
+        return ca.Function("bounds", [self.p], [self.lbx, self.ubx, self.lbg, self.ubg],
+                           ["p"], ["lbx", "ubx", "lbg", "ubg"])
+
+    def _evaluate_function(self) -> ca.Function:
         cfg, lay = self.cfg, self.layout
         n, m = lay.n, lay.m
         us = [self.ws[k][:NU] for k in range(n)]

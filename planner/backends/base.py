@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -9,6 +10,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from planner.cache import BUILD_LOCK
 from planner.config import PlannerConfig
 from planner.model import NU, NX
 from planner.problem import Problem
@@ -94,11 +96,27 @@ class Backend(ABC):
 
     name: str = "base"
 
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        """Every back-end builds under BUILD_LOCK (fallbacks are built in a thread)."""
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is not None:
+            @functools.wraps(init)
+            def locked(self, *args, **kw) -> None:
+                with BUILD_LOCK:
+                    init(self, *args, **kw)
+            cls.__init__ = locked  # type: ignore[method-assign]
+
     def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
         self.cfg = cfg
         self.problem = problem
         self.layout = problem.layout
         self._eval = Buffered(problem.evaluate_function())
+
+    @classmethod
+    def is_cached(cls, cfg: PlannerConfig) -> bool:
+        """True when the disk cache holds what building for cfg needs (a cheap guess)."""
+        return False
 
     @abstractmethod
     def solve(self, v_guess: np.ndarray, p: np.ndarray, budget_ms: float,

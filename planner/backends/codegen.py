@@ -1,10 +1,11 @@
 """Optional C code generation of casadi Functions, compiled with the system C compiler.
 
-The generated source is hashed (with the compiler, its flags and the casadi version) and
-the shared library is kept in a per-user cache directory, so a second build of the same
-Function only loads it. The compiler runs as a child process while the caller goes on
-building (start(); .result() later). Without a compiler, or when anything in the chain
-fails, the casadi Function itself is returned (same results, interpreted).
+The compiler runs as a child process while the caller goes on building (start();
+.result() later); the library's bytes (Compilation.library) are kept by the caller in the
+planner's disk cache (planner.cache, one policy for everything built at start), and
+load() turns them back into a Function without compiling. Without a compiler, or when
+anything in the chain fails, the casadi Function itself is returned (same results,
+interpreted).
 """
 
 from __future__ import annotations
@@ -19,18 +20,12 @@ from pathlib import Path
 
 import casadi as ca
 
+from planner.cache import Bundle, default_cache
+
 logger = logging.getLogger(__name__)
 
 CC_FLAGS = ("-O0", "-shared", "-fPIC")  # -O1 is no faster here and compiles 3x slower
 CC_TIMEOUT_S = 60.0
-
-
-def cache_dir() -> Path:
-    """Where compiled Functions are kept (PLANNER_CODEGEN_DIR overrides)."""
-    env = os.environ.get("PLANNER_CODEGEN_DIR")
-    if env:
-        return Path(env)
-    return Path(tempfile.gettempdir()) / f"planner-codegen-{os.getuid()}"
 
 
 def compiler() -> str | None:
@@ -43,12 +38,24 @@ def compiler() -> str | None:
     return None
 
 
+def _work_dir() -> str:
+    """A fresh private directory for sources and libraries on their way."""
+    d = default_cache().private_dir()
+    return tempfile.mkdtemp(dir=d, prefix=".cc-") if d is not None else tempfile.mkdtemp()
+
+
+def _same_signature(f: ca.Function, g: ca.Function) -> bool:
+    return (g.n_in() == f.n_in() and g.n_out() == f.n_out()
+            and all(g.sparsity_in(i) == f.sparsity_in(i) for i in range(f.n_in()))
+            and all(g.sparsity_out(i) == f.sparsity_out(i) for i in range(f.n_out())))
+
+
 class Compilation:
     """One Function on its way to a shared library; result() waits for the compiler."""
 
     def __init__(self, f: ca.Function) -> None:
         self.f = f
-        self._lib: Path | None = None
+        self.library: bytes | None = None  # the compiled library, once result() succeeded
         self._tmp: str | None = None
         self._proc: subprocess.Popen | None = None
         cc = compiler()
@@ -57,57 +64,47 @@ class Compilation:
             return
         name = f.name()
         try:
-            out = cache_dir()
-            out.mkdir(mode=0o700, parents=True, exist_ok=True)
-            if out.stat().st_uid != os.getuid():
-                logger.warning("%s is not ours: %s stays interpreted", out, name)
-                return
-            self._tmp = tempfile.mkdtemp(dir=out)
+            self._tmp = _work_dir()
             cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
             cg.add(f)
             cg.generate(self._tmp + os.sep)
             src = Path(self._tmp) / f"{name}.c"
-            key = hashlib.sha256(src.read_bytes())
-            key.update(" ".join((cc, *CC_FLAGS, ca.__version__)).encode())
-            self._lib = out / f"{name}_{key.hexdigest()[:20]}.so"
-            if not self._lib.exists():
-                self._proc = subprocess.Popen(
-                    [cc, *CC_FLAGS, "-o", str(Path(self._tmp) / "lib.so"), str(src)],
-                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            self._proc = subprocess.Popen(
+                [cc, *CC_FLAGS, "-o", str(Path(self._tmp) / "lib.so"), str(src)],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
             logger.warning("code generation of %s failed, interpreted instead: %s", name, exc)
-            self._lib = None
             self._cleanup()
 
     def result(self) -> ca.Function:
         """The compiled Function, or the original one when compiling failed."""
         f, name = self.f, self.f.name()
+        if self._proc is None:
+            self._cleanup()
+            return f
         try:
-            if self._lib is None:
-                return f
-            if self._proc is not None:
-                try:
-                    _, err = self._proc.communicate(timeout=CC_TIMEOUT_S)
-                except subprocess.TimeoutExpired:
-                    self._proc.kill()
-                    self._proc.communicate()
-                    raise
-                if self._proc.returncode != 0:
-                    raise RuntimeError(f"compiler exit {self._proc.returncode}: "
-                                       f"{err.decode(errors='replace')[:300]}")
-                # atomic: concurrent builds never see half a file
-                os.replace(Path(self._tmp) / "lib.so", self._lib)
-            g = ca.external(name, str(self._lib))
+            try:
+                _, err = self._proc.communicate(timeout=CC_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.communicate()
+                raise
+            if self._proc.returncode != 0:
+                raise RuntimeError(f"compiler exit {self._proc.returncode}: "
+                                   f"{err.decode(errors='replace')[:300]}")
+            assert self._tmp is not None
+            lib = Path(self._tmp) / "lib.so"
+            g = ca.external(name, str(lib))
+            data = lib.read_bytes()
         except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
             logger.warning("code generation of %s failed, interpreted instead: %s", name, exc)
             return f
         finally:
             self._cleanup()
-        if g.n_in() != f.n_in() or g.n_out() != f.n_out() or any(
-                g.sparsity_in(i) != f.sparsity_in(i) for i in range(f.n_in())) or any(
-                g.sparsity_out(i) != f.sparsity_out(i) for i in range(f.n_out())):
+        if not _same_signature(f, g):
             logger.warning("compiled %s does not match its source, interpreted instead", name)
             return f
+        self.library = data
         return g
 
     def _cleanup(self) -> None:
@@ -122,6 +119,46 @@ def start(f: ca.Function) -> Compilation:
     return Compilation(f)
 
 
+def load(f: ca.Function, library: bytes) -> ca.Function:
+    """The compiled twin of f from a library's bytes (from the disk cache, which vouched
+    for them), or f when it does not load or does not match f."""
+    tmp = None
+    try:
+        tmp = _work_dir()
+        path = Path(tmp) / "lib.so"
+        path.write_bytes(library)
+        g = ca.external(f.name(), str(path))  # loaded now: the file may go
+    except (OSError, RuntimeError) as exc:
+        logger.warning("cached library of %s does not load, interpreted instead: %s",
+                       f.name(), exc)
+        return f
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    if not _same_signature(f, g):
+        logger.warning("cached library of %s does not match it, interpreted instead", f.name())
+        return f
+    return g
+
+
 def compiled(f: ca.Function) -> ca.Function:
-    """f as a compiled external Function with the same signature, or f when that fails."""
-    return start(f).result()
+    """f as a compiled external Function with the same signature, or f when that fails.
+
+    The library is kept in the disk cache under f's serialised form, the compiler and
+    its flags, so a second call (any process) only loads it.
+    """
+    cc = compiler()
+    if cc is None:
+        return f
+    cache = default_cache()
+    material = {"function": hashlib.sha256(f.serialize().encode()).hexdigest(),
+                "compiler": cc, "flags": CC_FLAGS}
+    key = cache.key(f"cc-{f.name()}", material)
+    bundle = cache.load(key)
+    if bundle is not None and "lib" in bundle.blobs:
+        return load(f, bundle.blobs["lib"])
+    comp = start(f)
+    g = comp.result()
+    if comp.library is not None:
+        cache.store(key, Bundle(blobs={"lib": comp.library}))
+    return g

@@ -10,11 +10,13 @@ from __future__ import annotations
 import logging
 import time
 from abc import abstractmethod
+from dataclasses import asdict
 
 import casadi as ca
 import numpy as np
 
 from planner.backends.base import Backend, BackendResult, Buffered
+from planner.cache import Bundle, default_cache
 from planner.config import PlannerConfig
 from planner.problem import Problem
 
@@ -28,11 +30,25 @@ class _NlpBackend(Backend):
 
     def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
         super().__init__(cfg, problem)
-        nlp = {"x": problem.v, "p": problem.p, "f": problem.cost, "g": problem.g}
-        self._solver = ca.nlpsol(f"{self.name}_nlp", self.plugin, nlp, self._options())
+        self._solver = default_cache().get_or_build(
+            *self._cache_id(cfg), lambda: Bundle({"solver": self._build()})).functions["solver"]
         self._bounds = Buffered(problem.bounds_function())
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
+
+    @classmethod
+    def _cache_id(cls, cfg: PlannerConfig) -> tuple[str, dict]:
+        return f"nlp_{cls.name}", asdict(cfg)
+
+    @classmethod
+    def is_cached(cls, cfg: PlannerConfig) -> bool:
+        cache = default_cache()
+        return cache.path(cache.key(*cls._cache_id(cfg))).exists()
+
+    def _build(self) -> ca.Function:
+        pb = self.problem
+        nlp = {"x": pb.v, "p": pb.p, "f": pb.cost, "g": pb.g}
+        return ca.nlpsol(f"{self.name}_nlp", self.plugin, nlp, self._options())
 
     @abstractmethod
     def _options(self) -> dict:

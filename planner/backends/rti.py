@@ -22,13 +22,14 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import casadi as ca
 import numpy as np
 
 from planner.backends import codegen
 from planner.backends.base import Backend, BackendResult, Buffered
+from planner.cache import BUILD_LOCK, Bundle, default_cache
 from planner.config import PlannerConfig
 from planner.model import NU, NX, euler_ca
 from planner.problem import NW, NZ, Problem
@@ -194,47 +195,69 @@ def _feedback_rollout(cfg: PlannerConfig, problem: Problem, gain: np.ndarray) ->
     return ca.Function("rti_feedback", [v, problem.p], [ca.vertcat(*parts)])
 
 
+def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Function]:
+    """The Functions of one slot count: lin (v, p) -> (g, a, lba, uba, lbx, ubx, kkt, rhs),
+    the fast path eq, the feedback rollout and h () -> the constant Hessian."""
+    lay = problem.layout
+    n, m = lay.n, lay.m
+    v, p = problem.v, problem.p
+    v_bar = ca.SX.sym("v_bar", lay.n_var)
+    g_lin = problem.halfspace_g(v_bar, cfg.rti_inside_weight_z)
+    hess, grad = ca.hessian(problem.cost, v)
+    jac = ca.jacobian(g_lin, v)
+    hess_dm = ca.Function("h", [v, p], [hess])(np.zeros(lay.n_var), np.zeros(problem.n_p))
+    inf = cfg.qp_inf
+    # obstacle rows get a small margin for the linearisation error of the dynamics
+    margin = ca.DM(([0.0] * (NZ + 2) + [cfg.rti_margin_m] * m) * n)
+    lba = ca.fmax(problem.lbg + margin - g_lin, -INACTIVE_BOUND)
+    uba = ca.fmin(problem.ubg - g_lin, inf)
+    lbx = ca.fmax(problem.lbx - v, -inf)
+    ubx = ca.fmin(problem.ubx - v, inf)
+    outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
+    assemble, check = _equality_qp(problem, jac, hess_dm)
+    # one Function linearises and assembles the fast path's KKT system
+    outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
+    return {"lin": ca.Function(f"rti_lin_{m}", [v, p], outs),
+            "eq": _fast_solve(check, assemble.sparsity_out(0)),
+            "feedback": _feedback_rollout(cfg, problem, hover_lqr_gain(cfg)),
+            "h": ca.Function("h", [], [ca.SX(hess_dm)])}
+
+
 class _Variant:
-    """Linearisation, QP and rollout for one slot count."""
+    """Linearisation, QP and rollout for one slot count (from the disk cache when it has
+    them; a miss builds them and stores them, with their compiled code, in finish_build)."""
 
     def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
         self.problem = problem
         lay = problem.layout
         n, m = lay.n, lay.m
-        v, p = problem.v, problem.p
-        v_bar = ca.SX.sym("v_bar", lay.n_var)
-        g_lin = problem.halfspace_g(v_bar, cfg.rti_inside_weight_z)
-        hess, grad = ca.hessian(problem.cost, v)
-        jac = ca.jacobian(g_lin, v)
-        hess_dm = ca.Function("h", [v, p], [hess])(np.zeros(lay.n_var), np.zeros(problem.n_p))
-        inf = cfg.qp_inf
-        # obstacle rows get a small margin for the linearisation error of the dynamics
-        margin = ca.DM(([0.0] * (NZ + 2) + [cfg.rti_margin_m] * m) * n)
-        lba = ca.fmax(problem.lbg + margin - g_lin, -INACTIVE_BOUND)
-        uba = ca.fmin(problem.ubg - g_lin, inf)
-        lbx = ca.fmax(problem.lbx - v, -inf)
-        ubx = ca.fmin(problem.ubx - v, inf)
-        outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
-        assemble, check = _equality_qp(problem, jac, hess_dm)
-        # one Function linearises and assembles the fast path's KKT system
-        outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
-        lin = ca.Function(f"rti_lin_{m}", [v, p], outs)
-        # compiled while the other variants are built; interpreted until finish_build()
+        self._cache = default_cache()
+        self._key = self._cache.key("rti_variant", asdict(cfg) | {"slots": m})
+        self._compiling: tuple[codegen.Compilation, codegen.Compilation] | None = None
+        self._store: Bundle | None = None
+        cg = m <= cfg.rti_codegen_slots and codegen.compiler() is not None
         ev = problem.evaluate_function()
-        cg = m <= cfg.rti_codegen_slots
-        self._compiling = (codegen.start(lin), codegen.start(ev)) if cg else None
+        bundle = self._cache.load(self._key)
+        if bundle is None or set(bundle.functions) != {"lin", "eq", "feedback", "h"} \
+                or (cg and set(bundle.blobs) != {"lin", "eval"}):
+            bundle = Bundle(_variant_functions(cfg, problem))
+            self._store = bundle
+            # compiled while the other variants are built; interpreted until finish_build()
+            if cg:
+                self._compiling = (codegen.start(bundle.functions["lin"]), codegen.start(ev))
+        fs = bundle.functions
+        lin = fs["lin"]
+        hess_dm = fs["h"]()["o0"]
         opts = {
             "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
-            "inf": inf, "error_on_fail": False, "print_time": False,
+            "inf": cfg.qp_inf, "error_on_fail": False, "print_time": False,
             "hpipm": {"mode": cfg.hpipm_mode, "iter_max": cfg.hpipm_iter_max,
                       "warm_start": cfg.hpipm_warm_start},
         }
-        qp = ca.conic(f"rti_qp_{m}", "hpipm", {"h": hess.sparsity(), "a": jac.sparsity()},
-                      opts)
-        robust_opts = dict(opts, hpipm={"mode": "robust", "iter_max": 2 * cfg.hpipm_iter_max,
-                                        "warm_start": 0})
-        qp_robust = ca.conic(f"rti_qp_robust_{m}", "hpipm",
-                             {"h": hess.sparsity(), "a": jac.sparsity()}, robust_opts)
+        qp_sp = {"h": hess_dm.sparsity(), "a": lin.sparsity_out(1)}
+        qp = ca.conic(f"rti_qp_{m}", "hpipm", qp_sp, opts)
+        self._robust_args = (f"rti_qp_robust_{m}", qp_sp, dict(opts, hpipm={
+            "mode": "robust", "iter_max": 2 * cfg.hpipm_iter_max, "warm_start": 0}))
         self.lin = Buffered(lin)
         g_a, a_a, lba_a, uba_a, lbx_a, ubx_a, kkt_a, rhs_a = self.lin.outs
         names = qp.name_in()
@@ -243,20 +266,42 @@ class _Variant:
                names.index("lba"): lba_a, names.index("uba"): uba_a,
                names.index("lbx"): lbx_a, names.index("ubx"): ubx_a}
         self.qp = Buffered(qp, ins, rebind_outputs=True)
-        self.qp_robust = Buffered(qp_robust, ins, rebind_outputs=True)
+        self._qp_ins = ins
+        self._qp_robust: Buffered | None = None
         self.i_x = qp.name_out().index("x")
         self.eval = Buffered(ev)
-        self.feedback = Buffered(_feedback_rollout(cfg, problem, hover_lqr_gain(cfg)))
-        self.eq = Buffered(_fast_solve(check, assemble.sparsity_out(0)),
+        self.feedback = Buffered(fs["feedback"])
+        self.eq = Buffered(fs["eq"],
                            {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a, 6: ubx_a})
+        if cg and self._store is None:
+            self.lin.rebind(codegen.load(lin, bundle.blobs["lin"]))
+            self.eval.rebind(codegen.load(ev, bundle.blobs["eval"]))
+
+    @property
+    def qp_robust(self) -> Buffered:
+        """HPIPM in robust mode, built on first use (about 10 ms, only after a failure)."""
+        if self._qp_robust is None:
+            name, sp, opts = self._robust_args
+            with BUILD_LOCK:
+                self._qp_robust = Buffered(ca.conic(name, "hpipm", sp, opts), self._qp_ins,
+                                           rebind_outputs=True)
+        return self._qp_robust
 
     def finish_build(self) -> None:
-        """Switch to the compiled linearisation and evaluation once the compiler is done."""
+        """Switch to the compiled linearisation and evaluation once the compiler is done,
+        and store what a miss built in the disk cache."""
         if self._compiling is not None:
             lin, ev = self._compiling
             self.lin.rebind(lin.result())
             self.eval.rebind(ev.result())
             self._compiling = None
+            if lin.library is None or ev.library is None:
+                return  # not compiled here: the next start tries again
+            assert self._store is not None
+            self._store.blobs.update(lin=lin.library, eval=ev.library)
+        if self._store is not None:
+            self._cache.store(self._key, self._store)
+            self._store = None
 
 
 class SqpRtiHpipm(Backend):
@@ -334,9 +379,10 @@ class SqpRtiHpipm(Backend):
         qp_iter = 0
         status = -1
         # speed mode first; HPIPM's robust mode when it stalls (badly scaled cold starts)
-        for qp in (var.qp, var.qp_robust):
-            if qp is var.qp_robust and (time.perf_counter() - t0) * 1e3 > 0.5 * budget_ms:
+        for robust in (False, True):
+            if robust and (time.perf_counter() - t0) * 1e3 > 0.5 * budget_ms:
                 break
+            qp = var.qp_robust if robust else var.qp
             dv = qp()[var.i_x]
             st = qp.stats()
             status = int(st.get("return_status", -1))

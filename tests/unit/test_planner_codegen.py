@@ -15,20 +15,23 @@ def _function() -> ca.Function:
 
 
 def test_compiled_function_gives_the_same_numbers(tmp_path, monkeypatch):
-    monkeypatch.setenv("PLANNER_CODEGEN_DIR", str(tmp_path))
+    monkeypatch.setenv("PLANNER_CACHE_DIR", str(tmp_path))
     f = _function()
     g = codegen.compiled(f)
     assert g is not f  # CI has a C compiler
-    assert list(tmp_path.glob("cg_probe_*.so"))
+    assert list(tmp_path.glob("cc-cg_probe-*.bundle"))
     x, p = np.array([0.1, -2.0, 3.0]), np.array([1.5, -0.5])
     for a, b in zip(f(x, p), g(x, p), strict=True):
         assert a.sparsity() == b.sparsity()
         np.testing.assert_array_equal(np.array(a), np.array(b))
-    assert codegen.compiled(f) is not f  # loaded from the cache
+    monkeypatch.setattr(codegen, "start", None)  # a second call must not compile
+    h = codegen.compiled(f)  # loaded from the cache
+    assert h.is_a("External")
+    np.testing.assert_array_equal(np.array(h(x, p)[0]), np.array(f(x, p)[0]))
 
 
 def test_no_compiler_keeps_the_interpreted_function(tmp_path, monkeypatch):
-    monkeypatch.setenv("PLANNER_CODEGEN_DIR", str(tmp_path))
+    monkeypatch.setenv("PLANNER_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(codegen, "compiler", lambda: None)
     f = _function()
     assert codegen.compiled(f) is f
@@ -36,7 +39,7 @@ def test_no_compiler_keeps_the_interpreted_function(tmp_path, monkeypatch):
     assert codegen.compiled(f) is f  # a missing compiler binary is no error either
     monkeypatch.setattr(codegen, "compiler", lambda: shutil.which("false"))
     assert codegen.compiled(f) is f  # nor one that fails
-    assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("tmp*"))
+    assert not list(tmp_path.glob("*.bundle")) and not list(tmp_path.glob(".cc-*"))
 
 
 def test_planner_with_and_without_codegen_agree():

@@ -1,0 +1,245 @@
+"""Disk cache of built casadi Functions and compiled libraries, shared by every process.
+
+One policy for everything the planner builds at start: a bundle (named serialised casadi
+Functions and named binary blobs such as compiled shared libraries) is stored under a key
+that hashes what it was built from (the caller's material, e.g. the config) and the
+library versions (casadi, numpy, python, the planner's own source). Files are written to a
+temporary name and renamed into place, so two processes building at once both succeed and
+leave one complete file. Every file carries an HMAC of its key and payload under a
+per-user secret (``.key`` in the cache directory, mode 0600): a corrupt, truncated or
+foreign file is refused and rebuilt, never loaded.
+
+The directory is PLANNER_CACHE_DIR if set, else planner-cache-<uid> in the temp directory.
+Limits: no eviction (files of an old config or version stay until deleted); anyone who can
+read the key file can forge entries, so the directory must stay private (it is created
+0700 and refused when another user owns it).
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import hmac
+import json
+import logging
+import os
+import platform
+import secrets
+import sys
+import tempfile
+import threading
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+CACHE_ENV = "PLANNER_CACHE_DIR"
+MAGIC = b"planner-cache-v1\n"
+KEY_FILE = ".key"
+KEY_BYTES = 32
+SUFFIX = ".bundle"
+_PACKAGE_DIR = Path(__file__).resolve().parent
+# Held while casadi expressions are built or deserialised: building is not thread-safe
+# (evaluating finished Functions is, so solves never take it).
+BUILD_LOCK = threading.RLock()
+
+
+def cache_dir() -> Path:
+    """Where built Functions are kept (PLANNER_CACHE_DIR overrides)."""
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env)
+    return Path(tempfile.gettempdir()) / f"planner-cache-{os.getuid()}"
+
+
+def source_hash() -> str:
+    """sha256 of the planner package's Python sources (path and bytes, sorted)."""
+    h = hashlib.sha256()
+    for path in sorted(_PACKAGE_DIR.rglob("*.py")):
+        h.update(str(path.relative_to(_PACKAGE_DIR)).encode())
+        h.update(b"\0")
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def library_versions() -> dict[str, str]:
+    """What a cached build depends on besides its own material."""
+    return {"casadi": ca.__version__, "numpy": np.__version__,
+            "python": sys.version.split()[0], "machine": platform.machine(),
+            "planner": source_hash()}
+
+
+@dataclass
+class Bundle:
+    """What one cache entry holds."""
+
+    functions: dict[str, ca.Function] = field(default_factory=dict)
+    blobs: dict[str, bytes] = field(default_factory=dict)
+
+
+class DiskCache:
+    """Load-or-build of bundles. ``versions`` None: library_versions() (tests inject)."""
+
+    def __init__(self, directory: Path | None = None,
+                 versions: Mapping[str, str] | None = None) -> None:
+        self.directory = Path(directory) if directory is not None else cache_dir()
+        self._versions = dict(versions) if versions is not None else None
+        self._secret: bytes | None = None
+        self.hits = 0
+        self.misses = 0
+        self.refused = 0
+
+    @property
+    def versions(self) -> dict[str, str]:
+        if self._versions is None:
+            self._versions = library_versions()
+        return self._versions
+
+    def key(self, kind: str, material: object) -> str:
+        """Hex key of a bundle: kind, material (JSON-able) and the library versions."""
+        text = json.dumps({"kind": kind, "material": material, "versions": self.versions},
+                          sort_keys=True, default=repr)
+        return f"{kind}-{hashlib.sha256(text.encode()).hexdigest()[:32]}"
+
+    def get_or_build(self, kind: str, material: object, build: Callable[[], Bundle]
+                     ) -> Bundle:
+        """The stored bundle of (kind, material), else build() stored and returned."""
+        key = self.key(kind, material)
+        got = self.load(key)
+        if got is not None:
+            return got
+        bundle = build()
+        self.store(key, bundle)
+        return bundle
+
+    # ------------------------------------------------------------------ files
+    def path(self, key: str) -> Path:
+        return self.directory / f"{key}{SUFFIX}"
+
+    def load(self, key: str) -> Bundle | None:
+        """The bundle under key, None (a miss) when absent, unreadable, corrupt or not ours."""
+        got = self._load(key)
+        if got is None:
+            self.misses += 1
+        else:
+            self.hits += 1
+        return got
+
+    def _load(self, key: str) -> Bundle | None:
+        secret = self._key_material()
+        if secret is None:
+            return None
+        path = self.path(key)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            logger.warning("cache file %s unreadable (%s): rebuilding", path, exc)
+            return None
+        head = len(MAGIC) + hashlib.sha256().digest_size
+        mac = data[len(MAGIC): head]
+        payload = data[head:]
+        if not (data.startswith(MAGIC) and hmac.compare_digest(mac, _mac(secret, key, payload))):
+            self.refused += 1
+            logger.warning("cache file %s is corrupt or was not written here: rebuilding", path)
+            return None
+        try:
+            doc = json.loads(payload)
+            return Bundle({k: ca.Function.deserialize(s) for k, s in doc["functions"].items()},
+                          {k: base64.b64decode(s) for k, s in doc["blobs"].items()})
+        except (ValueError, KeyError, TypeError, RuntimeError) as exc:
+            self.refused += 1
+            logger.warning("cache file %s does not load (%s): rebuilding", path, exc)
+            return None
+
+    def store(self, key: str, bundle: Bundle) -> bool:
+        """Write atomically (temp file + rename); False (logged) when the cache is unusable."""
+        secret = self._key_material()
+        if secret is None:
+            return False
+        try:
+            doc = {"functions": {k: f.serialize() for k, f in bundle.functions.items()},
+                   "blobs": {k: base64.b64encode(b).decode() for k, b in bundle.blobs.items()}}
+        except RuntimeError as exc:
+            logger.warning("bundle %s cannot be serialised (%s): not cached", key, exc)
+            return False
+        payload = json.dumps(doc).encode()
+        fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=".tmp-")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(MAGIC + _mac(secret, key, payload) + payload)
+            os.replace(tmp, self.path(key))
+        except OSError as exc:
+            logger.warning("cache file %s not written: %s", self.path(key), exc)
+            Path(tmp).unlink(missing_ok=True)
+            return False
+        return True
+
+    def private_dir(self) -> Path | None:
+        """The cache directory when it exists and is ours (created 0700), else None."""
+        d = self.directory
+        try:
+            d.mkdir(mode=0o700, parents=True, exist_ok=True)
+            st = d.stat()
+        except OSError as exc:
+            logger.warning("cache directory %s unusable (%s): building without a cache", d, exc)
+            return None
+        if st.st_uid != os.getuid() or st.st_mode & 0o022:
+            logger.warning("cache directory %s is not private to this user: not used", d)
+            return None
+        return d
+
+    def _key_material(self) -> bytes | None:
+        """The per-user secret, created on first use."""
+        if self._secret is not None:
+            return self._secret
+        d = self.private_dir()
+        if d is None:
+            return None
+        path = d / KEY_FILE
+        if not path.exists():
+            # complete before it is visible: written aside, then linked (one writer wins)
+            try:
+                fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-key-")
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(secrets.token_bytes(KEY_BYTES))
+                try:
+                    os.link(tmp, path)
+                except FileExistsError:
+                    pass
+                finally:
+                    os.unlink(tmp)
+            except OSError as exc:
+                logger.warning("cache key %s not created (%s): no cache", path, exc)
+                return None
+        try:
+            st = path.stat()
+            secret = path.read_bytes()
+        except OSError as exc:
+            logger.warning("cache key %s unreadable (%s): building without a cache", path, exc)
+            return None
+        if st.st_uid != os.getuid() or st.st_mode & 0o077 or len(secret) != KEY_BYTES:
+            logger.warning("cache key %s is not a private key of this user: not used", path)
+            return None
+        self._secret = secret
+        return secret
+
+
+def _mac(secret: bytes, key: str, payload: bytes) -> bytes:
+    return hmac.new(secret, key.encode() + b"\0" + payload, hashlib.sha256).digest()
+
+
+_DEFAULT: dict[Path, DiskCache] = {}
+
+
+def default_cache() -> DiskCache:
+    """The process's cache for the current cache_dir() (one per directory)."""
+    d = cache_dir()
+    if d not in _DEFAULT:
+        _DEFAULT[d] = DiskCache(d)
+    return _DEFAULT[d]
