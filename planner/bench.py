@@ -6,10 +6,18 @@ at t = 0.75 s), obstacle 2 moves from (0, -3, 1) at (0, 1.5, 0) m/s, further obs
 cross on other lines; r_obs = 0.4 m, clearance r_obs + r_s with r_s 0 -> 0.2 m over the
 horizon. Plant: the model of eq. 1 integrated with RK4 at 5 ms; 60 steps of 50 ms. The run
 is repeated (--repeats) so p99 is meaningful; the first solve of every run is included.
-Each back-end runs alone (no fallback chain) so its own numbers are measured.
+Each back-end runs alone (no fallback chain) so its own numbers are measured; the other
+back-ends (fatrop, alpaqa_panoc when installed) are anchors measured in the same run.
+Every run starts from a reset planner with its obstacles just appeared, so the first
+solve of a run is the solve after appearance: it is reported apart ("first") from the
+rest ("steady"), and both are in the full distribution.
 "iterations" is the mean per solve of the back-end's iteration count (HPIPM iterations
-for the real-time iteration, NLP iterations for fatrop and ipopt). "targets" checks the
-default back-end against the issue's targets.
+for the real-time iteration, NLP iterations for fatrop and ipopt); "sqp_iterations" of
+the first solves counts linearisations of the real-time iteration.
+"build" times Planner construction in child processes: cold with an empty cache
+directory, then warm (a second process on the same directory); "ready_s" includes the
+fallbacks built in the background. "load" is os.getloadavg() before and after the run.
+"targets" checks the default back-end against the issue's targets.
 """
 
 from __future__ import annotations
@@ -18,7 +26,9 @@ import argparse
 import json
 import logging
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import replace
 
@@ -50,9 +60,25 @@ OBSTACLES = (
     ((-3.0, -1.5, 0.5), (3.0, 0.0, 5.0), True),
 )
 
-TARGETS = {"1": {"median_ms": 0.5, "p99_ms": 5.0, "max_ms": 10.0},
-           "4": {"p99_ms": 8.0}}
+TARGETS = {"1": {"median_ms": 0.5, "p99_ms": 1.5, "max_ms": 2.0},
+           "2": {"p99_ms": 3.0, "max_ms": 4.0}, "4": {"p99_ms": 3.0, "max_ms": 4.0},
+           "8": {"p99_ms": 3.0, "max_ms": 4.0}}
 CLEARANCE_TARGET_M = 1e-4
+WARM_BUILD_TARGET_S = 0.3
+_BUILD_CHILD = """
+import json, sys, time
+t0 = time.perf_counter()
+from planner import Planner, PlannerConfig
+from planner.cache import default_cache
+t1 = time.perf_counter()
+pl = Planner(PlannerConfig())
+t2 = time.perf_counter()
+pl.wait_ready()
+t3 = time.perf_counter()
+c = default_cache()
+print(json.dumps({"import_s": round(t1 - t0, 3), "build_s": round(t2 - t1, 3),
+                  "ready_s": round(t3 - t1, 3), "cache_hits": c.hits, "cache_misses": c.misses}))
+"""
 
 
 def obstacle_positions(t_s: np.ndarray, count: int, gravity_m_s2: float) -> np.ndarray:
@@ -82,6 +108,8 @@ def closed_loop(planner: Planner, count: int) -> dict:
     active[:count] = True
     obs = np.zeros((m, n + 1, 3))
     planner.reset()
+    be = planner.backends[0]
+    lin_before = getattr(be, "linearisations", 0)
     solve_ms, iters, viol, rate, statuses = [], [], [], [], []
     min_dist = np.inf
     sub = round(cfg.ts_s / PLANT_DT_S)
@@ -90,6 +118,8 @@ def closed_loop(planner: Planner, count: int) -> dict:
         obs[:count] = obstacle_positions(t_k + j * cfg.ts_s, count, cfg.gravity_m_s2)
         plan = planner.solve(x, u_prev, x_ref, obs, clearance, active)
         solve_ms.append(plan.solve_ms)
+        if k == 0:
+            first_sqp = getattr(be, "linearisations", 0) - lin_before
         iters.append(plan.iterations)
         viol.append(plan.max_clearance_violation_m)
         rate.append(plan.max_rate_violation_rad)
@@ -104,17 +134,27 @@ def closed_loop(planner: Planner, count: int) -> dict:
             min_dist = min(min_dist, float(np.min(np.linalg.norm(p_obs - x[:3], axis=1))))
         u_prev = u
     return {"solve_ms": solve_ms, "iterations": iters, "viol": viol, "rate": rate,
-            "statuses": statuses, "min_distance_m": min_dist}
+            "statuses": statuses, "min_distance_m": min_dist, "first_sqp": first_sqp}
+
+
+def _distribution(ms: np.ndarray) -> dict:
+    return {"median_ms": round(float(np.median(ms)), 4),
+            "p90_ms": round(float(np.percentile(ms, 90)), 4),
+            "p99_ms": round(float(np.percentile(ms, 99)), 4),
+            "max_ms": round(float(np.max(ms)), 4)}
 
 
 def summarise(runs: list[dict], deadline_ms: float) -> dict:
     ms = np.concatenate([r["solve_ms"] for r in runs])
+    first = np.array([r["solve_ms"][0] for r in runs])
+    steady = np.concatenate([r["solve_ms"][1:] for r in runs])
     statuses = [s for r in runs for s in r["statuses"]]
     return {
-        "median_ms": round(float(np.median(ms)), 4),
-        "p95_ms": round(float(np.percentile(ms, 95)), 4),
-        "p99_ms": round(float(np.percentile(ms, 99)), 4),
-        "max_ms": round(float(np.max(ms)), 4),
+        **_distribution(ms),
+        "first": {**_distribution(first),
+                  "iterations_max": int(max(r["iterations"][0] for r in runs)),
+                  "sqp_iterations_max": int(max(r["first_sqp"] for r in runs))},
+        "steady": _distribution(steady),
         "iterations": round(float(np.mean(np.concatenate([r["iterations"] for r in runs]))), 3),
         "max_clearance_violation_m": float(max(max(r["viol"]) for r in runs)),
         "max_rate_violation_rad": float(max(0.0, max(max(r["rate"]) for r in runs))),
@@ -125,10 +165,26 @@ def summarise(runs: list[dict], deadline_ms: float) -> dict:
     }
 
 
-def run(backends: list[str], counts: tuple[int, ...], repeats: int) -> dict:
+def build_times() -> dict:
+    """Planner construction in a child process: cold (empty cache directory), then warm."""
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="planner-bench-cache-") as d:
+        env = dict(os.environ, PLANNER_CACHE_DIR=d)
+        for name in ("cold", "warm"):
+            proc = subprocess.run([sys.executable, "-c", _BUILD_CHILD], env=env, check=True,
+                                  capture_output=True, text=True, timeout=600)
+            out[name] = json.loads(proc.stdout.splitlines()[-1])
+    return out
+
+
+def run(backends: list[str], counts: tuple[int, ...], repeats: int, build: bool = True) -> dict:
     base = PlannerConfig()
     out: dict = {"default_backend": DEFAULT_BACKEND, "repeats": repeats, "steps": STEPS,
-                 "r_obs_m": R_OBS_M, "deadline_ms": base.deadline_ms, "backends": {}}
+                 "r_obs_m": R_OBS_M, "deadline_ms": base.deadline_ms,
+                 "load": {"before": [round(v, 2) for v in os.getloadavg()]}}
+    if build:
+        out["build"] = build_times()
+    out["backends"] = {}
     for name in backends:
         t0 = time.perf_counter()
         cfg = replace(base, fallback_backends=())
@@ -140,9 +196,13 @@ def run(backends: list[str], counts: tuple[int, ...], repeats: int) -> dict:
             runs = [closed_loop(planner, count) for _ in range(repeats)]
             res[str(count)] = summarise(runs, base.deadline_ms)
         out["backends"][name] = res
+    out["load"]["after"] = [round(v, 2) for v in os.getloadavg()]
     default = out["backends"].get(DEFAULT_BACKEND)
     if default:
         out["targets"] = _targets(default)
+        if build:
+            out["targets"][f"build_warm<={WARM_BUILD_TARGET_S}s"] = (
+                out["build"]["warm"]["build_s"] <= WARM_BUILD_TARGET_S)
     return out
 
 
@@ -166,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
                     "(without: the same object indented)")
     ap.add_argument("--repeats", type=int, default=10, help="closed-loop runs per case")
     ap.add_argument("--quick", action="store_true", help="2 repeats, 1 and 4 obstacles")
+    ap.add_argument("--no-build", action="store_true", help="skip the cold/warm build timing")
     ap.add_argument("--backends", default=",".join(available_backends()),
                     help="comma-separated back-ends (default: every installed one)")
     args = ap.parse_args(argv)
@@ -178,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--repeats must be >= 1")
     counts = (1, 4) if args.quick else OBSTACLE_COUNTS
     repeats = 2 if args.quick else args.repeats
-    result = run(names, counts, repeats)
+    result = run(names, counts, repeats, build=not args.no_build)
     sys.stdout.write(json.dumps(result, indent=None if args.json else 2) + "\n")
     return 0
 

@@ -13,6 +13,13 @@ logger = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "sqp_rti_hpipm", "fatrop", "ipopt", "alpaqa_panoc")
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
+# Fields read only at solve time or when solvers are set up from cached parts: the disk
+# cache of built Functions (planner.cache) does not key on them.
+RUNTIME_FIELDS = frozenset({
+    "backend", "fallback_backends", "deadline_ms", "rti_max_iterations",
+    "rti_violation_tol_m", "rti_fast_path", "rti_codegen_slots", "hpipm_mode",
+    "hpipm_iter_max", "hpipm_warm_start", "max_abs_angle_rad", "max_speed_m_s",
+    "safety_radius_max_m"})
 
 
 @dataclass(frozen=True)
@@ -69,6 +76,11 @@ class PlannerConfig:
             if isinstance(v, list):
                 object.__setattr__(self, f.name, tuple(v))
         self._validate()
+
+    def build_material(self, *keep: str) -> dict[str, Any]:
+        """The fields a build depends on (all but RUNTIME_FIELDS, except those in keep)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.name not in RUNTIME_FIELDS or f.name in keep}
 
     @property
     def u_ref(self) -> tuple[float, float, float]:

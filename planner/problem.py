@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -268,7 +268,7 @@ class Problem:
         if f is None:
             with BUILD_LOCK:
                 f = self._functions[name] = default_cache().get_or_build(
-                    f"problem_{name}", asdict(self.cfg), lambda: Bundle({name: build()})
+                    f"problem_{name}", self.cfg.build_material(), lambda: Bundle({name: build()})
                 ).functions[name]
         return f
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import time
 from abc import abstractmethod
-from dataclasses import asdict
 
 import casadi as ca
 import numpy as np
@@ -38,7 +37,7 @@ class _NlpBackend(Backend):
 
     @classmethod
     def _cache_id(cls, cfg: PlannerConfig) -> tuple[str, dict]:
-        return f"nlp_{cls.name}", asdict(cfg)
+        return f"nlp_{cls.name}", cfg.build_material("deadline_ms")
 
     @classmethod
     def is_cached(cls, cfg: PlannerConfig) -> bool:

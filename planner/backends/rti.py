@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 
 import casadi as ca
 import numpy as np
@@ -232,7 +232,7 @@ class _Variant:
         lay = problem.layout
         n, m = lay.n, lay.m
         self._cache = default_cache()
-        self._key = self._cache.key("rti_variant", asdict(cfg) | {"slots": m})
+        self._key = self._cache.key("rti_variant", cfg.build_material() | {"slots": m})
         self._compiling: tuple[codegen.Compilation, codegen.Compilation] | None = None
         self._store: Bundle | None = None
         cg = m <= cfg.rti_codegen_slots and codegen.compiler() is not None
@@ -322,6 +322,7 @@ class SqpRtiHpipm(Backend):
         self._p_ext = np.zeros(problem.n_p + 2)
         self._p_ext[-1] = 1.0
         self.qp_failures = 0
+        self.linearisations = 0  # SQP iterations, over all solves
         self.fast_solves = 0
         self.feedback_used = 0
         self._fast_credit = FAST_RETRY
@@ -362,6 +363,7 @@ class SqpRtiHpipm(Backend):
 
     def _iterate(self, var: _Variant, v: np.ndarray, p: np.ndarray, t0: float,
                  budget_ms: float) -> tuple[np.ndarray, bool, str, int]:
+        self.linearisations += 1
         var.lin.ins[0][:] = v
         var.lin.ins[1][:] = p
         var.lin()

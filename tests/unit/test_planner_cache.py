@@ -187,3 +187,17 @@ def test_second_start_loads_everything_from_the_cache(tmp_path):
     assert warm["backends"] == cold["backends"] == ["sqp_rti_hpipm", "ipopt"]
     assert warm["status"] == cold["status"] == "ok"
     np.testing.assert_array_equal(warm["u"], cold["u"])
+
+
+def test_build_key_ignores_runtime_fields_only():
+    from dataclasses import replace
+
+    from planner import PlannerConfig
+    from planner.config import RUNTIME_FIELDS
+    base = PlannerConfig()
+    assert replace(base, deadline_ms=5.0, fallback_backends=(), rti_max_iterations=2
+                   ).build_material() == base.build_material()
+    assert replace(base, q_x=(1.0,) * 8).build_material() != base.build_material()
+    assert replace(base, max_obstacles=2).build_material() != base.build_material()
+    assert "deadline_ms" in base.build_material("deadline_ms")
+    assert not RUNTIME_FIELDS & set(base.build_material())
