@@ -28,6 +28,7 @@ import casadi as ca
 import numpy as np
 
 from planner.backends import codegen
+from planner.backends.active_set import active_set_qp, equality_qp, ineq_rows, input_vars
 from planner.backends.base import Backend, BackendResult, Buffered
 from planner.cache import BUILD_LOCK, Bundle, default_cache
 from planner.config import PlannerConfig
@@ -43,6 +44,9 @@ FAST_TOL = 1e-8  # inequality violation accepted from the fast path
 FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
 FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
+ACTIVE_LAM_TOL = 1e-6  # a multiplier above this (in size) marks its constraint active
+ACTIVE_GAP = 1e-6  # ... when its bound is met to this
+ACTIVE_UPDATES = 2  # corrections of a guessed active set before HPIPM takes over
 
 
 def _finite(a: np.ndarray) -> bool:
@@ -58,74 +62,6 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
         k *= 2
     out.append(max_obstacles)
     return tuple(out)
-
-
-def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM
-                 ) -> tuple[ca.Function, ca.Function]:
-    """Fast path: the QP with every inequality dropped and the slacks fixed at zero.
-
-    One sparse LDL solve of the KKT system (about one interior-point iteration). When its
-    solution satisfies every bound and row of the full QP it is the full QP's solution
-    (convex QP, zero multipliers on the inactive rows, and the slack bound holds with a
-    positive multiplier because the slack's cost gradient is positive).
-    The copies u_{k-1} in z_k are eliminated with their dynamics rows (constant +-1
-    coefficients, so the elimination is exact): the KKT system has 8 of 11 states per stage.
-    Returns assemble (a_nz, g, lba, lbx) -> (kkt, rhs), to be fused with the linearisation,
-    and check (solution, a_nz, lba, uba, lbx, ubx) -> (dv, max inequality violation,
-    dynamics residual).
-    """
-    lay = problem.layout
-    n, nv, nc = lay.n, lay.n_var, lay.n_con
-    jac_sp = jac.sparsity()
-    per = NZ + lay.ng_stage
-    fixed = np.zeros(nv, dtype=bool)
-    fixed[:NZ] = True
-    copy = np.zeros(nv, dtype=bool)
-    for k in range(n):
-        fixed[lay.w_idx(k) + NU] = True
-        copy[lay.z_idx(k + 1) + NX: lay.z_idx(k + 1) + NZ] = True
-    free = np.flatnonzero(~fixed & ~copy).tolist()
-    fix = np.flatnonzero(fixed).tolist()
-    dyn = [k * per + i for k in range(n) for i in range(NZ)]
-    dyn_kept = [k * per + i for k in range(n) for i in range(NX)]
-    ineq = [k * per + i for k in range(n) for i in range(NZ, per)]
-    a_nz = ca.SX.sym("a", jac_sp.nnz())
-    g = ca.SX.sym("g", nv)
-    lba, uba = ca.SX.sym("lba", nc), ca.SX.sym("uba", nc)
-    lbx, ubx = ca.SX.sym("lbx", nv), ca.SX.sym("ubx", nv)
-    a = ca.SX(jac_sp, a_nz)
-    y = ca.SX.sym("y", len(free))
-    dv = ca.SX.zeros(nv)
-    dv[fix] = lbx[fix]
-    dv[free] = y
-    for k in range(n):  # row z_{k+1}[8+i] - u_k[i] = 0: the copy from the input it copies
-        for i in range(NU):
-            row, col = k * per + NX + i, lay.z_idx(k + 1) + NX + i
-            r = jac[row, :]
-            terms = dict(zip(r.sparsity().get_col(), r.nonzeros(), strict=True))
-            if not all(e.is_constant() for e in terms.values()) or float(terms.pop(col)) != 1.0 \
-                    or any(copy[c] for c in terms):
-                raise ValueError("rti fast path: unexpected structure of a copy row")
-            dv[col] = lba[row] - sum(float(e) * dv[c] for c, e in terms.items())
-    h = ca.SX(hess)
-    obj = 0.5 * ca.bilin(h, dv, dv) + ca.dot(g, dv)
-    cons = ca.mtimes(a[dyn_kept, :], dv) - lba[dyn_kept]
-    zero = ca.SX.zeros(len(free))
-    h_red = ca.evalf(ca.hessian(obj, y)[0])
-    a_red = ca.substitute(ca.jacobian(cons, y), y, zero)
-    reg = 1e-9
-    kkt = ca.blockcat([[ca.SX(h_red) + reg * ca.SX.eye(len(free)), a_red.T],
-                       [a_red, -reg * ca.SX.eye(len(dyn_kept))]])
-    rhs = ca.substitute(ca.vertcat(-ca.gradient(obj, y), -cons), y, zero)
-    assemble = ca.Function("eq_kkt", [a_nz, g, lba, lbx], [kkt, rhs])
-    sol = ca.SX.sym("sol", kkt.shape[0])
-    dv_sol = ca.substitute(dv, y, sol[: len(free)])
-    av = ca.mtimes(a, dv_sol)
-    viol = ca.mmax(ca.vertcat(lba[ineq] - av[ineq], av[ineq] - uba[ineq], lbx - dv_sol,
-                              dv_sol - ubx))
-    res = ca.mmax(ca.fabs(av[dyn] - lba[dyn]))
-    check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv_sol, viol, res])
-    return assemble, check
 
 
 def _fast_solve(check: ca.Function, kkt_sp: ca.Sparsity) -> ca.Function:
@@ -214,11 +150,12 @@ def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Fun
     lbx = ca.fmax(problem.lbx - v, -inf)
     ubx = ca.fmin(problem.ubx - v, inf)
     outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
-    assemble, check = _equality_qp(problem, jac, hess_dm)
+    assemble, check = equality_qp(problem, jac, hess_dm)
     # one Function linearises and assembles the fast path's KKT system
     outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
     return {"lin": ca.Function(f"rti_lin_{m}", [v, p], outs),
             "eq": _fast_solve(check, assemble.sparsity_out(0)),
+            "act": active_set_qp(problem, jac, hess_dm),
             "feedback": _feedback_rollout(cfg, problem, hover_lqr_gain(cfg)),
             "h": ca.Function("h", [], [ca.SX(hess_dm)])}
 
@@ -238,7 +175,7 @@ class _Variant:
         cg = m <= cfg.rti_codegen_slots and codegen.compiler() is not None
         ev = problem.evaluate_function()
         bundle = self._cache.load(self._key)
-        if bundle is None or set(bundle.functions) != {"lin", "eq", "feedback", "h"} \
+        if bundle is None or set(bundle.functions) != {"lin", "eq", "act", "feedback", "h"} \
                 or (cg and set(bundle.blobs) != {"lin", "eval"}):
             bundle = Bundle(_variant_functions(cfg, problem))
             self._store = bundle
@@ -273,9 +210,79 @@ class _Variant:
         self.feedback = Buffered(fs["feedback"])
         self.eq = Buffered(fs["eq"],
                            {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a, 6: ubx_a})
+        self.act = Buffered(fs["act"], {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
+        self.rows = np.array(ineq_rows(lay))
+        self.inputs = np.array(input_vars(lay))
+        self.i_lam_a = qp.name_out().index("lam_a")
+        self.i_lam_x = qp.name_out().index("lam_x")
+        self.has_guess = False
+        a_sp = lin.sparsity_out(1)
+        self._a_rows, self._a_cols = (np.asarray(i) for i in a_sp.get_triplet())
+        self._n_con = a_sp.size1()
+        self._slacks = np.array([lay.w_idx(k) + NU for k in range(n)])
         if cg and self._store is None:
             self.lin.rebind(codegen.load(lin, bundle.blobs["lin"]))
             self.eval.rebind(codegen.load(ev, bundle.blobs["eval"]))
+
+    def set_guess(self, lam_rows: np.ndarray, lam_u: np.ndarray) -> None:
+        """Active set of the next fast path from a QP's multipliers (casadi's signs)."""
+        lo_r, hi_r, lo_u, hi_u = self.act.ins[6:10]
+        np.less(lam_rows, -ACTIVE_LAM_TOL, out=lo_r, casting="unsafe")
+        np.greater(lam_rows, ACTIVE_LAM_TOL, out=hi_r, casting="unsafe")
+        np.less(lam_u, -ACTIVE_LAM_TOL, out=lo_u, casting="unsafe")
+        np.greater(lam_u, ACTIVE_LAM_TOL, out=hi_u, casting="unsafe")
+        self.has_guess = bool(lo_r.any() or hi_r.any() or lo_u.any() or hi_u.any())
+
+    def guess_from_qp(self, dv: np.ndarray, lam_a: np.ndarray, lam_x: np.ndarray) -> None:
+        """Active set from a QP solution: a multiplier of the right sign and the bound met
+        (interior-point multipliers of inactive constraints are small, not zero). None
+        when a slack is positive (the fast path holds the slacks at zero)."""
+        lin = self.lin.outs
+        if (dv[self._slacks] + self.lin.ins[0][self._slacks] > ACTIVE_GAP).any():
+            self.clear_guess()
+            return
+        av = np.bincount(self._a_rows, weights=lin[1] * dv[self._a_cols],
+                         minlength=self._n_con)[self.rows]
+        du = dv[self.inputs]
+        lr, lu = lam_a[self.rows].copy(), lam_x[self.inputs].copy()
+        lr[(lr < 0) & (av - lin[2][self.rows] > ACTIVE_GAP)] = 0.0
+        lr[(lr > 0) & (lin[3][self.rows] - av > ACTIVE_GAP)] = 0.0
+        lu[(lu < 0) & (du - lin[4][self.inputs] > ACTIVE_GAP)] = 0.0
+        lu[(lu > 0) & (lin[5][self.inputs] - du > ACTIVE_GAP)] = 0.0
+        self.set_guess(lr, lu)
+
+    def solve_active_set(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(dv, viol, res) of the guessed active set, corrected up to ACTIVE_UPDATES times
+        (violated constraints added, wrong-signed multipliers dropped); the guess becomes
+        the last one tried."""
+        lo_r, hi_r, lo_u, hi_u = self.act.ins[6:10]
+        lin = self.lin.outs
+        lba, uba = lin[2][self.rows], lin[3][self.rows]
+        lbx, ubx = lin[4][self.inputs], lin[5][self.inputs]
+        for attempt in range(ACTIVE_UPDATES + 1):
+            dv, viol, res, lam_r, lam_u, av, nu_s = self.act()
+            if viol[0] <= FAST_TOL or attempt == ACTIVE_UPDATES or nu_s.min() < -FAST_TOL \
+                    or res[0] > FAST_RES_TOL:
+                break
+            du = dv[self.inputs]
+            lo_r[:] = (lo_r > 0) & (lam_r <= FAST_TOL) | (av < lba - FAST_TOL)
+            hi_r[:] = (hi_r > 0) & (lam_r >= -FAST_TOL) | (av > uba + FAST_TOL)
+            lo_u[:] = (lo_u > 0) & (lam_u <= FAST_TOL) | (du < lbx - FAST_TOL)
+            hi_u[:] = (hi_u > 0) & (lam_u >= -FAST_TOL) | (du > ubx + FAST_TOL)
+        self.has_guess = bool(lo_r.any() or hi_r.any() or lo_u.any() or hi_u.any())
+        return dv, viol, res
+
+    def clear_guess(self) -> None:
+        for a in self.act.ins[6:10]:
+            a[:] = 0.0
+        self.has_guess = False
+
+    def shift_guess(self) -> None:
+        """One stage ahead (the warm start's shift), the last stage repeated."""
+        n = self.problem.layout.n
+        for a in self.act.ins[6:10]:
+            b = a.size // n
+            a[:-b] = a[b:].copy()
 
     @property
     def qp_robust(self) -> Buffered:
@@ -327,6 +334,10 @@ class SqpRtiHpipm(Backend):
         self.feedback_used = 0
         self._fast_credit = FAST_RETRY
         self._fast_wait = FAST_RETRY
+        self._last_variant: _Variant | None = None
+
+    def reset(self) -> None:
+        self._last_variant = None
 
     def _compact(self, p: np.ndarray) -> tuple[_Variant, np.ndarray]:
         """Pick the smallest variant holding every active slot; pack p for it."""
@@ -368,7 +379,10 @@ class SqpRtiHpipm(Backend):
         var.lin.ins[1][:] = p
         var.lin()
         if self.cfg.rti_fast_path and self._fast_credit > 0:
-            dv, viol, res = var.eq()
+            if var.has_guess:  # the last QP's active set, held as equalities
+                dv, viol, res = var.solve_active_set()
+            else:  # no inequality active
+                dv, viol, res = var.eq()
             if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and _finite(dv):
                 self._fast_credit = FAST_RETRY
                 self.fast_solves += 1
@@ -390,6 +404,7 @@ class SqpRtiHpipm(Backend):
             status = int(st.get("return_status", -1))
             qp_iter += int(st.get("iter_count", 0))
             if status == 0 and np.isfinite(dv).all():
+                var.guess_from_qp(dv, qp.outs[var.i_lam_a], qp.outs[var.i_lam_x])
                 return v + dv, True, "ok", qp_iter
             self.qp_failures += 1
         return v, False, f"qp_{HPIPM_STATUS.get(status, status)}", qp_iter
@@ -398,6 +413,11 @@ class SqpRtiHpipm(Backend):
               shift_duals: bool) -> BackendResult:
         t0 = time.perf_counter()
         var, p_k = self._compact(p)
+        if var is not self._last_variant or not shift_duals:
+            var.clear_guess()  # another slot layout, or no warm start: no active set
+        else:
+            var.shift_guess()
+        self._last_variant = var
         v = np.asarray(v_guess, dtype=float).copy()
         it = qp_iters = 0
         best: BackendResult | None = None

@@ -25,15 +25,19 @@ from planner.model import rk4_np
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "planner_plans.npz"
 BACKENDS = ("sqp_rti_hpipm", "ipopt", "fatrop")
-# (name, obstacle count, time offset of the run s): free flight, a far and a near
-# projectile, two and four crossing obstacles.
-CASES = (("free", 0, 0.0), ("far1", 1, 0.0), ("near1", 1, 0.45), ("two", 2, 0.3),
-         ("four", 4, 0.3))
-STEPS = 6
+# (name, obstacle count, time offset of the run s, steps): free flight, a far and a near
+# projectile, two and four crossing obstacles; the long runs reach the steady solves
+# after the appearance (where the real-time iteration's fast paths work).
+CASES = (("free", 0, 0.0, 6), ("far1", 1, 0.0, 6), ("near1", 1, 0.45, 6), ("two", 2, 0.3, 6),
+         ("four", 4, 0.3, 6), ("long1", 1, 0.0, 24), ("long2", 2, 0.0, 24),
+         ("long4", 4, 0.0, 24))
 PLANT_DT_S = 0.005
 # Tolerance on every input of the plan (thrust m/s^2, angles rad). The interior-point
-# back-ends converge to nlp_tol = 1e-6; the real-time iteration is a fixed computation.
-PLAN_TOL = {"sqp_rti_hpipm": 1e-6, "ipopt": 1e-5, "fatrop": 1e-5}
+# back-ends converge to nlp_tol = 1e-6. The real-time iteration solves a QP either with
+# HPIPM (interior point, to its tolerance) or exactly on a guessed active set (LDL); the
+# two agree to about 1e-5, so a plan may move by that much where the recording used the
+# other one.
+PLAN_TOL = {"sqp_rti_hpipm": 2e-5, "ipopt": 1e-5, "fatrop": 1e-5}
 LONG_DEADLINE_MS = 1e4  # no result may depend on the machine's load
 
 
@@ -63,12 +67,12 @@ def record(backend: str) -> dict[str, np.ndarray]:
     cfg = _config(backend)
     planner = Planner(cfg)
     out: dict[str, np.ndarray] = {}
-    for name, count, t0_s in CASES:
+    for name, count, t0_s, steps in CASES:
         planner.reset()
         x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
         u_prev = np.asarray(cfg.u_ref, dtype=float)
         xs, ups, us = [], [], []
-        for k in range(STEPS):
+        for k in range(steps):
             obs, clr, act, x_ref = _case_inputs(cfg, count, t0_s, k)
             plan = planner.solve(x, u_prev, x_ref, obs, clr, act)
             xs.append(x.copy())
@@ -94,10 +98,10 @@ def recording() -> dict[str, np.ndarray]:
 
 
 def test_recording_covers_cases(recording):
-    assert len(OBSTACLES) >= max(c for _, c, _ in CASES)
+    assert len(OBSTACLES) >= max(c for _, c, _, _ in CASES)
     for backend in BACKENDS:
-        for name, _, _ in CASES:
-            assert recording[f"{backend}/{name}/u_traj"].shape[0] == STEPS
+        for name, _, _, steps in CASES:
+            assert recording[f"{backend}/{name}/u_traj"].shape[0] == steps
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -107,12 +111,12 @@ def test_plans_equal_recorded(recording, backend):
     cfg = _config(backend)
     planner = Planner(cfg)
     worst = 0.0
-    for name, count, t0_s in CASES:
+    for name, count, t0_s, steps in CASES:
         planner.reset()
         xs = recording[f"{backend}/{name}/x"]
         ups = recording[f"{backend}/{name}/u_prev"]
         want = recording[f"{backend}/{name}/u_traj"]
-        for k in range(STEPS):
+        for k in range(steps):
             obs, clr, act, x_ref = _case_inputs(cfg, count, t0_s, k)
             plan = planner.solve(xs[k], ups[k], x_ref, obs, clr, act)
             err = float(np.max(np.abs(plan.u_traj - want[k])))
