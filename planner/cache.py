@@ -17,7 +17,6 @@ read the key file can forge entries, so the directory must stay private (it is c
 
 from __future__ import annotations
 
-import base64
 import hashlib
 import hmac
 import json
@@ -38,7 +37,7 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 CACHE_ENV = "PLANNER_CACHE_DIR"
-MAGIC = b"planner-cache-v1\n"
+MAGIC = b"planner-cache-v2\n"
 KEY_FILE = ".key"
 KEY_BYTES = 32
 SUFFIX = ".bundle"
@@ -149,10 +148,8 @@ class DiskCache:
             logger.warning("cache file %s is corrupt or was not written here: rebuilding", path)
             return None
         try:
-            doc = json.loads(payload)
-            return Bundle({k: ca.Function.deserialize(s) for k, s in doc["functions"].items()},
-                          {k: base64.b64decode(s) for k, s in doc["blobs"].items()})
-        except (ValueError, KeyError, TypeError, RuntimeError) as exc:
+            return _unpack(payload)
+        except (ValueError, KeyError, TypeError, RuntimeError, UnicodeDecodeError) as exc:
             self.refused += 1
             logger.warning("cache file %s does not load (%s): rebuilding", path, exc)
             return None
@@ -163,12 +160,10 @@ class DiskCache:
         if secret is None:
             return False
         try:
-            doc = {"functions": {k: f.serialize() for k, f in bundle.functions.items()},
-                   "blobs": {k: base64.b64encode(b).decode() for k, b in bundle.blobs.items()}}
+            payload = _pack(bundle)
         except RuntimeError as exc:
             logger.warning("bundle %s cannot be serialised (%s): not cached", key, exc)
             return False
-        payload = json.dumps(doc).encode()
         fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=".tmp-")
         try:
             with os.fdopen(fd, "wb") as fh:
@@ -228,6 +223,35 @@ class DiskCache:
             return None
         self._secret = secret
         return secret
+
+
+def _pack(bundle: Bundle) -> bytes:
+    """Payload: header length (8 bytes), a JSON header naming every part and its length,
+    then the parts (serialised Functions as text, blobs raw). No base64 or big JSON: a
+    background load holds the interpreter lock as little as possible."""
+    parts = [(k, f.serialize().encode()) for k, f in bundle.functions.items()]
+    blobs = list(bundle.blobs.items())
+    header = json.dumps({"functions": [[k, len(b)] for k, b in parts],
+                         "blobs": [[k, len(b)] for k, b in blobs]}).encode()
+    return b"".join([len(header).to_bytes(8, "little"), header, *(b for _, b in parts),
+                     *(b for _, b in blobs)])
+
+
+def _unpack(payload: bytes) -> Bundle:
+    view = memoryview(payload)
+    n = int.from_bytes(view[:8], "little")
+    header = json.loads(bytes(view[8: 8 + n]))
+    o = 8 + n
+    bundle = Bundle()
+    for name, size in header["functions"]:
+        bundle.functions[name] = ca.Function.deserialize(bytes(view[o: o + size]).decode())
+        o += size
+    for name, size in header["blobs"]:
+        bundle.blobs[name] = bytes(view[o: o + size])
+        o += size
+    if o != len(payload):
+        raise ValueError("payload length does not match its header")
+    return bundle
 
 
 def _mac(secret: bytes, key: str, payload: bytes) -> bytes:

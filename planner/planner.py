@@ -108,11 +108,9 @@ class Planner:
         self._warm_up(self.backends)
         self.stats.clear()
         # fallbacks are built (from the disk cache, or anew) while the primary already plans
-        self._loader: threading.Thread | None = None
-        if pending:
-            self._loader = threading.Thread(target=self._load_fallbacks, args=(pending,),
-                                            name="planner-fallbacks", daemon=True)
-            self._loader.start()
+        self._loader = threading.Thread(target=self._load_rest, args=(pending,),
+                                        name="planner-loader", daemon=True)
+        self._loader.start()
 
     # ------------------------------------------------------------------ public
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
@@ -183,11 +181,9 @@ class Planner:
         return self._plan(res, u0_safe, ok, status, solve_ms, used)
 
     def wait_ready(self, timeout_s: float | None = None) -> bool:
-        """Wait until the fallback back-ends are built; True when they are."""
-        if self._loader is not None:
-            self._loader.join(timeout_s)
-            return not self._loader.is_alive()
-        return True
+        """Wait until everything is loaded, fallbacks included; True when it is."""
+        self._loader.join(timeout_s)
+        return not self._loader.is_alive()
 
     def reset(self) -> None:
         """Forget the warm start (e.g. after the companion re-engages)."""
@@ -199,14 +195,20 @@ class Planner:
     def _backends_for(self, t0: float, deadline_ms: float):
         """The primary, then the fallbacks (waiting for them while time for one is left)."""
         yield self.backends[0]
-        if self._loader is not None and self._loader.is_alive():
+        if self._loader.is_alive():
             left = deadline_ms - (time.perf_counter() - t0) * 1e3
             self._loader.join(max(left - FALLBACK_SHARE * deadline_ms, 0.0) / 1e3)
         yield from list(self.backends[1:])
 
-    def _load_fallbacks(self, names: list[str]) -> None:
-        """Build, exercise and append the fallbacks, each capped to FALLBACK_SHARE of the
-        deadline (runs in a thread; the list append is atomic)."""
+    def _load_rest(self, names: list[str]) -> None:
+        """What the back-ends left for later, then the fallbacks (built, exercised and
+        appended, each capped to FALLBACK_SHARE of the deadline); runs in a thread, the
+        list append is atomic."""
+        for be in list(self.backends):
+            try:
+                be.complete()
+            except Exception:  # solve() completes it itself when it needs it
+                logger.exception("back-end %s not completed in the background", be.name)
         half = replace(self.cfg, deadline_ms=FALLBACK_SHARE * self.cfg.deadline_ms)
         for name in names:  # after the ones built at once: the fallback order may change
             try:

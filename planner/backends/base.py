@@ -123,6 +123,10 @@ class Backend(ABC):
               shift_duals: bool) -> BackendResult:
         """Solve from the primal guess v_guess with parameters p within about budget_ms."""
 
+    def complete(self) -> None:  # noqa: B027 - optional hook
+        """Load what the constructor left for later (thread-safe; solve() calls it when it
+        needs something not loaded yet)."""
+
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget dual warm starts (after a fallback or a jump in the problem)."""
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import replace
 
@@ -43,6 +44,7 @@ INACTIVE_BOUND = 50.0
 FAST_TOL = 1e-8  # inequality violation accepted from the fast path
 FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
 FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
+EAGER_VARIANTS = 2  # slot variants loaded in the constructor (the others: see complete())
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 ACTIVE_LAM_TOL = 1e-6  # a multiplier above this (in size) marks its constraint active
 ACTIVE_GAP = 1e-6  # ... when its bound is met to this
@@ -161,15 +163,26 @@ def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Fun
 
 
 class _Variant:
-    """Linearisation, QP and rollout for one slot count (from the disk cache when it has
-    them; a miss builds them and stores them, with their compiled code, in finish_build)."""
+    """Linearisation, QP and rollout for one slot count, set up by load() (from the disk
+    cache when it has them; a miss builds them and stores them, with their compiled code,
+    in finish_build(), which also sets ready)."""
 
     def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
+        self.cfg = cfg
         self.problem = problem
+        self._cache = default_cache()
+        slots = problem.layout.m
+        self._key = self._cache.key("rti_variant", cfg.build_material() | {"slots": slots})
+        self.ready = False
+
+    def is_cached(self) -> bool:
+        return self._cache.path(self._key).exists()
+
+    def load(self) -> None:
+        """Load (or build) everything; then finish_build()."""
+        cfg, problem = self.cfg, self.problem
         lay = problem.layout
         n, m = lay.n, lay.m
-        self._cache = default_cache()
-        self._key = self._cache.key("rti_variant", cfg.build_material() | {"slots": m})
         self._compiling: tuple[codegen.Compilation, codegen.Compilation] | None = None
         self._store: Bundle | None = None
         cg = m <= cfg.rti_codegen_slots and codegen.compiler() is not None
@@ -309,6 +322,7 @@ class _Variant:
         if self._store is not None:
             self._cache.store(self._key, self._store)
             self._store = None
+        self.ready = True
 
 
 class SqpRtiHpipm(Backend):
@@ -322,8 +336,15 @@ class SqpRtiHpipm(Backend):
         for k in slot_variants(cfg.max_obstacles):
             sub = problem if k == cfg.max_obstacles else Problem(replace(cfg, max_obstacles=k))
             self.variants[k] = _Variant(cfg, sub)
-        for var in self.variants.values():
+        # Variants beyond the first two that the disk cache holds may load later (complete(),
+        # from a background thread); a solve that needs one first waits for it.
+        now = [v for i, v in enumerate(self.variants.values())
+               if i < EAGER_VARIANTS or not v.is_cached()]
+        for var in now:
+            var.load()
+        for var in now:
             var.finish_build()
+        self._complete_lock = threading.Lock()
         self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
         self._o_active = problem.o_obstacles + 4 * self.layout.n * self.layout.m
         self._p_ext = np.zeros(problem.n_p + 2)
@@ -339,6 +360,13 @@ class SqpRtiHpipm(Backend):
     def reset(self) -> None:
         self._last_variant = None
 
+    def complete(self) -> None:
+        with self._complete_lock, BUILD_LOCK:
+            for var in self.variants.values():
+                if not var.ready:
+                    var.load()
+                    var.finish_build()
+
     def _compact(self, p: np.ndarray) -> tuple[_Variant, np.ndarray]:
         """Pick the smallest variant holding every active slot; pack p for it."""
         flags = p[self._o_active:].tolist()
@@ -347,6 +375,8 @@ class SqpRtiHpipm(Backend):
         if hit is None:
             hit = self._gather[idx] = self._gather_index(idx)
         var, gather = hit
+        if not var.ready:
+            self.complete()
         if gather is None:
             return var, p
         self._p_ext[: len(p)] = p  # [p, 0, 1]

@@ -29,7 +29,9 @@ TOL = 1e-9
 
 @pytest.fixture(scope="module")
 def nmpc() -> Planner:
-    return Planner(CFG)
+    pl = Planner(CFG)
+    assert pl.wait_ready(120.0)  # no background loading while the timed solves run
+    return pl
 
 
 def obstacles(*tracks, clearance_m=0.45):

@@ -99,11 +99,15 @@ def test_corrupt_or_foreign_file_is_refused_and_rebuilt(tmp_path, damage):
 
 
 def test_payload_is_data_only(tmp_path):
-    """The signed payload is JSON of serialised Functions and base64 blobs (no pickle)."""
+    """The signed payload is a JSON header, serialised Functions and raw blobs (no pickle)."""
     DiskCache(tmp_path, VERSIONS).get_or_build("probe", {"n": 1}, Builder())
     raw = _bundle_file(tmp_path).read_bytes()[len(MAGIC) + 32:]
-    doc = json.loads(raw)
-    assert set(doc) == {"functions", "blobs"} and set(doc["functions"]) == {"f"}
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8: 8 + n])
+    (name, size), = header["functions"]
+    assert name == "f" and header["blobs"] == [["blob", len(b"\x00\x01payload")]]
+    assert raw.endswith(b"\x00\x01payload")
+    assert len(raw) == 8 + n + size + len(b"\x00\x01payload")
 
 
 def test_directory_of_another_mode_is_not_used(tmp_path):

@@ -20,7 +20,9 @@ TOL = 1e-9
 
 @pytest.fixture(scope="module")
 def planner() -> Planner:
-    return Planner(CFG)
+    pl = Planner(CFG)
+    assert pl.wait_ready(120.0)  # no background loading while the timed solves run
+    return pl
 
 
 def no_obstacles():
