@@ -31,6 +31,7 @@ import numpy as np
 from planner.config import PlannerConfig
 from planner.model import NU, NX, ModelParams, euler_np
 from planner.planner import Plan, Planner
+from planner.problem import InputLimits
 
 logger = logging.getLogger(__name__)
 
@@ -168,9 +169,7 @@ class ApfPlanner:
         self.cfg = cfg = config or PlannerConfig()
         self.apf = apf or ApfConfig()
         self.stats: Counter[str] = Counter()
-        self._u_min = np.asarray(cfg.u_min, dtype=float)
-        self._u_max = np.asarray(cfg.u_max, dtype=float)
-        self._dmax = np.array([np.inf, cfg.dphi_max_rad, cfg.dtheta_max_rad])
+        self.limits = InputLimits.from_config(cfg)
         c = self.apf
         self._kp = np.array([c.kp_xy_1_s2, c.kp_xy_1_s2, c.kp_z_1_s2])
         self._kd = np.array([c.kd_xy_1_s, c.kd_xy_1_s, c.kd_z_1_s])
@@ -258,8 +257,8 @@ class ApfPlanner:
         f[2] = max(f[2] + cfg.gravity_m_s2, _EPS)  # thrust only pushes up the body z axis
         phi_des = math.asin(min(max(-f[1] / math.sqrt(float(f @ f)), -1.0), 1.0))
         theta_des = math.atan2(f[0], f[2])
-        des = np.minimum(np.maximum([phi_des, theta_des], self._u_min[1:] * th[2:4]),
-                         self._u_max[1:] * th[2:4])  # the tilts the box can reach
+        des = np.minimum(np.maximum([phi_des, theta_des], self.limits.u_min[1:] * th[2:4]),
+                         self.limits.u_max[1:] * th[2:4])  # the tilts the box can reach
         att = x[6:8]
         # the vertical demand first: thrust along the body axis as it is tilted now
         thrust = f[2] / (math.cos(att[0]) * math.cos(att[1]))

@@ -28,7 +28,7 @@ import numpy as np
 from planner.backends import BACKEND_CLASSES, DEFAULT_BACKEND, Backend, BackendResult
 from planner.config import PlannerConfig
 from planner.model import NU, NX, ModelParams, euler_np
-from planner.problem import NW, NZ, Problem
+from planner.problem import NW, NZ, Problem, all_finite
 
 logger = logging.getLogger(__name__)
 
@@ -51,12 +51,6 @@ class Plan:
     max_clearance_violation_m: float
     max_rate_violation_rad: float
     backend: str
-
-
-def _finite(a: np.ndarray) -> bool:
-    """Every entry finite: a finite a.a proves it, else every entry is checked."""
-    f = a.ravel()
-    return math.isfinite(f.dot(f)) or bool(np.isfinite(f).all())
 
 
 def _as_array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -100,9 +94,7 @@ class Planner:
         self.backends = backends
         self.backend_name = backends[0].name
         self.stats: Counter[str] = Counter()
-        self._u_min = np.asarray(cfg.u_min, dtype=float)
-        self._u_max = np.asarray(cfg.u_max, dtype=float)
-        self._dmax = np.array([np.inf, cfg.dphi_max_rad, cfg.dtheta_max_rad])
+        self.limits = self.problem.limits
         self._v_prev: np.ndarray | None = None
         self._model: ModelParams | None = None
         self._warm_up(self.backends)
@@ -240,7 +232,7 @@ class Planner:
         u_prev = _as_array(u_prev, "u_prev", (NU,))
         x_ref = _as_array(x_ref, "x_ref", (NX,))
         for name, a in (("x", x), ("u_prev", u_prev), ("x_ref", x_ref)):
-            if not _finite(a):
+            if not all_finite(a):
                 raise ValueError(f"{name}: contains NaN or inf")
         obs = np.asarray(obs_pos_m, dtype=float)
         if obs.ndim != 3 or obs.shape[1:] != (n1, 3):
@@ -257,10 +249,10 @@ class Planner:
             raise ValueError("active: must be booleans (or 0/1)")
         act = act_raw.astype(bool)
         if True in act.tolist():
-            if not _finite(obs[act]):
+            if not all_finite(obs[act]):
                 raise ValueError("obs_pos_m: NaN or inf in an active slot")
             clr_act = clr[act, 1:]
-            if not _finite(clr_act):
+            if not all_finite(clr_act):
                 raise ValueError("clearance_m: NaN or inf in an active slot")
             if clr_act.min() < 0.0:
                 raise ValueError("clearance_m: negative clearance in an active slot")
@@ -278,7 +270,7 @@ class Planner:
         if speed > cfg.max_speed_m_s:
             self.stats["state_clipped"] += 1
             x[3:6] *= cfg.max_speed_m_s / speed
-        u_c = np.minimum(np.maximum(u_prev, self._u_min), self._u_max)
+        u_c = np.minimum(np.maximum(u_prev, self.limits.u_min), self.limits.u_max)
         if u_c.tolist() != u_prev.tolist():
             self.stats["u_prev_clipped"] += 1
         return x, u_c
@@ -288,7 +280,7 @@ class Planner:
         lay = self.layout
         blk = NZ + NW
         old = self._v_prev
-        if old is None or not _finite(old):
+        if old is None or not all_finite(old):
             z = np.tile(np.concatenate([x, u_prev]), (lay.n + 1, 1))
             w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (lay.n, 1))
             return lay.stack(z, w)
@@ -326,11 +318,7 @@ class Planner:
 
     def _guard(self, u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Project an input into the box and the rate window of u_prev (never NaN)."""
-        if not _finite(u):
-            u = np.where(np.isfinite(u), u, np.asarray(self.cfg.u_ref))
-        lo = np.maximum(self._u_min, u_prev - self._dmax)
-        hi = np.minimum(self._u_max, u_prev + self._dmax)
-        return np.minimum(np.maximum(u, lo), hi)
+        return self.limits.project(u, u_prev)
 
     def _plan(self, res: BackendResult, u0: np.ndarray, ok: bool, status: str,
               solve_ms: float, backend: str) -> Plan:

@@ -18,6 +18,7 @@ Constraint vector per stage: dynamics (11 rows) then rate (2 rows) then obstacle
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -33,6 +34,49 @@ logger = logging.getLogger(__name__)
 NZ = NX + NU  # augmented state
 NW = NU + 1  # input + slack
 DIST_EPS_M2 = 1e-8
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """Every entry finite: a finite a.a proves it, else every entry is checked."""
+    f = a.ravel()
+    return math.isfinite(f.dot(f)) or bool(np.isfinite(f).all())
+
+
+def sphere_distance(d: ca.SX) -> ca.SX:
+    """|d|, smoothed by DIST_EPS_M2 so that its gradient exists at d = 0 (all back-ends)."""
+    return ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+
+
+@dataclass(frozen=True, eq=False)
+class InputLimits:
+    """The input box of eq. 7 and the rate window of eq. 6 (thrust is not rate limited)."""
+
+    u_min: np.ndarray
+    u_max: np.ndarray
+    rate_limit: np.ndarray  # |u_k - u_{k-1}| <= rate_limit per component
+    u_ref: np.ndarray  # hover, what a non-finite input becomes
+
+    @classmethod
+    def from_config(cls, cfg: PlannerConfig) -> InputLimits:
+        return cls(np.asarray(cfg.u_min, dtype=float), np.asarray(cfg.u_max, dtype=float),
+                   np.array([np.inf, cfg.dphi_max_rad, cfg.dtheta_max_rad]),
+                   np.asarray(cfg.u_ref, dtype=float))
+
+    def project(self, u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """u moved into the box and the rate window of u_prev; a NaN or inf entry becomes
+        hover's. Never NaN."""
+        if not all_finite(u):
+            u = np.where(np.isfinite(u), u, self.u_ref)
+        lo = np.maximum(self.u_min, u_prev - self.rate_limit)
+        hi = np.minimum(self.u_max, u_prev + self.rate_limit)
+        return np.minimum(np.maximum(u, lo), hi)
+
+    def project_sym(self, u: ca.SX, u_prev: ca.SX) -> ca.SX:
+        """Casadi twin of project for finite u."""
+        lim = ca.DM(self.rate_limit)
+        lo = ca.fmax(ca.DM(self.u_min), u_prev - lim)
+        hi = ca.fmin(ca.DM(self.u_max), u_prev + lim)
+        return ca.fmin(ca.fmax(u, lo), hi)
 
 
 @dataclass(frozen=True)
@@ -141,6 +185,7 @@ class Problem:
         self.n_p = self.offsets.size
         self.equality = ([True] * NZ + [False] * self.layout.ng_stage) * n
         self._functions: dict[str, ca.Function] = {}
+        self.limits = InputLimits.from_config(cfg)
 
     def __getattr__(self, name: str):
         if name in _SYMBOLIC and "_symbolic_built" not in self.__dict__:
@@ -204,7 +249,7 @@ class Problem:
                     ci = self.c[k, 3 * i: 3 * i + 3].T
                     d = p_next - ci
                     self._obstacle_rows.append(len(g_parts))
-                    g_parts.append(ca.sqrt(ca.dot(d, d) + DIST_EPS_M2) + s)
+                    g_parts.append(sphere_distance(d) + s)
                     lbg_parts.append(ca.if_else(self.active[i] > 0.5, self.r[k, i], -inf))
                     ubg_parts.append(inf)
         ex = zs[n][:NX] - self.x_ref
@@ -254,7 +299,7 @@ class Problem:
                 vo = self.c[k1, 3 * i: 3 * i + 3].T - self.c[k0, 3 * i: 3 * i + 3].T
                 o_hat = vo / ca.sqrt(ca.dot(vo, vo) + 1e-12)
                 d = pb_next - ci
-                dist = ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+                dist = sphere_distance(d)
                 n_out = d / dist
                 d_perp = (d - ca.dot(d, o_hat) * o_hat) * wz + ca.DM([0.0, 0.0, 1e-4])
                 n_in = d_perp / ca.norm_2(d_perp)
@@ -299,8 +344,7 @@ class Problem:
             x = euler_ca(x, us[k], cfg=cfg, theta_model=self.theta)
             xs.append(x)
             for i in range(m):
-                d = x[0:3] - self.c[k, 3 * i: 3 * i + 3].T
-                dist = ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+                dist = sphere_distance(x[0:3] - self.c[k, 3 * i: 3 * i + 3].T)
                 viol = ca.fmax(viol, self.active[i] * (self.r[k, i] - dist))
         rate = ca.SX(0)
         up = self.u_prev

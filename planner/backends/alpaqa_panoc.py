@@ -50,7 +50,7 @@ from planner.backends.base import Backend, BackendResult, Buffered
 from planner.backends.base import shift_duals as shift_multipliers
 from planner.config import PlannerConfig
 from planner.model import NU, euler_ca
-from planner.problem import DIST_EPS_M2, Problem
+from planner.problem import Problem, sphere_distance
 
 logger = logging.getLogger(__name__)
 
@@ -133,14 +133,11 @@ def _compile(f: ca.Function, g: ca.Function, c_box: tuple[np.ndarray, np.ndarray
     return prob
 
 
-def _rate_project(u: ca.SX, u_prev: ca.SX, cfg: PlannerConfig) -> list[ca.SX]:
+def _rate_project(u: ca.SX, problem: Problem) -> list[ca.SX]:
     """Clip u_k into the box and the rate window of u_{k-1}, stage by stage."""
-    lo_box, hi_box = ca.DM(cfg.u_min), ca.DM(cfg.u_max)
-    dmax = ca.DM([1e9, cfg.dphi_max_rad, cfg.dtheta_max_rad])
-    out, prev = [], u_prev
-    for k in range(cfg.horizon_steps):
-        uk = u[NU * k: NU * (k + 1)]
-        uk = ca.fmin(ca.fmax(uk, ca.fmax(lo_box, prev - dmax)), ca.fmin(hi_box, prev + dmax))
+    out, prev = [], problem.u_prev
+    for k in range(problem.layout.n):
+        uk = problem.limits.project_sym(u[NU * k: NU * (k + 1)], prev)
         out.append(uk)
         prev = uk
     return out
@@ -192,8 +189,7 @@ class AlpaqaPanoc(Backend):
             rows.append(du[1:3])
             x = euler_ca(x, uk, cfg=cfg, theta_model=problem.theta)
             for i in range(m):
-                d = x[0:3] - problem.c[k, 3 * i: 3 * i + 3].T
-                dist = ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+                dist = sphere_distance(x[0:3] - problem.c[k, 3 * i: 3 * i + 3].T)
                 rows.append(problem.active[i] * (problem.r[k, i] - dist))
             up = uk
         ex = x - problem.x_ref
@@ -204,7 +200,7 @@ class AlpaqaPanoc(Backend):
         """(u, p) -> (v in the shared layout, raw rate violation) with clipped inputs."""
         cfg = self.cfg
         n, m = cfg.horizon_steps, cfg.max_obstacles
-        us = _rate_project(u, problem.u_prev, cfg)
+        us = _rate_project(u, problem)
         dmax = ca.DM([cfg.dphi_max_rad, cfg.dtheta_max_rad])
         raw = ca.SX(0)
         prev = problem.u_prev
@@ -218,8 +214,7 @@ class AlpaqaPanoc(Backend):
             x_next = euler_ca(x, us[k], cfg=cfg, theta_model=problem.theta)
             s = ca.SX(0)
             for i in range(m):
-                d = x_next[0:3] - problem.c[k, 3 * i: 3 * i + 3].T
-                dist = ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+                dist = sphere_distance(x_next[0:3] - problem.c[k, 3 * i: 3 * i + 3].T)
                 s = ca.fmax(s, problem.active[i] * (problem.r[k, i] - dist))
             parts += [x, up, us[k], s]
             x, up = x_next, us[k]

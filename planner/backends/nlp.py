@@ -15,6 +15,7 @@ import casadi as ca
 import numpy as np
 
 from planner.backends.base import Backend, BackendResult, Buffered
+from planner.backends.base import shift_duals as shift_multipliers
 from planner.cache import Bundle, default_cache
 from planner.config import PlannerConfig
 from planner.problem import Problem
@@ -91,12 +92,9 @@ class _NlpBackend(Backend):
 
     def _shift(self, lam: np.ndarray, x: bool) -> np.ndarray:
         lay = self.layout
-        block = lay.z_idx(1) if x else lay.n_con // lay.n
-        out = lam.copy()
-        tail = (lay.n_var - lay.z_idx(lay.n)) if x else 0
-        body = len(lam) - tail
-        out[: body - block] = lam[block:body]
-        return out
+        if x:
+            return shift_multipliers(lam, lay.z_idx(1), lay.n_var - lay.z_idx(lay.n))
+        return shift_multipliers(lam, lay.n_con // lay.n, 0)
 
 
 class FatropBackend(_NlpBackend):

@@ -34,7 +34,7 @@ from planner.backends.base import Backend, BackendResult, Buffered
 from planner.cache import BUILD_LOCK, Bundle, default_cache
 from planner.config import PlannerConfig
 from planner.model import NU, NX, euler_ca
-from planner.problem import NW, NZ, Problem
+from planner.problem import NW, NZ, Problem, all_finite
 
 logger = logging.getLogger(__name__)
 
@@ -49,11 +49,6 @@ HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 ACTIVE_LAM_TOL = 1e-6  # a multiplier above this (in size) marks its constraint active
 ACTIVE_GAP = 1e-6  # ... when its bound is met to this
 ACTIVE_UPDATES = 2  # corrections of a guessed active set before HPIPM takes over
-
-
-def _finite(a: np.ndarray) -> bool:
-    """Every entry finite: a finite a.a proves it, else every entry is checked."""
-    return math.isfinite(a.dot(a)) or bool(np.isfinite(a).all())
 
 
 def slot_variants(max_obstacles: int) -> tuple[int, ...]:
@@ -117,16 +112,11 @@ def _feedback_rollout(cfg: PlannerConfig, problem: Problem, gain: np.ndarray) ->
     lay = problem.layout
     v = problem.v
     k_dm = ca.DM(gain)
-    u_min, u_max = ca.DM(cfg.u_min), ca.DM(cfg.u_max)
-    dmax = ca.DM([1e9, cfg.dphi_max_rad, cfg.dtheta_max_rad])
     z = problem.zs[0]
     parts = []
     for k in range(lay.n):
         z_qp, w_qp = problem.zs[k], problem.ws[k]
-        up = z[NX:]
-        lo = ca.fmax(u_min, up - dmax)
-        hi = ca.fmin(u_max, up + dmax)
-        u = ca.fmin(ca.fmax(w_qp[:NU] + ca.mtimes(k_dm, z - z_qp), lo), hi)
+        u = problem.limits.project_sym(w_qp[:NU] + ca.mtimes(k_dm, z - z_qp), z[NX:])
         parts += [z, u, w_qp[NU]]
         z = ca.vertcat(euler_ca(z[:NX], u, cfg=cfg, theta_model=problem.theta), u)
     parts.append(z)
@@ -346,7 +336,7 @@ class SqpRtiHpipm(Backend):
             var.finish_build()
         self._complete_lock = threading.Lock()
         self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
-        self._o_active = problem.o_obstacles + 4 * self.layout.n * self.layout.m
+        self._o_active = problem.offsets.active
         self._p_ext = np.zeros(problem.n_p + 2)
         self._p_ext[-1] = 1.0
         self.qp_failures = 0
@@ -385,13 +375,13 @@ class SqpRtiHpipm(Backend):
     def _gather_index(self, idx: tuple[int, ...]) -> tuple[_Variant, np.ndarray | None]:
         """Index into [p, 0, 1] that builds the packed parameter vector of a variant."""
         n, m = self.layout.n, self.layout.m
-        o = self.problem.o_obstacles
+        off = self.problem.offsets
         k = next(s for s in self.variants if s >= len(idx))
         if k == m:
             return self.variants[k], None
-        zero, one = o + 4 * n * m + m, o + 4 * n * m + m + 1
-        c_old = o + np.arange(3 * n * m).reshape(3 * m, n)  # column-major (n, 3m)
-        r_old = o + 3 * n * m + np.arange(n * m).reshape(m, n)
+        zero, one = off.size, off.size + 1
+        c_old = off.c + np.arange(3 * n * m).reshape(3 * m, n)  # column-major (n, 3m)
+        r_old = off.r + np.arange(n * m).reshape(m, n)
         c_new = np.full((3 * k, n), zero)
         r_new = np.full((k, n), zero)
         a_new = np.full(k, zero)
@@ -399,7 +389,7 @@ class SqpRtiHpipm(Backend):
             c_new[3 * j: 3 * j + 3] = c_old[3 * i: 3 * i + 3]
             r_new[j] = r_old[i]
             a_new[j] = one
-        gather = np.concatenate([np.arange(o), c_new.ravel(), r_new.ravel(), a_new])
+        gather = np.concatenate([np.arange(off.c), c_new.ravel(), r_new.ravel(), a_new])
         return self.variants[k], gather
 
     def _iterate(self, var: _Variant, v: np.ndarray, p: np.ndarray, t0: float,
@@ -413,7 +403,7 @@ class SqpRtiHpipm(Backend):
                 dv, viol, res = var.solve_active_set()
             else:  # no inequality active
                 dv, viol, res = var.eq()
-            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and _finite(dv):
+            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and all_finite(dv):
                 self._fast_credit = FAST_RETRY
                 self.fast_solves += 1
                 return v + dv, True, "ok", 1
@@ -490,6 +480,6 @@ class SqpRtiHpipm(Backend):
                             iterations=iters, cost=float(cost[0]),
                             max_clearance_violation_m=max(float(viol[0]), 0.0),
                             max_rate_violation_rad=max(float(rate[0]), 0.0))
-        if not (_finite(res.v) and math.isfinite(res.cost)):
+        if not (all_finite(res.v) and math.isfinite(res.cost)):
             res.ok, res.reason = False, "nan"
         return res
