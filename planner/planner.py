@@ -64,7 +64,9 @@ def _as_array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
 
 
 class Planner:
-    """NMPC of Lindqvist et al. (2020); built, compiled and exercised once in __init__.
+    """NMPC of Lindqvist et al. (2020); built (or loaded from the disk cache) and
+    exercised in __init__, except the parts a background thread loads afterwards (slot
+    variants and fallbacks the cache holds; wait_ready() waits for them).
 
     backends: optional ready-made back-ends (sharing one Problem), tried in order; by
     default config.backend followed by config.fallback_backends.

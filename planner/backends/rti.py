@@ -12,9 +12,15 @@ rti_violation_tol_m. Plan.iterations counts HPIPM iterations (1 for the fast pat
 
 The QP is built for several slot counts (1, 2, 4, ... max_obstacles): active obstacles
 are packed into the smallest variant that holds them, so inactive slots cost nothing.
-Fast path: each iteration first solves the QP with its inequalities dropped (one sparse
-LDL solve of the KKT system); if that solution satisfies every bound and row it is the
-QP's solution and HPIPM is skipped. After a few misses the fast path rests for a while.
+Fast paths (backends/active_set.py): each iteration first solves the QP as one sparse
+LDL solve of a KKT system, with the inequalities dropped or, after a QP whose active set
+is known (HPIPM's multipliers, or the last fast solve, shifted one stage between solves),
+with that active set held as equalities; a solution that meets the KKT conditions is the
+QP's and HPIPM is skipped. After a few misses the fast path rests for a while.
+Variants past the first EAGER_VARIANTS that the disk cache holds are loaded by complete()
+(the planner calls it from a background thread; a solve that needs one calls it first).
+The fast paths cannot hold a slack above zero; such QPs (often the first after an
+obstacle appears) go to HPIPM.
 """
 
 from __future__ import annotations
