@@ -15,8 +15,9 @@ rest ("steady"), and both are in the full distribution.
 for the real-time iteration, NLP iterations for fatrop and ipopt); "sqp_iterations" of
 the first solves counts linearisations of the real-time iteration.
 "build" times Planner construction in child processes: cold with an empty cache
-directory, then warm (a second process on the same directory); "ready_s" includes the
-fallbacks built in the background. "load" is os.getloadavg() before and after the run.
+directory, then warm (a second process on the same directory), wall and CPU time (the
+CPU time is what a loaded machine changes least). "load" is os.getloadavg() before and
+after the run.
 "targets" checks the default back-end against the issue's targets.
 """
 
@@ -71,13 +72,13 @@ t0 = time.perf_counter()
 from planner import Planner, PlannerConfig
 from planner.cache import default_cache
 t1 = time.perf_counter()
+c1 = time.process_time()
 pl = Planner(PlannerConfig())
 t2 = time.perf_counter()
-pl.wait_ready()
-t3 = time.perf_counter()
 c = default_cache()
 print(json.dumps({"import_s": round(t1 - t0, 3), "build_s": round(t2 - t1, 3),
-                  "ready_s": round(t3 - t1, 3), "cache_hits": c.hits, "cache_misses": c.misses}))
+                  "build_cpu_s": round(time.process_time() - c1, 3),
+                  "cache_hits": c.hits, "cache_misses": c.misses}))
 """
 
 

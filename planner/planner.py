@@ -9,9 +9,8 @@ Any status may end in "+u0_projected" when the final guard had to move u0 into t
 box or the rate window of u_prev. Only "ok" has plan.ok == True.
 A fallback back-end runs only while half the deadline is left and is built with that half
 as its own time cap, so a failing step returns within about one deadline. Fallbacks that
-the disk cache (planner.cache) holds are loaded in a background thread once the primary
-is ready (about 0.1 s); a primary failure before then waits for them only while a
-fallback would still have its half of the deadline. Others are built at once.
+the disk cache (planner.cache) holds are loaded in a thread while the primary is loaded
+and exercised; __init__ returns when both are done.
 """
 
 from __future__ import annotations
@@ -65,8 +64,7 @@ def _as_array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
 
 class Planner:
     """NMPC of Lindqvist et al. (2020); built (or loaded from the disk cache) and
-    exercised in __init__, except the parts a background thread loads afterwards (slot
-    variants and fallbacks the cache holds; wait_ready() waits for them).
+    exercised in __init__.
 
     backends: optional ready-made back-ends (sharing one Problem), tried in order; by
     default config.backend followed by config.fallback_backends.
@@ -99,12 +97,18 @@ class Planner:
         self.limits = self.problem.limits
         self._v_prev: np.ndarray | None = None
         self._model: ModelParams | None = None
-        self._warm_up(self.backends)
-        self.stats.clear()
-        # fallbacks are built (from the disk cache, or anew) while the primary already plans
-        self._loader = threading.Thread(target=self._load_rest, args=(pending,),
-                                        name="planner-loader", daemon=True)
+        # fallbacks the cache holds load in a thread (deserialising leaves the interpreter
+        # free) while the primary completes and is exercised here
+        self._loader = threading.Thread(target=self._load_fallbacks, args=(pending,),
+                                        name="planner-fallbacks", daemon=True)
         self._loader.start()
+        for be in self.backends[:1]:
+            be.complete()
+        self._warm_up(self.backends[:1])
+        # Nothing runs in the background once __init__ returns: a caller that measures solve
+        # times (delay compensation) would otherwise fly the first time differently.
+        self._loader.join()
+        self.stats.clear()
 
     # ------------------------------------------------------------------ public
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
@@ -135,7 +139,7 @@ class Planner:
         used = self.backends[0].name
         reason = ""
         iterate: np.ndarray | None = None  # primary's unfinished iterate, to warm start from
-        for i, be in enumerate(self._backends_for(t0, deadline)):
+        for i, be in enumerate(self.backends):
             left = deadline - (time.perf_counter() - t0) * 1e3
             if i > 0 and left < FALLBACK_SHARE * deadline:
                 break
@@ -174,11 +178,6 @@ class Planner:
         solve_ms = (time.perf_counter() - t0) * 1e3
         return self._plan(res, u0_safe, ok, status, solve_ms, used)
 
-    def wait_ready(self, timeout_s: float | None = None) -> bool:
-        """Wait until everything is loaded, fallbacks included; True when it is."""
-        self._loader.join(timeout_s)
-        return not self._loader.is_alive()
-
     def reset(self) -> None:
         """Forget the warm start (e.g. after the companion re-engages)."""
         self._v_prev = None
@@ -186,23 +185,9 @@ class Planner:
             be.reset()
 
     # ----------------------------------------------------------------- helpers
-    def _backends_for(self, t0: float, deadline_ms: float):
-        """The primary, then the fallbacks (waiting for them while time for one is left)."""
-        yield self.backends[0]
-        if self._loader.is_alive():
-            left = deadline_ms - (time.perf_counter() - t0) * 1e3
-            self._loader.join(max(left - FALLBACK_SHARE * deadline_ms, 0.0) / 1e3)
-        yield from list(self.backends[1:])
-
-    def _load_rest(self, names: list[str]) -> None:
-        """What the back-ends left for later, then the fallbacks (built, exercised and
-        appended, each capped to FALLBACK_SHARE of the deadline); runs in a thread, the
-        list append is atomic."""
-        for be in list(self.backends):
-            try:
-                be.complete()
-            except Exception:  # solve() completes it itself when it needs it
-                logger.exception("back-end %s not completed in the background", be.name)
+    def _load_fallbacks(self, names: list[str]) -> None:
+        """Build, exercise and append the fallbacks, each capped to FALLBACK_SHARE of the
+        deadline (runs in a thread; the list append is atomic)."""
         half = replace(self.cfg, deadline_ms=FALLBACK_SHARE * self.cfg.deadline_ms)
         for name in names:  # after the ones built at once: the fallback order may change
             try:

@@ -18,7 +18,7 @@ is known (HPIPM's multipliers, or the last fast solve, shifted one stage between
 with that active set held as equalities; a solution that meets the KKT conditions is the
 QP's and HPIPM is skipped. After a few misses the fast path rests for a while.
 Variants past the first EAGER_VARIANTS that the disk cache holds are loaded by complete()
-(the planner calls it from a background thread; a solve that needs one calls it first).
+(the planner calls it before its first solve; a solve that needs one calls it first).
 The fast paths cannot hold a slack above zero; such QPs (often the first after an
 obstacle appears) go to HPIPM.
 """
@@ -354,7 +354,13 @@ class SqpRtiHpipm(Backend):
         self._last_variant: _Variant | None = None
 
     def reset(self) -> None:
+        """Back to the state after construction: no active set, the fast path's credit full
+        (a planner shared between flights flies each one the same)."""
         self._last_variant = None
+        self._fast_credit = self._fast_wait = FAST_RETRY
+        for var in self.variants.values():
+            if var.ready:
+                var.clear_guess()
 
     def complete(self) -> None:
         with self._complete_lock, BUILD_LOCK:

@@ -17,7 +17,6 @@ CFG = replace(PlannerConfig(), fallback_backends=(), deadline_ms=1e4)  # load-in
 @pytest.fixture(scope="module")
 def planner() -> Planner:
     pl = Planner(CFG)
-    assert pl.wait_ready(120.0)
     return pl
 
 

@@ -161,7 +161,6 @@ _START = textwrap.dedent("""
     from planner.cache import default_cache
     cfg = PlannerConfig(horizon_steps=10, max_obstacles=2, fallback_backends=("ipopt",))
     pl = Planner(cfg)
-    assert pl.wait_ready(60.0)
     n = cfg.horizon_steps
     x = np.array([0.2, -0.1, 0.9, 0.0, 0.1, 0.0, 0.0, 0.0])
     ref = np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0])

@@ -21,7 +21,6 @@ TOL = 1e-9
 @pytest.fixture(scope="module")
 def planner() -> Planner:
     pl = Planner(CFG)
-    assert pl.wait_ready(120.0)  # no background loading while the timed solves run
     return pl
 
 
