@@ -8,13 +8,16 @@ Plan.status values:
 Any status may end in "+u0_projected" when the final guard had to move u0 into the input
 box or the rate window of u_prev. Only "ok" has plan.ok == True.
 A fallback back-end runs only while half the deadline is left and is built with that half
-as its own time cap, so a failing step returns within about one deadline.
+as its own time cap, so a failing step returns within about one deadline. Fallbacks that
+the disk cache (planner.cache) holds are loaded in a thread while the primary is loaded
+and exercised; __init__ returns when both are done.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, replace
@@ -24,7 +27,7 @@ import numpy as np
 from planner.backends import BACKEND_CLASSES, DEFAULT_BACKEND, Backend, BackendResult
 from planner.config import PlannerConfig
 from planner.model import NU, NX, ModelParams, euler_np
-from planner.problem import NW, NZ, Problem
+from planner.problem import NW, NZ, Problem, all_finite
 
 logger = logging.getLogger(__name__)
 
@@ -49,12 +52,6 @@ class Plan:
     backend: str
 
 
-def _finite(a: np.ndarray) -> bool:
-    """Every entry finite: a finite a.a proves it, else every entry is checked."""
-    f = a.ravel()
-    return math.isfinite(f.dot(f)) or bool(np.isfinite(f).all())
-
-
 def _as_array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=float)
@@ -66,7 +63,8 @@ def _as_array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
 
 
 class Planner:
-    """NMPC of Lindqvist et al. (2020); built, compiled and exercised once in __init__.
+    """NMPC of Lindqvist et al. (2020); built (or loaded from the disk cache) and
+    exercised in __init__.
 
     backends: optional ready-made back-ends (sharing one Problem), tried in order; by
     default config.backend followed by config.fallback_backends.
@@ -77,6 +75,7 @@ class Planner:
         self.cfg = cfg = config or PlannerConfig()
         self.problem = backends[0].problem if backends else Problem(cfg)
         self.layout = self.problem.layout
+        pending: list[str] = []
         if backends is None:
             primary = DEFAULT_BACKEND if cfg.backend == "auto" else cfg.backend
             names = [primary] + [b for b in cfg.fallback_backends if b != primary]
@@ -84,21 +83,32 @@ class Planner:
                 if b not in BACKEND_CLASSES:
                     raise ValueError(f"backend: {b!r} is not installed (alpaqa_panoc needs the "
                                      "optional extra: pip install 'dynobs-nmpc[alpaqa]')")
-            # a fallback only runs with half the deadline left and is capped to that half
+            # fallbacks the disk cache holds are loaded in the background (deserialising
+            # leaves the interpreter free); building one anew would hold it, so it is done now
             half = replace(cfg, deadline_ms=FALLBACK_SHARE * cfg.deadline_ms)
+            pending = [b for b in names[1:] if BACKEND_CLASSES[b].is_cached(half)]
             backends = [BACKEND_CLASSES[b](cfg if i == 0 else half, self.problem)
-                        for i, b in enumerate(names)]
+                        for i, b in enumerate(names) if i == 0 or b not in pending]
         if not backends:
             raise ValueError("backends: need at least one back-end")
         self.backends = backends
         self.backend_name = backends[0].name
         self.stats: Counter[str] = Counter()
-        self._u_min = np.asarray(cfg.u_min, dtype=float)
-        self._u_max = np.asarray(cfg.u_max, dtype=float)
-        self._dmax = np.array([np.inf, cfg.dphi_max_rad, cfg.dtheta_max_rad])
+        self.limits = self.problem.limits
         self._v_prev: np.ndarray | None = None
         self._model: ModelParams | None = None
-        self._warm_up()
+        # fallbacks the cache holds load in a thread (deserialising leaves the interpreter
+        # free) while the primary completes and is exercised here
+        self._loader = threading.Thread(target=self._load_fallbacks, args=(pending,),
+                                        name="planner-fallbacks", daemon=True)
+        self._loader.start()
+        for be in self.backends[:1]:
+            be.complete()
+        self._warm_up(self.backends[:1])
+        # Nothing runs in the background once __init__ returns: a caller that measures solve
+        # times (delay compensation) would otherwise fly the first time differently.
+        self._loader.join()
+        self.stats.clear()
 
     # ------------------------------------------------------------------ public
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
@@ -175,6 +185,19 @@ class Planner:
             be.reset()
 
     # ----------------------------------------------------------------- helpers
+    def _load_fallbacks(self, names: list[str]) -> None:
+        """Build, exercise and append the fallbacks, each capped to FALLBACK_SHARE of the
+        deadline (runs in a thread; the list append is atomic)."""
+        half = replace(self.cfg, deadline_ms=FALLBACK_SHARE * self.cfg.deadline_ms)
+        for name in names:  # after the ones built at once: the fallback order may change
+            try:
+                be = BACKEND_CLASSES[name](half, self.problem)
+                self._warm_up([be])
+            except Exception:  # the primary plans on; a missing fallback shifts the plan
+                logger.exception("fallback back-end %s not built", name)
+                continue
+            self.backends.append(be)
+
     def _run(self, be: Backend, guess: np.ndarray, p: np.ndarray, left_ms: float
              ) -> BackendResult:
         try:
@@ -196,7 +219,7 @@ class Planner:
         u_prev = _as_array(u_prev, "u_prev", (NU,))
         x_ref = _as_array(x_ref, "x_ref", (NX,))
         for name, a in (("x", x), ("u_prev", u_prev), ("x_ref", x_ref)):
-            if not _finite(a):
+            if not all_finite(a):
                 raise ValueError(f"{name}: contains NaN or inf")
         obs = np.asarray(obs_pos_m, dtype=float)
         if obs.ndim != 3 or obs.shape[1:] != (n1, 3):
@@ -213,10 +236,10 @@ class Planner:
             raise ValueError("active: must be booleans (or 0/1)")
         act = act_raw.astype(bool)
         if True in act.tolist():
-            if not _finite(obs[act]):
+            if not all_finite(obs[act]):
                 raise ValueError("obs_pos_m: NaN or inf in an active slot")
             clr_act = clr[act, 1:]
-            if not _finite(clr_act):
+            if not all_finite(clr_act):
                 raise ValueError("clearance_m: NaN or inf in an active slot")
             if clr_act.min() < 0.0:
                 raise ValueError("clearance_m: negative clearance in an active slot")
@@ -234,7 +257,7 @@ class Planner:
         if speed > cfg.max_speed_m_s:
             self.stats["state_clipped"] += 1
             x[3:6] *= cfg.max_speed_m_s / speed
-        u_c = np.minimum(np.maximum(u_prev, self._u_min), self._u_max)
+        u_c = np.minimum(np.maximum(u_prev, self.limits.u_min), self.limits.u_max)
         if u_c.tolist() != u_prev.tolist():
             self.stats["u_prev_clipped"] += 1
         return x, u_c
@@ -244,7 +267,7 @@ class Planner:
         lay = self.layout
         blk = NZ + NW
         old = self._v_prev
-        if old is None or not _finite(old):
+        if old is None or not all_finite(old):
             z = np.tile(np.concatenate([x, u_prev]), (lay.n + 1, 1))
             w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (lay.n, 1))
             return lay.stack(z, w)
@@ -282,11 +305,7 @@ class Planner:
 
     def _guard(self, u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Project an input into the box and the rate window of u_prev (never NaN)."""
-        if not _finite(u):
-            u = np.where(np.isfinite(u), u, np.asarray(self.cfg.u_ref))
-        lo = np.maximum(self._u_min, u_prev - self._dmax)
-        hi = np.minimum(self._u_max, u_prev + self._dmax)
-        return np.minimum(np.maximum(u, lo), hi)
+        return self.limits.project(u, u_prev)
 
     def _plan(self, res: BackendResult, u0: np.ndarray, ok: bool, status: str,
               solve_ms: float, backend: str) -> Plan:
@@ -301,9 +320,9 @@ class Planner:
                     max_rate_violation_rad=float(res.max_rate_violation_rad),
                     backend=backend)
 
-    def _warm_up(self) -> None:
-        """First solves at start-up (hover, then an obstacle), on every back-end."""
-        cfg = self.cfg
+    def _warm_up(self, backends: list[Backend]) -> None:
+        """First solves (hover, then an obstacle) on each back-end, from hover guesses."""
+        cfg, lay = self.cfg, self.layout
         n1 = cfg.horizon_steps + 1
         x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
         u = np.asarray(cfg.u_ref, dtype=float)
@@ -314,11 +333,15 @@ class Planner:
         p_free = self.problem.pack(x, u, x, *self.problem.pack_obstacles(obs, clr, act))
         act[0] = True
         p_obs = self.problem.pack(x, u, x, *self.problem.pack_obstacles(obs, clr, act))
-        for be in self.backends:
+        guess = lay.stack(np.tile(np.concatenate([x, u]), (lay.n + 1, 1)),
+                          np.tile(np.concatenate([u, [0.0]]), (lay.n, 1)))
+        for be in backends:
             for p in (p_free, p_obs):
-                r = self._run(be, self._guess(x, u), p, 1e3)
+                try:
+                    r = be.solve(guess.copy(), p, 1e3, shift_duals=False)
+                except Exception:
+                    logger.exception("warm-up solve of %s raised", be.name)
+                    continue
                 if not r.ok:
                     logger.warning("warm-up solve of %s: %s", be.name, r.reason)
             be.reset()
-        self._v_prev = None
-        self.stats.clear()

@@ -18,11 +18,14 @@ Constraint vector per stage: dynamics (11 rows) then rate (2 rows) then obstacle
 from __future__ import annotations
 
 import logging
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
+from planner.cache import BUILD_LOCK, Bundle, default_cache
 from planner.config import PlannerConfig
 from planner.model import NTHETA, NU, NX, ModelParams, euler_ca
 
@@ -31,6 +34,49 @@ logger = logging.getLogger(__name__)
 NZ = NX + NU  # augmented state
 NW = NU + 1  # input + slack
 DIST_EPS_M2 = 1e-8
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """Every entry finite: a finite a.a proves it, else every entry is checked."""
+    f = a.ravel()
+    return math.isfinite(f.dot(f)) or bool(np.isfinite(f).all())
+
+
+def sphere_distance(d: ca.SX) -> ca.SX:
+    """|d|, smoothed by DIST_EPS_M2 so that its gradient exists at d = 0 (all back-ends)."""
+    return ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+
+
+@dataclass(frozen=True, eq=False)
+class InputLimits:
+    """The input box of eq. 7 and the rate window of eq. 6 (thrust is not rate limited)."""
+
+    u_min: np.ndarray
+    u_max: np.ndarray
+    rate_limit: np.ndarray  # |u_k - u_{k-1}| <= rate_limit per component
+    u_ref: np.ndarray  # hover, what a non-finite input becomes
+
+    @classmethod
+    def from_config(cls, cfg: PlannerConfig) -> InputLimits:
+        return cls(np.asarray(cfg.u_min, dtype=float), np.asarray(cfg.u_max, dtype=float),
+                   np.array([np.inf, cfg.dphi_max_rad, cfg.dtheta_max_rad]),
+                   np.asarray(cfg.u_ref, dtype=float))
+
+    def project(self, u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """u moved into the box and the rate window of u_prev; a NaN or inf entry becomes
+        hover's. Never NaN."""
+        if not all_finite(u):
+            u = np.where(np.isfinite(u), u, self.u_ref)
+        lo = np.maximum(self.u_min, u_prev - self.rate_limit)
+        hi = np.minimum(self.u_max, u_prev + self.rate_limit)
+        return np.minimum(np.maximum(u, lo), hi)
+
+    def project_sym(self, u: ca.SX, u_prev: ca.SX) -> ca.SX:
+        """Casadi twin of project for finite u."""
+        lim = ca.DM(self.rate_limit)
+        lo = ca.fmax(ca.DM(self.u_min), u_prev - lim)
+        hi = ca.fmin(ca.DM(self.u_max), u_prev + lim)
+        return ca.fmin(ca.fmax(u, lo), hi)
 
 
 @dataclass(frozen=True)
@@ -71,39 +117,101 @@ class Layout:
         return np.concatenate([body.ravel(), z[-1]])
 
 
+@dataclass(frozen=True)
+class ParamOffsets:
+    """Where each block of the parameter vector p starts (c and r column-major, casadi)."""
+
+    n: int  # horizon
+    m: int  # obstacle slots
+
+    x0: int = 0
+
+    @property
+    def u_prev(self) -> int:
+        return NX
+
+    @property
+    def x_ref(self) -> int:
+        return NX + NU
+
+    @property
+    def theta(self) -> int:
+        return 2 * NX + NU
+
+    @property
+    def c(self) -> int:
+        """Obstacle centres c[N, 3M]."""
+        return 2 * NX + NU + NTHETA
+
+    @property
+    def r(self) -> int:
+        """Clearances r[N, M]."""
+        return self.c + 3 * self.n * self.m
+
+    @property
+    def active(self) -> int:
+        """Active flags [M]."""
+        return self.r + self.n * self.m
+
+    @property
+    def size(self) -> int:
+        return self.active + self.m
+
+
+# Built on first use (a Problem whose Functions come from the disk cache never builds them).
+_SYMBOLIC = frozenset({"v", "p", "x0", "u_prev", "x_ref", "theta", "c", "r", "active", "zs",
+                       "ws", "cost", "g", "lbg", "ubg", "lbx", "ubx", "_g_parts",
+                       "_obstacle_rows"})
+
+
 class Problem:
     """Symbolic NMPC: cost, constraints and their bounds as functions of runtime parameters.
 
     Parameters (all numeric at solve time): x0[8], u_prev[3], x_ref[8], the model
     parameters theta[7] (ModelParams.as_vector order, so identified values need no rebuild),
     centres c[N, 3M] and clearances r[N, M] for prediction steps j = 1..N, active[M] in {0, 1}.
-    ``o_obstacles`` is the offset of c in p; r and active follow it.
+    ``offsets`` names where each block starts. The symbolic expressions (v, p, cost, g, ...)
+    are built on first access; evaluate_function() and bounds_function() come from the
+    disk cache (planner.cache) when it holds them.
     """
 
     def __init__(self, cfg: PlannerConfig) -> None:
         self.cfg = cfg
         n, m = cfg.horizon_steps, cfg.max_obstacles
         self.layout = Layout(n, m)
-        lay = self.layout
+        self.offsets = ParamOffsets(n, m)
         self._theta_default = ModelParams.from_config(cfg).as_vector()
+        self.o_obstacles = self.offsets.c
+        self.n_p = self.offsets.size
+        self.equality = ([True] * NZ + [False] * self.layout.ng_stage) * n
+        self._functions: dict[str, ca.Function] = {}
+        self.limits = InputLimits.from_config(cfg)
+
+    def __getattr__(self, name: str):
+        if name in _SYMBOLIC and "_symbolic_built" not in self.__dict__:
+            self._build_symbolic()
+            return self.__dict__[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def _build_symbolic(self) -> None:
+        with BUILD_LOCK:
+            if "_symbolic_built" not in self.__dict__:
+                self._build_symbolic_locked()
+                self.__dict__["_symbolic_built"] = True
+
+    def _build_symbolic_locked(self) -> None:
+        cfg = self.cfg
+        n, m = cfg.horizon_steps, cfg.max_obstacles
+        lay, off = self.layout, self.offsets
         self.v = ca.SX.sym("v", lay.n_var)
-        self.o_obstacles = 2 * NX + NU + NTHETA
-        self.n_p = self.o_obstacles + n * 4 * m + m
         self.p = ca.SX.sym("p", self.n_p)
-        o = 0
-        self.x0 = self.p[o: o + NX]
-        o += NX
-        self.u_prev = self.p[o: o + NU]
-        o += NU
-        self.x_ref = self.p[o: o + NX]
-        o += NX
-        self.theta = self.p[o: o + NTHETA]
-        o += NTHETA
-        self.c = ca.reshape(self.p[o: o + n * 3 * m], n, 3 * m)
-        o += n * 3 * m
-        self.r = ca.reshape(self.p[o: o + n * m], n, m)
-        o += n * m
-        self.active = self.p[o: o + m]
+        self.x0 = self.p[off.x0: off.x0 + NX]
+        self.u_prev = self.p[off.u_prev: off.u_prev + NU]
+        self.x_ref = self.p[off.x_ref: off.x_ref + NX]
+        self.theta = self.p[off.theta: off.theta + NTHETA]
+        self.c = ca.reshape(self.p[off.c: off.r], n, 3 * m)
+        self.r = ca.reshape(self.p[off.r: off.active], n, m)
+        self.active = self.p[off.active: off.size]
 
         qx = ca.diag(ca.DM(cfg.q_x))
         qu = ca.diag(ca.DM(cfg.q_u))
@@ -141,7 +249,7 @@ class Problem:
                     ci = self.c[k, 3 * i: 3 * i + 3].T
                     d = p_next - ci
                     self._obstacle_rows.append(len(g_parts))
-                    g_parts.append(ca.sqrt(ca.dot(d, d) + DIST_EPS_M2) + s)
+                    g_parts.append(sphere_distance(d) + s)
                     lbg_parts.append(ca.if_else(self.active[i] > 0.5, self.r[k, i], -inf))
                     ubg_parts.append(inf)
         ex = zs[n][:NX] - self.x_ref
@@ -150,7 +258,6 @@ class Problem:
         self._g_parts = g_parts
         self.g = ca.vertcat(*g_parts)
         self.lbg = ca.vertcat(*lbg_parts)
-        self.equality = ([True] * NZ + [False] * lay.ng_stage) * n
         self.ubg = ca.vertcat(*ubg_parts)
 
         # variable bounds: z_0 = [x0, u_prev]; u_k in the box; s_k >= 0; other states free
@@ -192,7 +299,7 @@ class Problem:
                 vo = self.c[k1, 3 * i: 3 * i + 3].T - self.c[k0, 3 * i: 3 * i + 3].T
                 o_hat = vo / ca.sqrt(ca.dot(vo, vo) + 1e-12)
                 d = pb_next - ci
-                dist = ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+                dist = sphere_distance(d)
                 n_out = d / dist
                 d_perp = (d - ca.dot(d, o_hat) * o_hat) * wz + ca.DM([0.0, 0.0, 1e-4])
                 n_in = d_perp / ca.norm_2(d_perp)
@@ -201,10 +308,18 @@ class Problem:
                 row += 1
         return ca.vertcat(*parts)
 
+    def _cached(self, name: str, build: Callable[[], ca.Function]) -> ca.Function:
+        f = self._functions.get(name)
+        if f is None:
+            with BUILD_LOCK:
+                f = self._functions[name] = default_cache().get_or_build(
+                    f"problem_{name}", self.cfg.build_material(), lambda: Bundle({name: build()})
+                ).functions[name]
+        return f
+
     def bounds_function(self) -> ca.Function:
         """(p) -> (lbx, ubx, lbg, ubg)."""
-        return ca.Function("bounds", [self.p], [self.lbx, self.ubx, self.lbg, self.ubg],
-                           ["p"], ["lbx", "ubx", "lbg", "ubg"])
+        return self._cached("bounds", self._bounds_function)
 
     def evaluate_function(self) -> ca.Function:
         """(v, p) -> (u_traj[N*3], x_roll[(N+1)*8], clearance violation, rate violation, cost).
@@ -212,6 +327,13 @@ class Problem:
         x_roll is the forward-Euler rollout of the plan's inputs from x0 (what the plan
         really predicts); violations are measured on it against the exact spheres.
         """
+        return self._cached("evaluate", self._evaluate_function)
+
+    def _bounds_function(self) -> ca.Function:
+        return ca.Function("bounds", [self.p], [self.lbx, self.ubx, self.lbg, self.ubg],
+                           ["p"], ["lbx", "ubx", "lbg", "ubg"])
+
+    def _evaluate_function(self) -> ca.Function:
         cfg, lay = self.cfg, self.layout
         n, m = lay.n, lay.m
         us = [self.ws[k][:NU] for k in range(n)]
@@ -222,8 +344,7 @@ class Problem:
             x = euler_ca(x, us[k], cfg=cfg, theta_model=self.theta)
             xs.append(x)
             for i in range(m):
-                d = x[0:3] - self.c[k, 3 * i: 3 * i + 3].T
-                dist = ca.sqrt(ca.dot(d, d) + DIST_EPS_M2)
+                dist = sphere_distance(x[0:3] - self.c[k, 3 * i: 3 * i + 3].T)
                 viol = ca.fmax(viol, self.active[i] * (self.r[k, i] - dist))
         rate = ca.SX(0)
         up = self.u_prev

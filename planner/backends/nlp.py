@@ -15,6 +15,8 @@ import casadi as ca
 import numpy as np
 
 from planner.backends.base import Backend, BackendResult, Buffered
+from planner.backends.base import shift_duals as shift_multipliers
+from planner.cache import Bundle, default_cache
 from planner.config import PlannerConfig
 from planner.problem import Problem
 
@@ -28,11 +30,25 @@ class _NlpBackend(Backend):
 
     def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
         super().__init__(cfg, problem)
-        nlp = {"x": problem.v, "p": problem.p, "f": problem.cost, "g": problem.g}
-        self._solver = ca.nlpsol(f"{self.name}_nlp", self.plugin, nlp, self._options())
+        self._solver = default_cache().get_or_build(
+            *self._cache_id(cfg), lambda: Bundle({"solver": self._build()})).functions["solver"]
         self._bounds = Buffered(problem.bounds_function())
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
+
+    @classmethod
+    def _cache_id(cls, cfg: PlannerConfig) -> tuple[str, dict]:
+        return f"nlp_{cls.name}", cfg.build_material("deadline_ms")
+
+    @classmethod
+    def is_cached(cls, cfg: PlannerConfig) -> bool:
+        cache = default_cache()
+        return cache.path(cache.key(*cls._cache_id(cfg))).exists()
+
+    def _build(self) -> ca.Function:
+        pb = self.problem
+        nlp = {"x": pb.v, "p": pb.p, "f": pb.cost, "g": pb.g}
+        return ca.nlpsol(f"{self.name}_nlp", self.plugin, nlp, self._options())
 
     @abstractmethod
     def _options(self) -> dict:
@@ -76,12 +92,9 @@ class _NlpBackend(Backend):
 
     def _shift(self, lam: np.ndarray, x: bool) -> np.ndarray:
         lay = self.layout
-        block = lay.z_idx(1) if x else lay.n_con // lay.n
-        out = lam.copy()
-        tail = (lay.n_var - lay.z_idx(lay.n)) if x else 0
-        body = len(lam) - tail
-        out[: body - block] = lam[block:body]
-        return out
+        if x:
+            return shift_multipliers(lam, lay.z_idx(1), lay.n_var - lay.z_idx(lay.n))
+        return shift_multipliers(lam, lay.n_con // lay.n, 0)
 
 
 class FatropBackend(_NlpBackend):

@@ -12,15 +12,22 @@ rti_violation_tol_m. Plan.iterations counts HPIPM iterations (1 for the fast pat
 
 The QP is built for several slot counts (1, 2, 4, ... max_obstacles): active obstacles
 are packed into the smallest variant that holds them, so inactive slots cost nothing.
-Fast path: each iteration first solves the QP with its inequalities dropped (one sparse
-LDL solve of the KKT system); if that solution satisfies every bound and row it is the
-QP's solution and HPIPM is skipped. After a few misses the fast path rests for a while.
+Fast paths (backends/active_set.py): each iteration first solves the QP as one sparse
+LDL solve of a KKT system, with the inequalities dropped or, after a QP whose active set
+is known (HPIPM's multipliers, or the last fast solve, shifted one stage between solves),
+with that active set held as equalities; a solution that meets the KKT conditions is the
+QP's and HPIPM is skipped. After a few misses the fast path rests for a while.
+Variants past the first EAGER_VARIANTS that the disk cache holds are loaded by complete()
+(the planner calls it before its first solve; a solve that needs one calls it first).
+The fast paths cannot hold a slack above zero; such QPs (often the first after an
+obstacle appears) go to HPIPM.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import replace
 
@@ -28,10 +35,12 @@ import casadi as ca
 import numpy as np
 
 from planner.backends import codegen
+from planner.backends.active_set import active_set_qp, equality_qp, ineq_rows, input_vars
 from planner.backends.base import Backend, BackendResult, Buffered
+from planner.cache import BUILD_LOCK, Bundle, default_cache
 from planner.config import PlannerConfig
 from planner.model import NU, NX, euler_ca
-from planner.problem import NW, NZ, Problem
+from planner.problem import NW, NZ, Problem, all_finite
 
 logger = logging.getLogger(__name__)
 
@@ -41,12 +50,11 @@ INACTIVE_BOUND = 50.0
 FAST_TOL = 1e-8  # inequality violation accepted from the fast path
 FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
 FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
+EAGER_VARIANTS = 2  # slot variants loaded in the constructor (the others: see complete())
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
-
-
-def _finite(a: np.ndarray) -> bool:
-    """Every entry finite: a finite a.a proves it, else every entry is checked."""
-    return math.isfinite(a.dot(a)) or bool(np.isfinite(a).all())
+ACTIVE_LAM_TOL = 1e-6  # a multiplier above this (in size) marks its constraint active
+ACTIVE_GAP = 1e-6  # ... when its bound is met to this
+ACTIVE_UPDATES = 2  # corrections of a guessed active set before HPIPM takes over
 
 
 def slot_variants(max_obstacles: int) -> tuple[int, ...]:
@@ -57,74 +65,6 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
         k *= 2
     out.append(max_obstacles)
     return tuple(out)
-
-
-def _equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM
-                 ) -> tuple[ca.Function, ca.Function]:
-    """Fast path: the QP with every inequality dropped and the slacks fixed at zero.
-
-    One sparse LDL solve of the KKT system (about one interior-point iteration). When its
-    solution satisfies every bound and row of the full QP it is the full QP's solution
-    (convex QP, zero multipliers on the inactive rows, and the slack bound holds with a
-    positive multiplier because the slack's cost gradient is positive).
-    The copies u_{k-1} in z_k are eliminated with their dynamics rows (constant +-1
-    coefficients, so the elimination is exact): the KKT system has 8 of 11 states per stage.
-    Returns assemble (a_nz, g, lba, lbx) -> (kkt, rhs), to be fused with the linearisation,
-    and check (solution, a_nz, lba, uba, lbx, ubx) -> (dv, max inequality violation,
-    dynamics residual).
-    """
-    lay = problem.layout
-    n, nv, nc = lay.n, lay.n_var, lay.n_con
-    jac_sp = jac.sparsity()
-    per = NZ + lay.ng_stage
-    fixed = np.zeros(nv, dtype=bool)
-    fixed[:NZ] = True
-    copy = np.zeros(nv, dtype=bool)
-    for k in range(n):
-        fixed[lay.w_idx(k) + NU] = True
-        copy[lay.z_idx(k + 1) + NX: lay.z_idx(k + 1) + NZ] = True
-    free = np.flatnonzero(~fixed & ~copy).tolist()
-    fix = np.flatnonzero(fixed).tolist()
-    dyn = [k * per + i for k in range(n) for i in range(NZ)]
-    dyn_kept = [k * per + i for k in range(n) for i in range(NX)]
-    ineq = [k * per + i for k in range(n) for i in range(NZ, per)]
-    a_nz = ca.SX.sym("a", jac_sp.nnz())
-    g = ca.SX.sym("g", nv)
-    lba, uba = ca.SX.sym("lba", nc), ca.SX.sym("uba", nc)
-    lbx, ubx = ca.SX.sym("lbx", nv), ca.SX.sym("ubx", nv)
-    a = ca.SX(jac_sp, a_nz)
-    y = ca.SX.sym("y", len(free))
-    dv = ca.SX.zeros(nv)
-    dv[fix] = lbx[fix]
-    dv[free] = y
-    for k in range(n):  # row z_{k+1}[8+i] - u_k[i] = 0: the copy from the input it copies
-        for i in range(NU):
-            row, col = k * per + NX + i, lay.z_idx(k + 1) + NX + i
-            r = jac[row, :]
-            terms = dict(zip(r.sparsity().get_col(), r.nonzeros(), strict=True))
-            if not all(e.is_constant() for e in terms.values()) or float(terms.pop(col)) != 1.0 \
-                    or any(copy[c] for c in terms):
-                raise ValueError("rti fast path: unexpected structure of a copy row")
-            dv[col] = lba[row] - sum(float(e) * dv[c] for c, e in terms.items())
-    h = ca.SX(hess)
-    obj = 0.5 * ca.bilin(h, dv, dv) + ca.dot(g, dv)
-    cons = ca.mtimes(a[dyn_kept, :], dv) - lba[dyn_kept]
-    zero = ca.SX.zeros(len(free))
-    h_red = ca.evalf(ca.hessian(obj, y)[0])
-    a_red = ca.substitute(ca.jacobian(cons, y), y, zero)
-    reg = 1e-9
-    kkt = ca.blockcat([[ca.SX(h_red) + reg * ca.SX.eye(len(free)), a_red.T],
-                       [a_red, -reg * ca.SX.eye(len(dyn_kept))]])
-    rhs = ca.substitute(ca.vertcat(-ca.gradient(obj, y), -cons), y, zero)
-    assemble = ca.Function("eq_kkt", [a_nz, g, lba, lbx], [kkt, rhs])
-    sol = ca.SX.sym("sol", kkt.shape[0])
-    dv_sol = ca.substitute(dv, y, sol[: len(free)])
-    av = ca.mtimes(a, dv_sol)
-    viol = ca.mmax(ca.vertcat(lba[ineq] - av[ineq], av[ineq] - uba[ineq], lbx - dv_sol,
-                              dv_sol - ubx))
-    res = ca.mmax(ca.fabs(av[dyn] - lba[dyn]))
-    check = ca.Function("eq_check", [sol, a_nz, lba, uba, lbx, ubx], [dv_sol, viol, res])
-    return assemble, check
 
 
 def _fast_solve(check: ca.Function, kkt_sp: ca.Sparsity) -> ca.Function:
@@ -178,63 +118,92 @@ def _feedback_rollout(cfg: PlannerConfig, problem: Problem, gain: np.ndarray) ->
     lay = problem.layout
     v = problem.v
     k_dm = ca.DM(gain)
-    u_min, u_max = ca.DM(cfg.u_min), ca.DM(cfg.u_max)
-    dmax = ca.DM([1e9, cfg.dphi_max_rad, cfg.dtheta_max_rad])
     z = problem.zs[0]
     parts = []
     for k in range(lay.n):
         z_qp, w_qp = problem.zs[k], problem.ws[k]
-        up = z[NX:]
-        lo = ca.fmax(u_min, up - dmax)
-        hi = ca.fmin(u_max, up + dmax)
-        u = ca.fmin(ca.fmax(w_qp[:NU] + ca.mtimes(k_dm, z - z_qp), lo), hi)
+        u = problem.limits.project_sym(w_qp[:NU] + ca.mtimes(k_dm, z - z_qp), z[NX:])
         parts += [z, u, w_qp[NU]]
         z = ca.vertcat(euler_ca(z[:NX], u, cfg=cfg, theta_model=problem.theta), u)
     parts.append(z)
     return ca.Function("rti_feedback", [v, problem.p], [ca.vertcat(*parts)])
 
 
+def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Function]:
+    """The Functions of one slot count: lin (v, p) -> (g, a, lba, uba, lbx, ubx, kkt, rhs),
+    the fast path eq, the feedback rollout and h () -> the constant Hessian."""
+    lay = problem.layout
+    n, m = lay.n, lay.m
+    v, p = problem.v, problem.p
+    v_bar = ca.SX.sym("v_bar", lay.n_var)
+    g_lin = problem.halfspace_g(v_bar, cfg.rti_inside_weight_z)
+    hess, grad = ca.hessian(problem.cost, v)
+    jac = ca.jacobian(g_lin, v)
+    hess_dm = ca.Function("h", [v, p], [hess])(np.zeros(lay.n_var), np.zeros(problem.n_p))
+    inf = cfg.qp_inf
+    # obstacle rows get a small margin for the linearisation error of the dynamics
+    margin = ca.DM(([0.0] * (NZ + 2) + [cfg.rti_margin_m] * m) * n)
+    lba = ca.fmax(problem.lbg + margin - g_lin, -INACTIVE_BOUND)
+    uba = ca.fmin(problem.ubg - g_lin, inf)
+    lbx = ca.fmax(problem.lbx - v, -inf)
+    ubx = ca.fmin(problem.ubx - v, inf)
+    outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
+    assemble, check = equality_qp(problem, jac, hess_dm)
+    # one Function linearises and assembles the fast path's KKT system
+    outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
+    return {"lin": ca.Function(f"rti_lin_{m}", [v, p], outs),
+            "eq": _fast_solve(check, assemble.sparsity_out(0)),
+            "act": active_set_qp(problem, jac, hess_dm),
+            "feedback": _feedback_rollout(cfg, problem, hover_lqr_gain(cfg)),
+            "h": ca.Function("h", [], [ca.SX(hess_dm)])}
+
+
 class _Variant:
-    """Linearisation, QP and rollout for one slot count."""
+    """Linearisation, QP and rollout for one slot count, set up by load() (from the disk
+    cache when it has them; a miss builds them and stores them, with their compiled code,
+    in finish_build(), which also sets ready)."""
 
     def __init__(self, cfg: PlannerConfig, problem: Problem) -> None:
+        self.cfg = cfg
         self.problem = problem
+        self._cache = default_cache()
+        slots = problem.layout.m
+        self._key = self._cache.key("rti_variant", cfg.build_material() | {"slots": slots})
+        self.ready = False
+
+    def is_cached(self) -> bool:
+        return self._cache.path(self._key).exists()
+
+    def load(self) -> None:
+        """Load (or build) everything; then finish_build()."""
+        cfg, problem = self.cfg, self.problem
         lay = problem.layout
         n, m = lay.n, lay.m
-        v, p = problem.v, problem.p
-        v_bar = ca.SX.sym("v_bar", lay.n_var)
-        g_lin = problem.halfspace_g(v_bar, cfg.rti_inside_weight_z)
-        hess, grad = ca.hessian(problem.cost, v)
-        jac = ca.jacobian(g_lin, v)
-        hess_dm = ca.Function("h", [v, p], [hess])(np.zeros(lay.n_var), np.zeros(problem.n_p))
-        inf = cfg.qp_inf
-        # obstacle rows get a small margin for the linearisation error of the dynamics
-        margin = ca.DM(([0.0] * (NZ + 2) + [cfg.rti_margin_m] * m) * n)
-        lba = ca.fmax(problem.lbg + margin - g_lin, -INACTIVE_BOUND)
-        uba = ca.fmin(problem.ubg - g_lin, inf)
-        lbx = ca.fmax(problem.lbx - v, -inf)
-        ubx = ca.fmin(problem.ubx - v, inf)
-        outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
-        assemble, check = _equality_qp(problem, jac, hess_dm)
-        # one Function linearises and assembles the fast path's KKT system
-        outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
-        lin = ca.Function(f"rti_lin_{m}", [v, p], outs)
-        # compiled while the other variants are built; interpreted until finish_build()
+        self._compiling: tuple[codegen.Compilation, codegen.Compilation] | None = None
+        self._store: Bundle | None = None
+        cg = m <= cfg.rti_codegen_slots and codegen.compiler() is not None
         ev = problem.evaluate_function()
-        cg = m <= cfg.rti_codegen_slots
-        self._compiling = (codegen.start(lin), codegen.start(ev)) if cg else None
+        bundle = self._cache.load(self._key)
+        if bundle is None or set(bundle.functions) != {"lin", "eq", "act", "feedback", "h"} \
+                or (cg and set(bundle.blobs) != {"lin", "eval"}):
+            bundle = Bundle(_variant_functions(cfg, problem))
+            self._store = bundle
+            # compiled while the other variants are built; interpreted until finish_build()
+            if cg:
+                self._compiling = (codegen.start(bundle.functions["lin"]), codegen.start(ev))
+        fs = bundle.functions
+        lin = fs["lin"]
+        hess_dm = fs["h"]()["o0"]
         opts = {
             "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
-            "inf": inf, "error_on_fail": False, "print_time": False,
+            "inf": cfg.qp_inf, "error_on_fail": False, "print_time": False,
             "hpipm": {"mode": cfg.hpipm_mode, "iter_max": cfg.hpipm_iter_max,
                       "warm_start": cfg.hpipm_warm_start},
         }
-        qp = ca.conic(f"rti_qp_{m}", "hpipm", {"h": hess.sparsity(), "a": jac.sparsity()},
-                      opts)
-        robust_opts = dict(opts, hpipm={"mode": "robust", "iter_max": 2 * cfg.hpipm_iter_max,
-                                        "warm_start": 0})
-        qp_robust = ca.conic(f"rti_qp_robust_{m}", "hpipm",
-                             {"h": hess.sparsity(), "a": jac.sparsity()}, robust_opts)
+        qp_sp = {"h": hess_dm.sparsity(), "a": lin.sparsity_out(1)}
+        qp = ca.conic(f"rti_qp_{m}", "hpipm", qp_sp, opts)
+        self._robust_args = (f"rti_qp_robust_{m}", qp_sp, dict(opts, hpipm={
+            "mode": "robust", "iter_max": 2 * cfg.hpipm_iter_max, "warm_start": 0}))
         self.lin = Buffered(lin)
         g_a, a_a, lba_a, uba_a, lbx_a, ubx_a, kkt_a, rhs_a = self.lin.outs
         names = qp.name_in()
@@ -243,20 +212,113 @@ class _Variant:
                names.index("lba"): lba_a, names.index("uba"): uba_a,
                names.index("lbx"): lbx_a, names.index("ubx"): ubx_a}
         self.qp = Buffered(qp, ins, rebind_outputs=True)
-        self.qp_robust = Buffered(qp_robust, ins, rebind_outputs=True)
+        self._qp_ins = ins
+        self._qp_robust: Buffered | None = None
         self.i_x = qp.name_out().index("x")
         self.eval = Buffered(ev)
-        self.feedback = Buffered(_feedback_rollout(cfg, problem, hover_lqr_gain(cfg)))
-        self.eq = Buffered(_fast_solve(check, assemble.sparsity_out(0)),
+        self.feedback = Buffered(fs["feedback"])
+        self.eq = Buffered(fs["eq"],
                            {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a, 6: ubx_a})
+        self.act = Buffered(fs["act"], {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
+        self.rows = np.array(ineq_rows(lay))
+        self.inputs = np.array(input_vars(lay))
+        self.i_lam_a = qp.name_out().index("lam_a")
+        self.i_lam_x = qp.name_out().index("lam_x")
+        self.has_guess = False
+        a_sp = lin.sparsity_out(1)
+        self._a_rows, self._a_cols = (np.asarray(i) for i in a_sp.get_triplet())
+        self._n_con = a_sp.size1()
+        self._slacks = np.array([lay.w_idx(k) + NU for k in range(n)])
+        if cg and self._store is None:
+            self.lin.rebind(codegen.load(lin, bundle.blobs["lin"]))
+            self.eval.rebind(codegen.load(ev, bundle.blobs["eval"]))
+
+    def set_guess(self, lam_rows: np.ndarray, lam_u: np.ndarray) -> None:
+        """Active set of the next fast path from a QP's multipliers (casadi's signs)."""
+        lo_r, hi_r, lo_u, hi_u = self.act.ins[6:10]
+        np.less(lam_rows, -ACTIVE_LAM_TOL, out=lo_r, casting="unsafe")
+        np.greater(lam_rows, ACTIVE_LAM_TOL, out=hi_r, casting="unsafe")
+        np.less(lam_u, -ACTIVE_LAM_TOL, out=lo_u, casting="unsafe")
+        np.greater(lam_u, ACTIVE_LAM_TOL, out=hi_u, casting="unsafe")
+        self.has_guess = bool(lo_r.any() or hi_r.any() or lo_u.any() or hi_u.any())
+
+    def guess_from_qp(self, dv: np.ndarray, lam_a: np.ndarray, lam_x: np.ndarray) -> None:
+        """Active set from a QP solution: a multiplier of the right sign and the bound met
+        (interior-point multipliers of inactive constraints are small, not zero). None
+        when a slack is positive (the fast path holds the slacks at zero)."""
+        lin = self.lin.outs
+        if (dv[self._slacks] + self.lin.ins[0][self._slacks] > ACTIVE_GAP).any():
+            self.clear_guess()
+            return
+        av = np.bincount(self._a_rows, weights=lin[1] * dv[self._a_cols],
+                         minlength=self._n_con)[self.rows]
+        du = dv[self.inputs]
+        lr, lu = lam_a[self.rows].copy(), lam_x[self.inputs].copy()
+        lr[(lr < 0) & (av - lin[2][self.rows] > ACTIVE_GAP)] = 0.0
+        lr[(lr > 0) & (lin[3][self.rows] - av > ACTIVE_GAP)] = 0.0
+        lu[(lu < 0) & (du - lin[4][self.inputs] > ACTIVE_GAP)] = 0.0
+        lu[(lu > 0) & (lin[5][self.inputs] - du > ACTIVE_GAP)] = 0.0
+        self.set_guess(lr, lu)
+
+    def solve_active_set(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(dv, viol, res) of the guessed active set, corrected up to ACTIVE_UPDATES times
+        (violated constraints added, wrong-signed multipliers dropped); the guess becomes
+        the last one tried."""
+        lo_r, hi_r, lo_u, hi_u = self.act.ins[6:10]
+        lin = self.lin.outs
+        lba, uba = lin[2][self.rows], lin[3][self.rows]
+        lbx, ubx = lin[4][self.inputs], lin[5][self.inputs]
+        for attempt in range(ACTIVE_UPDATES + 1):
+            dv, viol, res, lam_r, lam_u, av, nu_s = self.act()
+            if viol[0] <= FAST_TOL or attempt == ACTIVE_UPDATES or nu_s.min() < -FAST_TOL \
+                    or res[0] > FAST_RES_TOL:
+                break
+            du = dv[self.inputs]
+            lo_r[:] = (lo_r > 0) & (lam_r <= FAST_TOL) | (av < lba - FAST_TOL)
+            hi_r[:] = (hi_r > 0) & (lam_r >= -FAST_TOL) | (av > uba + FAST_TOL)
+            lo_u[:] = (lo_u > 0) & (lam_u <= FAST_TOL) | (du < lbx - FAST_TOL)
+            hi_u[:] = (hi_u > 0) & (lam_u >= -FAST_TOL) | (du > ubx + FAST_TOL)
+        self.has_guess = bool(lo_r.any() or hi_r.any() or lo_u.any() or hi_u.any())
+        return dv, viol, res
+
+    def clear_guess(self) -> None:
+        for a in self.act.ins[6:10]:
+            a[:] = 0.0
+        self.has_guess = False
+
+    def shift_guess(self) -> None:
+        """One stage ahead (the warm start's shift), the last stage repeated."""
+        n = self.problem.layout.n
+        for a in self.act.ins[6:10]:
+            b = a.size // n
+            a[:-b] = a[b:].copy()
+
+    @property
+    def qp_robust(self) -> Buffered:
+        """HPIPM in robust mode, built on first use (about 10 ms, only after a failure)."""
+        if self._qp_robust is None:
+            name, sp, opts = self._robust_args
+            with BUILD_LOCK:
+                self._qp_robust = Buffered(ca.conic(name, "hpipm", sp, opts), self._qp_ins,
+                                           rebind_outputs=True)
+        return self._qp_robust
 
     def finish_build(self) -> None:
-        """Switch to the compiled linearisation and evaluation once the compiler is done."""
+        """Switch to the compiled linearisation and evaluation once the compiler is done,
+        and store what a miss built in the disk cache."""
         if self._compiling is not None:
             lin, ev = self._compiling
             self.lin.rebind(lin.result())
             self.eval.rebind(ev.result())
             self._compiling = None
+            if lin.library is None or ev.library is None:
+                return  # not compiled here: the next start tries again
+            assert self._store is not None
+            self._store.blobs.update(lin=lin.library, eval=ev.library)
+        if self._store is not None:
+            self._cache.store(self._key, self._store)
+            self._store = None
+        self.ready = True
 
 
 class SqpRtiHpipm(Backend):
@@ -270,17 +332,42 @@ class SqpRtiHpipm(Backend):
         for k in slot_variants(cfg.max_obstacles):
             sub = problem if k == cfg.max_obstacles else Problem(replace(cfg, max_obstacles=k))
             self.variants[k] = _Variant(cfg, sub)
-        for var in self.variants.values():
+        # Variants beyond the first two that the disk cache holds may load later (complete(),
+        # from a background thread); a solve that needs one first waits for it.
+        now = [v for i, v in enumerate(self.variants.values())
+               if i < EAGER_VARIANTS or not v.is_cached()]
+        for var in now:
+            var.load()
+        for var in now:
             var.finish_build()
+        self._complete_lock = threading.Lock()
         self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
-        self._o_active = problem.o_obstacles + 4 * self.layout.n * self.layout.m
+        self._o_active = problem.offsets.active
         self._p_ext = np.zeros(problem.n_p + 2)
         self._p_ext[-1] = 1.0
         self.qp_failures = 0
+        self.linearisations = 0  # SQP iterations, over all solves
         self.fast_solves = 0
         self.feedback_used = 0
         self._fast_credit = FAST_RETRY
         self._fast_wait = FAST_RETRY
+        self._last_variant: _Variant | None = None
+
+    def reset(self) -> None:
+        """Back to the state after construction: no active set, the fast path's credit full
+        (a planner shared between flights flies each one the same)."""
+        self._last_variant = None
+        self._fast_credit = self._fast_wait = FAST_RETRY
+        for var in self.variants.values():
+            if var.ready:
+                var.clear_guess()
+
+    def complete(self) -> None:
+        with self._complete_lock, BUILD_LOCK:
+            for var in self.variants.values():
+                if not var.ready:
+                    var.load()
+                    var.finish_build()
 
     def _compact(self, p: np.ndarray) -> tuple[_Variant, np.ndarray]:
         """Pick the smallest variant holding every active slot; pack p for it."""
@@ -290,6 +377,8 @@ class SqpRtiHpipm(Backend):
         if hit is None:
             hit = self._gather[idx] = self._gather_index(idx)
         var, gather = hit
+        if not var.ready:
+            self.complete()
         if gather is None:
             return var, p
         self._p_ext[: len(p)] = p  # [p, 0, 1]
@@ -298,13 +387,13 @@ class SqpRtiHpipm(Backend):
     def _gather_index(self, idx: tuple[int, ...]) -> tuple[_Variant, np.ndarray | None]:
         """Index into [p, 0, 1] that builds the packed parameter vector of a variant."""
         n, m = self.layout.n, self.layout.m
-        o = self.problem.o_obstacles
+        off = self.problem.offsets
         k = next(s for s in self.variants if s >= len(idx))
         if k == m:
             return self.variants[k], None
-        zero, one = o + 4 * n * m + m, o + 4 * n * m + m + 1
-        c_old = o + np.arange(3 * n * m).reshape(3 * m, n)  # column-major (n, 3m)
-        r_old = o + 3 * n * m + np.arange(n * m).reshape(m, n)
+        zero, one = off.size, off.size + 1
+        c_old = off.c + np.arange(3 * n * m).reshape(3 * m, n)  # column-major (n, 3m)
+        r_old = off.r + np.arange(n * m).reshape(m, n)
         c_new = np.full((3 * k, n), zero)
         r_new = np.full((k, n), zero)
         a_new = np.full(k, zero)
@@ -312,17 +401,21 @@ class SqpRtiHpipm(Backend):
             c_new[3 * j: 3 * j + 3] = c_old[3 * i: 3 * i + 3]
             r_new[j] = r_old[i]
             a_new[j] = one
-        gather = np.concatenate([np.arange(o), c_new.ravel(), r_new.ravel(), a_new])
+        gather = np.concatenate([np.arange(off.c), c_new.ravel(), r_new.ravel(), a_new])
         return self.variants[k], gather
 
     def _iterate(self, var: _Variant, v: np.ndarray, p: np.ndarray, t0: float,
                  budget_ms: float) -> tuple[np.ndarray, bool, str, int]:
+        self.linearisations += 1
         var.lin.ins[0][:] = v
         var.lin.ins[1][:] = p
         var.lin()
         if self.cfg.rti_fast_path and self._fast_credit > 0:
-            dv, viol, res = var.eq()
-            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and _finite(dv):
+            if var.has_guess:  # the last QP's active set, held as equalities
+                dv, viol, res = var.solve_active_set()
+            else:  # no inequality active
+                dv, viol, res = var.eq()
+            if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and all_finite(dv):
                 self._fast_credit = FAST_RETRY
                 self.fast_solves += 1
                 return v + dv, True, "ok", 1
@@ -334,14 +427,16 @@ class SqpRtiHpipm(Backend):
         qp_iter = 0
         status = -1
         # speed mode first; HPIPM's robust mode when it stalls (badly scaled cold starts)
-        for qp in (var.qp, var.qp_robust):
-            if qp is var.qp_robust and (time.perf_counter() - t0) * 1e3 > 0.5 * budget_ms:
+        for robust in (False, True):
+            if robust and (time.perf_counter() - t0) * 1e3 > 0.5 * budget_ms:
                 break
+            qp = var.qp_robust if robust else var.qp
             dv = qp()[var.i_x]
             st = qp.stats()
             status = int(st.get("return_status", -1))
             qp_iter += int(st.get("iter_count", 0))
             if status == 0 and np.isfinite(dv).all():
+                var.guess_from_qp(dv, qp.outs[var.i_lam_a], qp.outs[var.i_lam_x])
                 return v + dv, True, "ok", qp_iter
             self.qp_failures += 1
         return v, False, f"qp_{HPIPM_STATUS.get(status, status)}", qp_iter
@@ -350,6 +445,11 @@ class SqpRtiHpipm(Backend):
               shift_duals: bool) -> BackendResult:
         t0 = time.perf_counter()
         var, p_k = self._compact(p)
+        if var is not self._last_variant or not shift_duals:
+            var.clear_guess()  # another slot layout, or no warm start: no active set
+        else:
+            var.shift_guess()
+        self._last_variant = var
         v = np.asarray(v_guess, dtype=float).copy()
         it = qp_iters = 0
         best: BackendResult | None = None
@@ -392,6 +492,6 @@ class SqpRtiHpipm(Backend):
                             iterations=iters, cost=float(cost[0]),
                             max_clearance_violation_m=max(float(viol[0]), 0.0),
                             max_rate_violation_rad=max(float(rate[0]), 0.0))
-        if not (_finite(res.v) and math.isfinite(res.cost)):
+        if not (all_finite(res.v) and math.isfinite(res.cost)):
             res.ok, res.reason = False, "nan"
         return res

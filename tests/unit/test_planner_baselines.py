@@ -29,7 +29,8 @@ TOL = 1e-9
 
 @pytest.fixture(scope="module")
 def nmpc() -> Planner:
-    return Planner(CFG)
+    pl = Planner(CFG)
+    return pl
 
 
 def obstacles(*tracks, clearance_m=0.45):

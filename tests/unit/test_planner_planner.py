@@ -20,7 +20,8 @@ TOL = 1e-9
 
 @pytest.fixture(scope="module")
 def planner() -> Planner:
-    return Planner(CFG)
+    pl = Planner(CFG)
+    return pl
 
 
 def no_obstacles():
