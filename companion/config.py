@@ -114,7 +114,7 @@ class SafetyConfig:
     geofence_max_ned_m: tuple[float, float, float] = (50.0, 50.0, 1.0)
     # the planner keeps the vehicle this high above the local origin (NED z = 0, PX4's
     # origin is where the estimator started, usually the ground); None: no floor
-    min_altitude_m: float | None = 0.5
+    min_altitude_m: float | None = 0.4
     # a state further from the last than this acceleration allows is refused (a jump)
     max_acceleration_m_s2: float = MAX_ACCEL_M_S2
 

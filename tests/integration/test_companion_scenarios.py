@@ -162,7 +162,7 @@ def test_a_static_obstacle_on_the_path_to_a_waypoint_is_flown_around(tmp_path, s
 DIVE = Path(__file__).parent.parent / "data"
 
 
-@pytest.mark.parametrize("floor", [None, 0.5])
+@pytest.mark.parametrize("floor", [None, 0.4])
 def test_escaping_throws_never_dives_into_the_floor(floor, tmp_path, shared_planner):
     """Without a floor the escape of this campaign case is a dive into the ground and a
     radius violation; with safety.min_altitude_m the vehicle stays above it and clear."""
