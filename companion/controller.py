@@ -221,14 +221,14 @@ class Controller:
     def ingest(self, measurements: Iterable[ObstacleMeasurement]) -> int:
         """Feed obstacle measurements to the tracker; returns how many were refused."""
         rejected = 0
-        with self._tracker_lock:
-            for m in measurements:
-                res = self.tracker.update(Measurement(
-                    obstacle_id=m.obstacle_id, t_s=m.t_vehicle_s,
-                    pos_m=np.asarray(m.pos_nwu_m, dtype=float)))
-                if not res.accepted:
-                    rejected += 1
-                    logger.debug("obstacle %d sample refused: %s", m.obstacle_id, res.reason)
+        for m in measurements:
+            meas = Measurement(obstacle_id=m.obstacle_id, t_s=m.t_vehicle_s,
+                               pos_m=np.asarray(m.pos_nwu_m, dtype=float))
+            with self._tracker_lock:  # per sample: the cycle never waits for a whole batch
+                res = self.tracker.update(meas)
+            if not res.accepted:
+                rejected += 1
+                logger.debug("obstacle %d sample refused: %s", m.obstacle_id, res.reason)
         return rejected
 
     def _obstacle_arrays(self, preds: Sequence[ObstaclePrediction], pos_nwu_m: np.ndarray

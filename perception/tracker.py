@@ -44,9 +44,10 @@ class Tracker:
         self._created = 0
         self._evicted = 0
         self._focus: np.ndarray | None = None
-        # the track farthest from the focus and its distance, found once per focus and per
-        # change of the track set: a flood of new ids costs one comparison per sample
-        self._farthest: tuple[int, float] | None = None
+        # each track's distance from the focus, computed once per focus and kept up to date
+        # as tracks come and go (not as they move within a cycle): a flood of new ids costs
+        # one distance and one max over floats per sample
+        self._focus_m: dict[int, float] | None = None
 
     # ------------------------------------------------------------------ step methods
 
@@ -54,23 +55,22 @@ class Tracker:
         """The point tracks threaten (the vehicle); when the tracker is full, a new track
         nearer to it than the farthest track takes that one's place. None: first come."""
         self._focus = None if pos_m is None else np.asarray(pos_m, dtype=float).copy()
-        self._farthest = None
+        self._focus_m = None
 
     def _make_room(self, pos: np.ndarray) -> bool:
         """Drop the track farthest from the focus if the new sample is nearer to it."""
         if self._focus is None or not self._tracks:
             return False
-        if self._farthest is None or self._farthest[0] not in self._tracks:
-            dist = {k: float(np.linalg.norm(tr.x_cv[:3] - self._focus))
-                    for k, tr in self._tracks.items()}
-            far_id = max(dist, key=dist.__getitem__)
-            self._farthest = (far_id, dist[far_id])
-        far, far_m = self._farthest
-        if float(np.linalg.norm(pos - self._focus)) >= far_m:
+        if self._focus_m is None:
+            f = self._focus
+            self._focus_m = {k: _dist(tr.x_cv, f) for k, tr in self._tracks.items()}
+        dist = self._focus_m
+        far = max(dist, key=dist.__getitem__)
+        if _dist(pos, self._focus) >= dist[far]:
             return False
-        logger.debug("track %d dropped for a nearer one (%.1f m away)", far, far_m)
+        logger.debug("track %d dropped for a nearer one (%.1f m away)", far, dist[far])
         del self._tracks[far]
-        self._farthest = None
+        del dist[far]
         self._evicted += 1
         return True
 
@@ -91,13 +91,16 @@ class Tracker:
             if t_s - track.t_last_s > self.config.track_timeout_s:
                 logger.info("track %d: stale for %.3f s, restarted", oid, t_s - track.t_last_s)
                 del self._tracks[oid]
+                if self._focus_m is not None:
+                    self._focus_m.pop(oid, None)
                 self._expired += 1
                 track = None
         if track is None:
             if len(self._tracks) >= self.config.max_tracks and not self._make_room(pos):
                 return self._reject("too_many_tracks", meas)
             self._tracks[oid] = Track(oid, t_s, np.array(pos, dtype=float), self._cache)
-            self._farthest = None
+            if self._focus_m is not None and self._focus is not None:
+                self._focus_m[oid] = _dist(pos, self._focus)
             self._created += 1
             self._accepted += 1
             return UpdateResult(True, None, "new_track")
@@ -106,6 +109,8 @@ class Tracker:
         except Exception:  # a track in an unknown state is dropped, the caller carries on
             logger.exception("track %d: update failed, track dropped", oid)
             del self._tracks[oid]
+            if self._focus_m is not None:
+                self._focus_m.pop(oid, None)
             return self._reject("internal_error", meas)
         if not accepted:
             self._gated += 1
@@ -133,7 +138,7 @@ class Tracker:
         stale = [k for k, tr in self._tracks.items()
                  if t_s - tr.t_last_s > self.config.track_timeout_s]
         if stale:
-            self._farthest = None
+            self._focus_m = None
         for k in stale:
             logger.info("track %d: expired at %.3f s", k, t_s)
             del self._tracks[k]
@@ -186,3 +191,8 @@ class Tracker:
         if max(abs(x), abs(y), abs(z)) > _MAX_ABS_POS_M:
             return "position_out_of_range"
         return None
+
+
+def _dist(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance of the first three entries (plain floats: np.linalg.norm costs 3 us here)."""
+    return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
