@@ -95,6 +95,7 @@ class Runner:
         self.client = client
         self.log = log
         self.cfg = controller.cfg
+        self._wall = self.cfg.link.cycle_clock == "wall"
         self.safety = SafetyStateMachine()
         self._solve_ms: list[float] = []
         self._overhead_ms: list[float] = []
@@ -162,7 +163,7 @@ class Runner:
                 self.safety.to(FlightState.STOPPED, "vehicle is disarmed; pass --arm to arm it",
                                state.time_boot_ms)
                 return
-            if self.cfg.link.cycle_clock == "wall":
+            if self._wall:
                 if self._commands is None:
                     self._commands = ThreadPoolExecutor(1, thread_name_prefix="commands")
                 self._engaging = self._commands.submit(self._engage_commands, not state.armed)
@@ -296,7 +297,7 @@ class Runner:
         loop = self._wait_for_autopilot()
         end = _End("stopped", "stopped")
         switch_s = sys.getswitchinterval()
-        if self.cfg.link.cycle_clock == "wall":
+        if self._wall:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         try:
             self._start_ingest()
@@ -304,12 +305,9 @@ class Runner:
                 pass
             end = cycle_end
         except Exception as exc:  # never a silent stop: hold, then say why
-            end = _End(f"internal error: {type(exc).__name__}: {exc}", "internal_error")
             logger.exception("control loop failed")
-            was_flying = self.safety.state == FlightState.OFFBOARD
-            self.safety.to(FlightState.FAILSAFE, end.reason, loop.last_ms)
-            if hold_on_stop and was_flying:
-                self._request_failsafe_mode(end.reason)
+            end = self._fail_safe(f"internal error: {type(exc).__name__}: {exc}", loop.last_ms,
+                                  "internal_error", hold=hold_on_stop)
         finally:
             self._stop_workers()
             sys.setswitchinterval(switch_s)
@@ -345,7 +343,7 @@ class Runner:
     def _start_ingest(self) -> None:
         """On the wall clock obstacle samples reach the tracker as they arrive, on a worker
         thread, so the cycle only predicts; in lockstep the cycle ingests them at once."""
-        if self.cfg.link.cycle_clock != "wall":
+        if not self._wall:
             return
         self._ingest_thread = threading.Thread(target=self._ingest_loop, name="track-ingest",
                                                daemon=True)
@@ -372,7 +370,7 @@ class Runner:
         """The state this cycle flies on (None: stale) and the autopilot-clock time it
         stands for."""
         sf = self.cfg.safety
-        if self.cfg.link.cycle_clock == "wall":
+        if self._wall:
             new, cycle_t = self._next_wall_cycle(loop.due_mono_s, self._stop)
             loop.due_mono_s = max(loop.due_mono_s + self.ctl.pcfg.ts_s,
                                   time.monotonic() + 0.2 * self.ctl.pcfg.ts_s)
@@ -382,13 +380,15 @@ class Runner:
         new = self._next_vehicle_cycle(loop.last_ms, sf.stale_state_s)
         return new, 0.0 if new is None else new.newest_ms / 1000.0
 
-    def _fail_safe(self, reason: str, time_boot_ms: int) -> _End:
-        """FAILSAFE with ``reason``; HOLD is asked for only if we were commanding."""
+    def _fail_safe(self, reason: str, time_boot_ms: int, outcome: str = "failsafe", *,
+                   hold: bool = True) -> _End:
+        """FAILSAFE with ``reason``; HOLD is asked for (with ``hold``) only if we were
+        commanding."""
         was_flying = self.safety.state == FlightState.OFFBOARD
         self.safety.to(FlightState.FAILSAFE, reason, time_boot_ms)
-        if was_flying:  # a vehicle we never commanded stays in its mode
+        if hold and was_flying:  # a vehicle we never commanded stays in its mode
             self._request_failsafe_mode(reason)
-        return _End(reason, "failsafe")
+        return _End(reason, outcome)
 
     def _cycle(self, loop: _Loop, hold_on_stop: bool) -> _End | None:
         """One cycle: the next state, its checks, the controller, the command, the log.
@@ -402,7 +402,6 @@ class Runner:
         new, cycle_t = self._next_state(loop)
         if self._quit():
             return None  # the next call says how it ends
-        wall = self.cfg.link.cycle_clock == "wall"
         if new is None:
             self._hold_after_s = time.monotonic() - loop.state.recv_monotonic_s
             return self._fail_safe(f"vehicle state stale for {self.cfg.safety.stale_state_s} s",
@@ -416,11 +415,11 @@ class Runner:
         if unsafe is not None:
             return self._fail_safe(unsafe, new.time_boot_ms)
         state, loop.state, loop.last_ms = new, new, new.newest_ms
-        started = time.monotonic() if wall else (
+        started = time.monotonic() if self._wall else (
             state.newest_recv_monotonic_s or state.recv_monotonic_s)
-        meas = () if wall else self.client.drain_obstacles()
+        meas = () if self._wall else self.client.drain_obstacles()
         t = cycle_t
-        if not wall:
+        if not self._wall:
             ts = self.ctl.pcfg.ts_s
             if loop.next_due_s is not None and t + _DUE_TOLERANCE_S < loop.next_due_s:
                 self.ctl.ingest(meas)
