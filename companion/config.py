@@ -54,6 +54,7 @@ class LinkConfig:
     # SET_MESSAGE_INTERVAL asked at start (0: ask nothing); what arrives is logged.
     position_rate_hz: float = 50.0
     attitude_rate_hz: float = 100.0
+    attitude_target_rate_hz: float = 50.0  # the echo's period bounds the echo delay's error
     # MAVLink 2 signing on both links: a file with the passphrase (MAVProxy / QGroundControl
     # key format) or 64 hex digits; unsigned and badly signed frames are then dropped
     signing_key_file: str | None = None
@@ -193,6 +194,8 @@ def validate(cfg: CompanionConfig) -> None:
         raise ConfigError("link.signing_key_file", f"file not found: {lk.signing_key_file}")
     _finite("link.position_rate_hz", lk.position_rate_hz, minimum=0.0, maximum=1000.0)
     _finite("link.attitude_rate_hz", lk.attitude_rate_hz, minimum=0.0, maximum=1000.0)
+    _finite("link.attitude_target_rate_hz", lk.attitude_target_rate_hz, minimum=0.0,
+            maximum=1000.0)
 
     ms = cfg.mission
     _point("mission.hold_ned_m", ms.hold_ned_m)

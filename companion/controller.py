@@ -24,12 +24,13 @@ from companion.attitude import (
     world_tilt_from_attitude,
 )
 from companion.config import MOTION_CLASSES, THRUST_CURVES, CompanionConfig
-from companion.delay import CommandHistory, StateObserver, TrackingError
+from companion.delay import MAX_LATENCY_MS, CommandHistory, StateObserver, TrackingError
+from companion.echo import EchoDelay
 from companion.floor import floor_slot
 from companion.identification import OnlineIdentifier
 from mavlink_io import frames
 from mavlink_io.ratelimit import RateLimitedLog
-from mavlink_io.records import ObstacleMeasurement, VehicleState
+from mavlink_io.records import AttitudeTargetEcho, ObstacleMeasurement, VehicleState
 from perception import Measurement, ObstaclePrediction, Tracker, TrackerConfig
 from planner import Plan, Planner, PlannerConfig
 from planner.baselines import PlannerLike, build_planner
@@ -76,6 +77,7 @@ class CycleRecord:
     notes: tuple[str, ...] = field(default_factory=tuple)
     delay_s: float = 0.0  # command-to-effect delay compensated this cycle
     prediction_span_s: float = 0.0  # state stamp -> the time the plan starts at
+    echo_delay_s: float = math.nan  # the ATTITUDE_TARGET echo's delay (NaN: none yet)
     model: ModelParams | None = None  # the model the planner used
     tracking_error_m: float = 0.0  # RMS of the model's lead-step position error
     tracking_margin_m: float = 0.0  # the largest clearance added for it
@@ -149,6 +151,9 @@ class Controller:
         self._wp_index = 0
         self.yaw_nwu_rad = -cfg.mission.yaw_ned_rad
         self._history = CommandHistory(keep_s=2.0 + self.pcfg.horizon_steps * self.pcfg.ts_s)
+        dc = cfg.delay
+        self.echo = EchoDelay(dc.echo_window, dc.echo_min_samples, MAX_LATENCY_MS / 1000.0) \
+            if dc.echo else None
         self._tracking = TrackingError(cfg.margins, self.pcfg)
         self._observer = StateObserver(cfg.estimator, self.pcfg)
         self._warn = RateLimitedLog(logger)
@@ -178,8 +183,22 @@ class Controller:
         if dc.latency_ms is not None:
             return dc.latency_ms / 1000.0
         if self.identifier is not None:
-            return self.identifier.estimate().delay_s
-        return dc.initial_latency_ms / 1000.0
+            est = self.identifier.estimate()
+            if est.delay_identified:
+                return est.delay_s
+        echo = self.echo_delay_s()
+        return dc.initial_latency_ms / 1000.0 if echo is None else echo
+
+    def echo_delay_s(self) -> float | None:
+        """The ATTITUDE_TARGET echo's delay (companion/echo.py), None before one."""
+        return None if self.echo is None else self.echo.estimate_s()
+
+    def observe_echoes(self, echoes: Iterable[AttitudeTargetEcho]) -> None:
+        """ATTITUDE_TARGETs from the autopilot (call before the cycle's step)."""
+        if self.echo is None:
+            return
+        for e in echoes:
+            self.echo.observe(e.time_boot_ms / 1000.0, e.q_wxyz, e.thrust_norm)
 
     def model(self) -> ModelParams:
         """The model the planner uses now (the config's until identification says more)."""
@@ -294,6 +313,7 @@ class Controller:
         x_meas = np.concatenate([pos_meas, vel, [phi_w, theta_w]])
         model = self.model()
         delay = self.delay_s()
+        echo = self.echo_delay_s()
         span = time_s - state_time_s + delay
         if _finite(x_meas):
             x_meas = self._observer.update(state_time_s, x_meas, self._history, delay, model)
@@ -347,6 +367,8 @@ class Controller:
         cmd = self._command(state, u, hover=hover)
         self.u_prev = np.clip(u, self._u_min, self._u_max)
         self._history.record(time_s, self.u_prev)
+        if self.echo is not None:
+            self.echo.sent(time_s, cmd.q_wxyz, cmd.thrust_norm)
         if self.identifier is not None and in_control and not state.landed:
             self.identifier.observe(time_s, self.u_prev, phi_w, theta_w, vel, cmd.thrust_norm)
         return CycleRecord(time_s=time_s, state=state, x_planner=x, x_ref=x_ref,
@@ -355,5 +377,6 @@ class Controller:
                            hover_throttle=self._hover.hover_throttle, plan_ok=ok,
                            rejected_measurements=rejected, perception_ms=perception_ms,
                            notes=tuple(notes), delay_s=delay, prediction_span_s=span,
+                           echo_delay_s=math.nan if echo is None else echo,
                            model=model, tracking_error_m=track_err,
                            tracking_margin_m=float(margin[-1]))

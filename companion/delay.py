@@ -30,8 +30,12 @@ class DelayConfig:
 
     compensate: bool = True
     latency_ms: float | None = None
-    initial_latency_ms: float = 0.0  # used until the online estimate is accepted
+    initial_latency_ms: float = 0.0  # used until an online estimate is there
     prediction_step_s: float = 0.01
+    # the ATTITUDE_TARGET echo's delay (companion/echo.py) until the attitude fit is accepted
+    echo: bool = True
+    echo_window: int = 40
+    echo_min_samples: int = 5
 
     def __post_init__(self) -> None:
         for name in ("latency_ms", "initial_latency_ms"):
@@ -42,6 +46,15 @@ class DelayConfig:
                     or not 0.0 <= v <= MAX_LATENCY_MS:
                 raise ValueError(f"delay.{name}: must be a number in [0, {MAX_LATENCY_MS}] ms, "
                                  f"got {v!r}")
+        if not isinstance(self.echo, bool):
+            raise ValueError(f"delay.echo: must be true or false, got {self.echo!r}")
+        for name, lo, hi in (("echo_window", 4, 1000), ("echo_min_samples", 1, 1000)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(f"delay.{name}: must be an integer in [{lo}, {hi}], got {v!r}")
+        if self.echo_min_samples > self.echo_window:
+            raise ValueError(f"delay.echo_min_samples: must be <= echo_window "
+                             f"({self.echo_window}), got {self.echo_min_samples!r}")
         if not (isinstance(self.prediction_step_s, int | float)
                 and 0.001 <= self.prediction_step_s <= 0.05):
             raise ValueError(f"delay.prediction_step_s: must be in [0.001, 0.05] s, "

@@ -237,7 +237,8 @@ class Runner:
         lk = self.cfg.link
         for name, msg_id, rate in (("LOCAL_POSITION_NED", 32, lk.position_rate_hz),
                                    ("ATTITUDE_QUATERNION", 31, lk.attitude_rate_hz),
-                                   ("ATTITUDE", 30, lk.attitude_rate_hz)):
+                                   ("ATTITUDE", 30, lk.attitude_rate_hz),
+                                   ("ATTITUDE_TARGET", 83, lk.attitude_target_rate_hz)):
             if rate <= 0.0:
                 continue
             try:
@@ -427,6 +428,7 @@ class Runner:
             loop.next_due_s = t + ts if loop.next_due_s is None or t - loop.next_due_s > ts \
                 else loop.next_due_s + ts
         self._cycle_times_s.append(t)
+        self.ctl.observe_echoes(self.client.drain_attitude_targets())
         rec = self.ctl.step(state, meas, cycle_time_s=t,
                             in_control=self.safety.state == FlightState.OFFBOARD)
         preempted = self._preempted(state)

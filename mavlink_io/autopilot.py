@@ -7,6 +7,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -28,7 +29,7 @@ from .px4 import (
     px4_mode_name,
 )
 from .ratelimit import RateLimitedLog
-from .records import ClientStats, ObstacleMeasurement, VehicleState
+from .records import AttitudeTargetEcho, ClientStats, ObstacleMeasurement, VehicleState
 from .signing import SigningKey
 from .tracks import MAX_SAMPLE_RATE_HZ, OBSTACLE_COMPONENT, ObstacleIntake
 
@@ -36,6 +37,7 @@ logger = logging.getLogger(__name__)
 
 COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
+ECHO_QUEUE_LEN = 256  # ATTITUDE_TARGETs kept between two drains (2.7 s at PX4's 94 Hz)
 
 
 class AutopilotClient(AutopilotCommands):
@@ -96,6 +98,7 @@ class AutopilotClient(AutopilotCommands):
         self._landed = False
         self._thrust_target: float | None = None
         self._target_ms: int | None = None  # stamp of the newest ATTITUDE_TARGET
+        self._echoes: deque[AttitudeTargetEcho] = deque(maxlen=ECHO_QUEUE_LEN)
         self._heartbeat_monotonic_s: float | None = None
         self._att: tuple[float, float, float] | None = None
         self._att_ms: int | None = None
@@ -225,6 +228,14 @@ class AutopilotClient(AutopilotCommands):
         with self._cond:
             self._state_listeners.append(callback)
 
+    def drain_attitude_targets(self) -> list[AttitudeTargetEcho]:
+        """The ATTITUDE_TARGETs received since the last call, oldest first (the newest
+        ECHO_QUEUE_LEN)."""
+        with self._cond:
+            out = list(self._echoes)
+            self._echoes.clear()
+            return out
+
     def drain_obstacles(self) -> list[ObstacleMeasurement]:
         """All obstacle measurements received since the last call, oldest first."""
         with self._cond:
@@ -344,6 +355,10 @@ class AutopilotClient(AutopilotCommands):
                     self._counts["ignored_messages"] += 1
                 if self._attitude_stamp_ok(int(msg.time_boot_ms)):
                     self._target_ms = int(msg.time_boot_ms)
+                    self._note_rate("ATTITUDE_TARGET", self._target_ms)
+                    q = tuple(float(c) for c in msg.q)
+                    if 0.0 <= thrust <= 1.0 and all(math.isfinite(c) for c in q):
+                        self._echoes.append(AttitudeTargetEcho(self._target_ms, q, thrust))
                     self._cond.notify_all()
         elif mtype == "EXTENDED_SYS_STATE":
             with self._cond:

@@ -83,6 +83,16 @@ class ObstacleMeasurement:
 
 
 @dataclass(frozen=True)
+class AttitudeTargetEcho:
+    """An ATTITUDE_TARGET: the setpoint the autopilot tracks, at its ``time_boot_ms``
+    (q w-x-y-z FRD->NED as on the wire, throttle 0..1)."""
+
+    time_boot_ms: int
+    q_wxyz: tuple[float, float, float, float]
+    thrust_norm: float
+
+
+@dataclass(frozen=True)
 class LinkStats:
     """Counters of one MavlinkLink."""
 

@@ -107,3 +107,25 @@ def test_every_scenario_keeps_r_obs_with_150_ms_of_latency(name, tmp_path, share
     assert s["collisions"] == 0 and s["radius_violations"] == 0, s["obstacles"]
     for o in s["obstacles"]:
         assert o["min_distance_m"] >= o["r_obs_m"], o
+
+
+@pytest.mark.parametrize(("link_ms", "vehicle_ms"), [(0.0, 0.0), (100.0, 0.0), (0.0, 150.0),
+                                                     (50.0, 70.0)])
+def test_the_echo_gives_the_delay_in_a_hover_at_once(tmp_path, shared_planner, link_ms,
+                                                     vehicle_ms):
+    """A hover excites nothing, so the attitude fit says nothing; the ATTITUDE_TARGET echo
+    gives the delay within half its period (lockstep: 50 ms) half a second into OFFBOARD
+    (before it the echo is the autopilot's own setpoint), and it is the delay compensated
+    until the fit is accepted."""
+    s = fly(load_scenario("hover"), CompanionConfig(), out_dir=tmp_path / "h",
+            planner=shared_planner,
+            sim_args=("--vehicle", str(_vehicle(tmp_path, vehicle_ms)),
+                      "--latency-ms", str(link_ms)))
+    log = _offboard(s)
+    truth = 2.0 * link_ms + vehicle_ms
+    t = log["time_s"] - log["time_s"][0]
+    echo = log["echo_delay_ms"]
+    later = t > 0.5 + truth / 1000.0
+    assert later.sum() > 20 and np.all(np.isfinite(echo[later]))
+    assert np.all(np.abs(echo[later] - truth) <= 25.0 + 1.0), (truth, echo[later][[0, -1]])
+    assert np.allclose(log["delay_ms"][later], echo[later])
