@@ -57,7 +57,11 @@ class EchoDelay:
     def __init__(self, window: int, min_samples: int, max_delay_s: float) -> None:
         self.min_samples = min_samples
         self.max_delay_s = max_delay_s
-        self._commands: deque[tuple[float, np.ndarray]] = deque(maxlen=ECHO_KEEP_COMMANDS)
+        # the newest ECHO_KEEP_COMMANDS commands, a ring (NaN time: empty)
+        self._cmd_t = np.full(ECHO_KEEP_COMMANDS, np.nan)
+        self._cmd_v = np.zeros((ECHO_KEEP_COMMANDS, 5))
+        self._next = 0
+        self._last_cmd_t_s = -math.inf
         self._lags: deque[float] = deque(maxlen=window)
         self._gaps: deque[float] = deque(maxlen=ECHO_PERIOD_SAMPLES)
         self._last_echo_t_s: float | None = None
@@ -70,10 +74,13 @@ class EchoDelay:
         v = np.array([*q_wxyz, thrust_norm], dtype=float)
         if v.shape != (5,) or not np.all(np.isfinite(v)) or not math.isfinite(t_s):
             return
-        if self._commands and t_s <= self._commands[-1][0]:
-            self._commands.clear()  # the clock went back (a reboot, a new run): start over
+        if t_s <= self._last_cmd_t_s:
+            self._cmd_t[:] = np.nan  # the clock went back (a reboot, a new run): start over
             self._matched_t_s = None
-        self._commands.append((float(t_s), v))
+        self._cmd_t[self._next] = t_s
+        self._cmd_v[self._next] = v
+        self._next = (self._next + 1) % ECHO_KEEP_COMMANDS
+        self._last_cmd_t_s = float(t_s)
 
     def observe(self, echo_t_s: float, q_wxyz: Sequence[float], thrust_norm: float
                 ) -> EchoSample | None:
@@ -85,13 +92,14 @@ class EchoDelay:
         if last is not None and echo_t_s > last:
             self._gaps.append(echo_t_s - last)
         self._last_echo_t_s = echo_t_s
-        hits = [t for t, c in self._commands
-                if t <= echo_t_s and float(np.max(np.abs(c - v))) <= ECHO_MATCH_TOL]
-        if len(hits) != 1:  # none (not ours, or shaped), or a command that stood still
-            if not hits:
+        close = (np.abs(self._cmd_v - v).max(axis=1) <= ECHO_MATCH_TOL) \
+            & (self._cmd_t <= echo_t_s)  # empty slots (NaN time) compare False
+        n_hits = int(np.count_nonzero(close))
+        if n_hits != 1:  # none (not ours, or shaped), or a command that stood still
+            if n_hits == 0:
                 self.unmatched += 1
             return None
-        t_cmd = hits[0]
+        t_cmd = float(self._cmd_t[np.flatnonzero(close)[0]])
         if self._matched_t_s is not None and t_cmd <= self._matched_t_s:
             return None  # already seen (the setpoint still in effect) or out of order
         self._matched_t_s = t_cmd
