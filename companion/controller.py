@@ -163,7 +163,7 @@ class Controller:
         self._prior_model = ModelParams.from_config(planner_config(cfg)).bounded()
         icfg = dataclasses.replace(cfg.identification,
                                    thrust_exponent=THRUST_CURVES[th.curve],
-                                   initial_delay_s=cfg.delay.initial_latency_ms / 1000.0)
+                                   initial_delay_s=(cfg.delay.initial_latency_ms or 0.0) / 1000.0)
         self.identifier = OnlineIdentifier(
             icfg, self._prior_model, gravity_m_s2=g,
             wait_for_refit=cfg.link.cycle_clock == "vehicle") if icfg.enabled else None
@@ -186,8 +186,10 @@ class Controller:
             est = self.identifier.estimate()
             if est.delay_identified:
                 return est.delay_s
+        if dc.initial_latency_ms is not None:
+            return dc.initial_latency_ms / 1000.0
         echo = self.echo_delay_s()
-        return dc.initial_latency_ms / 1000.0 if echo is None else echo
+        return 0.0 if echo is None else echo
 
     def echo_delay_s(self) -> float | None:
         """The ATTITUDE_TARGET echo's delay (companion/echo.py), None before one."""

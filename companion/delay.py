@@ -30,7 +30,9 @@ class DelayConfig:
 
     compensate: bool = True
     latency_ms: float | None = None
-    initial_latency_ms: float = 0.0  # used until an online estimate is there
+    # a delay known beforehand (companion identify writes it), used until the attitude fit
+    # is accepted; None: the ATTITUDE_TARGET echo's delay until then (0 before it)
+    initial_latency_ms: float | None = None
     prediction_step_s: float = 0.01
     # the ATTITUDE_TARGET echo's delay (companion/echo.py) until the attitude fit is accepted
     echo: bool = True
@@ -40,7 +42,7 @@ class DelayConfig:
     def __post_init__(self) -> None:
         for name in ("latency_ms", "initial_latency_ms"):
             v = getattr(self, name)
-            if v is None and name == "latency_ms":
+            if v is None:
                 continue
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
                     or not 0.0 <= v <= MAX_LATENCY_MS:

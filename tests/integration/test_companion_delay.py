@@ -129,3 +129,21 @@ def test_the_echo_gives_the_delay_in_a_hover_at_once(tmp_path, shared_planner, l
     assert later.sum() > 20 and np.all(np.isfinite(echo[later]))
     assert np.all(np.abs(echo[later] - truth) <= 25.0 + 1.0), (truth, echo[later][[0, -1]])
     assert np.allclose(log["delay_ms"][later], echo[later])
+
+
+def test_the_echo_stops_the_ringing_before_the_fit_is_accepted(tmp_path, shared_planner):
+    """Mismatched vehicle behind 2 x 150 ms of link, a plain hover (the fit never accepts
+    a delay): without the echo the command rings from the start; with it, it does not."""
+    from companion.metrics import ringing_std_rad
+
+    ring = {}
+    for name, changes in (("echo", {}), ("no_echo", {"echo": False})):
+        cfg = cfgmod.replace(CompanionConfig(), delay=changes)
+        s = fly(load_scenario("hover"), cfg, out_dir=tmp_path / name, planner=shared_planner,
+                sim_args=("--vehicle", str(MISMATCHED), "--latency-ms", "150"))
+        log = _offboard(s)
+        t = log["time_s"] - log["time_s"][0]
+        early = (t >= 0.5) & (t < 4.0)
+        ring[name] = ringing_std_rad(log["time_s"][early], log["cmd_roll_rad"][early])[0]
+    assert ring["no_echo"] > 0.05, ring
+    assert ring["echo"] < 0.3 * ring["no_echo"], ring
