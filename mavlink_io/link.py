@@ -291,6 +291,7 @@ class MavlinkLink:
             return
         self._stop.set()
         if self._thread is not threading.current_thread():
+            self._transport.wake()
             self._thread.join()
         self._transport.close()
         if self._clock is not None:
@@ -317,7 +318,7 @@ class MavlinkLink:
                 logger.exception("link %s: receive failed", self.name)
                 self._stop.wait(self._recv_timeout_s)
                 continue
-            if got is None:
+            if got is None or self._stop.is_set():  # closing: what woke us is not data
                 continue
             data, addr = got
             if data or not stream:

@@ -76,6 +76,10 @@ class Transport(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
+    def wake(self) -> None:  # noqa: B027 - a no-op by default, on purpose
+        """Make a receive() in progress return now (before close(); streams: no-op, their
+        reader wakes within its timeout)."""
+
     def peer(self) -> Address | None:
         """A stream's connected peer (None while down); UDP: the fixed target, if any."""
         return None
@@ -132,6 +136,14 @@ class UdpTransport(Transport):
 
     def peer(self) -> Address | None:
         return self._target
+
+    def wake(self) -> None:
+        """An empty datagram to ourselves: the reader's recvfrom returns at once."""
+        try:
+            port = self._sock.getsockname()[1]
+            self._sock.sendto(b"", ("127.0.0.1", port))
+        except OSError as exc:  # closed already, or no loopback: the timeout still ends it
+            logger.debug("link %s: wake failed: %s", self.name, exc)
 
     def close(self) -> None:
         self._sock.close()
