@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from companion.demo import percentiles
-from mavlink_io.autopilot import TYPE_MASK_ATTITUDE_THRUST
+from mavlink_io.setpoint import TYPE_MASK_ATTITUDE_THRUST
 
 SAMPLE_PERIOD_S = 0.005  # stack samples of the companion's threads during the flood
 QUAT_NORM_TOLERANCE = 1e-3  # a setpoint's quaternion further from unit is out of the box

@@ -30,13 +30,13 @@ from .px4 import (
 )
 from .ratelimit import RateLimitedLog
 from .records import AttitudeTargetEcho, ClientStats, ObstacleMeasurement, VehicleState
+from .setpoint import TYPE_MASK_ATTITUDE_THRUST, MessageRates, checked_setpoint
 from .signing import SigningKey
 from .tracks import MAX_SAMPLE_RATE_HZ, OBSTACLE_COMPONENT, ObstacleIntake
 
 logger = logging.getLogger(__name__)
 
 COMPANION_COMPONENT = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
-TYPE_MASK_ATTITUDE_THRUST = 7  # ignore body roll, pitch and yaw rates
 ECHO_QUEUE_LEN = 256  # ATTITUDE_TARGETs kept between two drains (2.7 s at PX4's 94 Hz)
 
 
@@ -102,7 +102,7 @@ class AutopilotClient(AutopilotCommands):
         self._heartbeat_monotonic_s: float | None = None
         self._att: tuple[float, float, float] | None = None
         self._att_ms: int | None = None
-        self._rate_stamps: dict[str, tuple[int, int, int]] = {}
+        self._rates = MessageRates()
         self._warn = RateLimitedLog(logger)
         self._have_att_quat = False
         self._state: VehicleState | None = None
@@ -260,28 +260,11 @@ class AutopilotClient(AutopilotCommands):
         Returns False when there is no autopilot address yet (counted). Bad values raise
         ValueError and nothing is sent.
         """
-        if isinstance(time_boot_ms, bool) or not isinstance(time_boot_ms, (int, np.integer)):
-            raise ValueError(f"time_boot_ms: expected an integer, got {time_boot_ms!r}")
-        if not 0 <= int(time_boot_ms) < 2**32:
-            raise ValueError(f"time_boot_ms: out of range 0..2^32-1: {time_boot_ms}")
-        try:
-            q = np.asarray(q_wxyz, dtype=float).reshape(-1)
-            thrust = float(thrust_norm)
-        except (TypeError, ValueError):
-            raise ValueError(f"q_wxyz/thrust_norm: not numbers: {q_wxyz!r}, "
-                             f"{thrust_norm!r}") from None
-        if q.shape != (4,):
-            raise ValueError(f"q_wxyz: expected 4 values, got shape {q.shape}")
-        if not np.all(np.isfinite(q)):
-            raise ValueError(f"q_wxyz: not finite: {q.tolist()}")
-        if abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
-            raise ValueError(f"q_wxyz: not a unit quaternion (norm {np.linalg.norm(q):.6f})")
-        if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
-            raise ValueError(f"thrust_norm: must be finite in [0, 1], got {thrust_norm!r}")
+        stamp, q, thrust = checked_setpoint(time_boot_ms, q_wxyz, thrust_norm)
         target = self._target_system()
         msg = mavlink2.MAVLink_set_attitude_target_message(
-            int(time_boot_ms), target, mavlink2.MAV_COMP_ID_AUTOPILOT1,
-            TYPE_MASK_ATTITUDE_THRUST, [float(v) for v in q], 0.0, 0.0, 0.0, thrust)
+            stamp, target, mavlink2.MAV_COMP_ID_AUTOPILOT1, TYPE_MASK_ATTITUDE_THRUST, q,
+            0.0, 0.0, 0.0, thrust)
         sent = self._link.send(msg)
         self._count("setpoints_sent" if sent else "setpoints_unsent")
         return sent
@@ -441,17 +424,12 @@ class AutopilotClient(AutopilotCommands):
 
     def _note_rate(self, name: str, stamp_ms: int) -> None:
         """Count a state message for message_rates_hz (caller holds the lock)."""
-        first, last, n = self._rate_stamps.get(name, (stamp_ms, stamp_ms, 0))
-        if stamp_ms < last:  # the autopilot's clock went back: count afresh
-            first, n = stamp_ms, 0
-        self._rate_stamps[name] = (first, stamp_ms, n + 1)
+        self._rates.note(name, stamp_ms)
 
     def message_rates_hz(self) -> dict[str, float]:
         """Rates of the state messages received, from their stamps (autopilot clock)."""
         with self._cond:
-            items = dict(self._rate_stamps)
-        return {k: round((n - 1) * 1000.0 / (last - first), 1)
-                for k, (first, last, n) in items.items() if n > 2 and last > first}
+            return self._rates.rates_hz()
 
     def _attitude_stamp_ok(self, stamp_ms: int) -> bool:
         """False (counted) for an attitude stamped far ahead of the state (caller holds
@@ -509,7 +487,7 @@ class AutopilotClient(AutopilotCommands):
                     return
                 if stamp < last.time_boot_ms - REBOOT_STEP_BACK_MS:
                     self._counts["autopilot_reboots"] += 1
-                    self._rate_stamps.clear()
+                    self._rates.clear()
                     logger.warning("autopilot clock went back from %d to %d ms: reboot",
                                    last.time_boot_ms, stamp)
                 else:
