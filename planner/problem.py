@@ -213,10 +213,6 @@ class Problem:
         self.r = ca.reshape(self.p[off.r: off.active], n, m)
         self.active = self.p[off.active: off.size]
 
-        qx = ca.diag(ca.DM(cfg.q_x))
-        qu = ca.diag(ca.DM(cfg.q_u))
-        qdu = ca.diag(ca.DM(cfg.q_du))
-        u_ref = ca.DM(cfg.u_ref)
         zs = [self.v[lay.z_idx(k): lay.z_idx(k) + NZ] for k in range(n + 1)]
         ws = [self.v[lay.w_idx(k): lay.w_idx(k) + NW] for k in range(n)]
         self.zs, self.ws = zs, ws
@@ -229,10 +225,7 @@ class Problem:
         for k in range(n):
             x, up = zs[k][:NX], zs[k][NX:]
             u, s = ws[k][:NU], ws[k][NU]
-            ex = x - self.x_ref
-            eu = u - u_ref
-            du = u - up
-            cost += ca.bilin(qx, ex, ex) + ca.bilin(qu, eu, eu) + ca.bilin(qdu, du, du)
+            cost += self.stage_cost(x, u, up)
             cost += cfg.slack_weight_lin * s + cfg.slack_weight_quad * s * s
             # dynamics first (fatrop / HPIPM stage order): z_{k+1} - F(z_k, w_k) = 0
             x_next = euler_ca(x, u, cfg=cfg, theta_model=self.theta)
@@ -252,8 +245,7 @@ class Problem:
                     g_parts.append(sphere_distance(d) + s)
                     lbg_parts.append(ca.if_else(self.active[i] > 0.5, self.r[k, i], -inf))
                     ubg_parts.append(inf)
-        ex = zs[n][:NX] - self.x_ref
-        cost += ca.bilin(qx, ex, ex)
+        cost += self.terminal_cost(zs[n][:NX])
         self.cost = cost
         self._g_parts = g_parts
         self.g = ca.vertcat(*g_parts)
@@ -307,6 +299,18 @@ class Problem:
                 parts[self._obstacle_rows[row]] = ca.dot(nrm, p_next - ci) + s
                 row += 1
         return ca.vertcat(*parts)
+
+    def stage_cost(self, x: ca.SX, u: ca.SX, u_prev: ca.SX) -> ca.SX:
+        """The paper's eq. 2 stage cost (tracking, input and input-change terms; no slack)."""
+        cfg = self.cfg
+        ex, eu, du = x - self.x_ref, u - ca.DM(cfg.u_ref), u - u_prev
+        q_x, q_u, q_du = (ca.diag(ca.DM(q)) for q in (cfg.q_x, cfg.q_u, cfg.q_du))
+        return ca.bilin(q_x, ex, ex) + ca.bilin(q_u, eu, eu) + ca.bilin(q_du, du, du)
+
+    def terminal_cost(self, x: ca.SX) -> ca.SX:
+        """The terminal term of eq. 2."""
+        ex = x - self.x_ref
+        return ca.bilin(ca.diag(ca.DM(self.cfg.q_x)), ex, ex)
 
     def _cached(self, name: str, build: Callable[[], ca.Function]) -> ca.Function:
         f = self._functions.get(name)

@@ -175,25 +175,19 @@ class AlpaqaPanoc(Backend):
     def _expressions(self, u: ca.SX, problem: Problem) -> tuple[ca.SX, ca.SX]:
         cfg = self.cfg
         n, m = cfg.horizon_steps, cfg.max_obstacles
-        qx = ca.diag(ca.DM(cfg.q_x))
-        qu = ca.diag(ca.DM(cfg.q_u))
-        qdu = ca.diag(ca.DM(cfg.q_du))
-        u_ref = ca.DM(cfg.u_ref)
         x, up = problem.x0, problem.u_prev
         cost = ca.SX(0)
         rows = []
         for k in range(n):
             uk = u[NU * k: NU * (k + 1)]
-            ex, eu, du = x - problem.x_ref, uk - u_ref, uk - up
-            cost += ca.bilin(qx, ex, ex) + ca.bilin(qu, eu, eu) + ca.bilin(qdu, du, du)
-            rows.append(du[1:3])
+            cost += problem.stage_cost(x, uk, up)
+            rows.append(uk[1:3] - up[1:3])
             x = euler_ca(x, uk, cfg=cfg, theta_model=problem.theta)
             for i in range(m):
                 dist = sphere_distance(x[0:3] - problem.c[k, 3 * i: 3 * i + 3].T)
                 rows.append(problem.active[i] * (problem.r[k, i] - dist))
             up = uk
-        ex = x - problem.x_ref
-        cost += ca.bilin(qx, ex, ex)
+        cost += problem.terminal_cost(x)
         return cost, ca.vertcat(*rows)
 
     def _lift_function(self, u: ca.SX, problem: Problem) -> ca.Function:

@@ -80,3 +80,19 @@ def test_dual_shift_moves_one_stage_and_repeats_the_last():
     lam = np.arange(10.0)  # 4 stages of 2, then a tail of 2
     np.testing.assert_array_equal(shift_duals(lam, 2, 2), [2, 3, 4, 5, 6, 7, 6, 7, 8, 9])
     assert shift_duals(None, 2, 0) is None
+
+
+def test_the_eq2_cost_is_the_papers_quadratic_form(problem):
+    """Problem's stage and terminal cost (every back-end builds on them) against eq. 2
+    written out: (x - x_ref)'Qx(x - x_ref) + (u - u_ref)'Qu(u - u_ref) + du'Qdu du."""
+    x, u, up = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("up", NU)
+    f = ca.Function("c", [x, u, up, problem.x_ref],
+                    [problem.stage_cost(x, u, up), problem.terminal_cost(x)])
+    qx, qu, qdu = (np.diag(q) for q in (CFG.q_x, CFG.q_u, CFG.q_du))
+    for _ in range(10):
+        xv, xr = RNG.normal(size=NX), RNG.normal(size=NX)
+        uv, upv = RNG.normal(size=NU) + CFG.u_ref, RNG.normal(size=NU) + CFG.u_ref
+        stage, term = (float(v) for v in f(xv, uv, upv, xr))
+        ex, eu, du = xv - xr, uv - np.asarray(CFG.u_ref), uv - upv
+        assert stage == pytest.approx(ex @ qx @ ex + eu @ qu @ eu + du @ qdu @ du, rel=1e-12)
+        assert term == pytest.approx(ex @ qx @ ex, rel=1e-12)
