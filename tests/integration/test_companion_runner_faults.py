@@ -69,6 +69,9 @@ class RebootingAutopilot:
     def drain_obstacles(self):
         return []
 
+    def drain_attitude_targets(self):
+        return []  # an autopilot that echoes nothing: the delay stays the configured one
+
     def wait_obstacles(self, timeout_s):
         time.sleep(timeout_s)
         return []
