@@ -30,7 +30,7 @@ VARIANTS = ("nmpc", "nmpc-static", "apf", "hover")
 VEHICLE_COLUMNS = ("hover_throttle", "thrust_exponent", "tau_roll_s", "tau_pitch_s",
                    "gain_roll", "gain_pitch", "tau_thrust_s", "command_latency_ms",
                    "pos_noise_m", "vel_noise_m_s", "att_noise_rad")
-_PLANNER: Any = None
+_PLANNERS: dict[Any, Any] = {}  # this process's planners, by planner config
 
 
 @dataclass(frozen=True)
@@ -67,15 +67,16 @@ def companion_config(draw: RunDraw, variant: str, spec_companion: str = "{}"
     return cfg
 
 
-def shared_planner() -> Any:
-    """This process's planner, built at the first call."""
-    global _PLANNER
-    if _PLANNER is None:
-        from companion.controller import planner_config
-        from planner import Planner
+def shared_planner(cfg: CompanionConfig | None = None) -> Any:
+    """This process's planner for ``cfg``'s planner settings (default: the defaults'),
+    built at the first call with them: runs whose spec sets planner fields fly those."""
+    from companion.controller import planner_config
+    from planner import Planner
 
-        _PLANNER = Planner(planner_config(CompanionConfig()))
-    return _PLANNER
+    pcfg = planner_config(cfg if cfg is not None else CompanionConfig())
+    if pcfg not in _PLANNERS:
+        _PLANNERS[pcfg] = Planner(pcfg)
+    return _PLANNERS[pcfg]
 
 
 def draw_columns(spec: CampaignSpec, draw: RunDraw, variant: str) -> dict[str, Any]:
@@ -194,7 +195,7 @@ def fly_task(task: RunTask) -> dict[str, Any]:
         sim_args = ("--vehicle", str(veh_path), "--max-wall-s", repr(limit), *draw.sim_args)
         if task.keep_dir:
             sim_args += ("--log", str(out / "truth.csv"))
-        planner = shared_planner()
+        planner = shared_planner(cfg)
         t_fly = time.monotonic()
         summary = fly(load_scenario(str(scen_path)), cfg, out_dir=out, seed=task.seed,
                       sim_args=sim_args, planner=planner, wall_limit_s=limit)

@@ -109,3 +109,20 @@ def test_cluster_path_on_a_local_dask_cluster(tmp_path):
     again = fly_task(RunTask(spec, 1))
     assert again["obs_min_distance_m"] == local[1]
     assert res.summary["execution"]["cluster"] == cluster.scheduler_address
+
+
+def test_a_specs_planner_settings_reach_the_planner_that_flies():
+    """The [companion.planner] table of a spec changes the planner of its runs (a worker
+    keeps one planner per planner config, not the defaults' for every spec)."""
+    from companion import config as cfgmod
+    from companion.campaign.run import shared_planner
+    from companion.config import CompanionConfig
+
+    default = shared_planner()
+    tuned = shared_planner(cfgmod.replace(CompanionConfig(),
+                                          planner={"rti_max_iterations": 1}))
+    from planner import PlannerConfig
+
+    assert default.cfg.rti_max_iterations == PlannerConfig().rti_max_iterations != 1
+    assert tuned.cfg.rti_max_iterations == 1
+    assert shared_planner(CompanionConfig()) is default
