@@ -1,7 +1,6 @@
 """MavlinkLink over loopback UDP: URLs, addressing, malformed input, listener errors, close."""
 
 import socket
-import threading
 import time
 
 import numpy as np
@@ -9,7 +8,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_io import LinkUrl, MavlinkLink
-from tests.helpers import wait_until
+from tests.helpers import Collector, wait_until
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -27,20 +26,6 @@ def raw_socket():
     s.bind(("127.0.0.1", 0))
     s.settimeout(2.0)
     return s
-
-
-class Collector:
-    def __init__(self):
-        self.items = []
-        self.lock = threading.Lock()
-
-    def __call__(self, msg, addr):
-        with self.lock:
-            self.items.append((msg, addr))
-
-    def types(self):
-        with self.lock:
-            return [m.get_type() for m, _ in self.items]
 
 
 @pytest.mark.parametrize(

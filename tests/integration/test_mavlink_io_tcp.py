@@ -2,14 +2,13 @@
 
 import hashlib
 import socket
-import threading
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_io import MavlinkLink
 from mavlink_io.signing import SigningKey
-from tests.helpers import wait_until
+from tests.helpers import Collector, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -26,24 +25,6 @@ def position(x):
 
 def packed(msg, system=1, component=1):
     return msg.pack(mavlink2.MAVLink(None, srcSystem=system, srcComponent=component))
-
-
-class Collector:
-    def __init__(self):
-        self.items = []
-        self.lock = threading.Lock()
-
-    def __call__(self, msg, addr):
-        with self.lock:
-            self.items.append(msg)
-
-    def xs(self):
-        with self.lock:
-            return [m.x for m in self.items if m.get_type() == "LOCAL_POSITION_NED"]
-
-    def types(self):
-        with self.lock:
-            return [m.get_type() for m in self.items]
 
 
 def tcp_client(port, host="127.0.0.1"):
