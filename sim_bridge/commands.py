@@ -30,6 +30,9 @@ VEHICLE_STREAMS = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_LOCAL_POSITION_NED
 HANDSHAKE_STREAMS = (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE)
 OBSTACLE_HEARTBEAT = "obstacle_heartbeat"
 MOCAP = "mocap"
+# Lockstep: ATTITUDE_TARGET asked for at a rate also streams within the step at its own
+# phase, as PX4 streams it whatever the commands do (the step-end one stays: the handshake)
+ATTITUDE_TARGET_STREAM = "attitude_target_stream"
 
 
 class StreamSchedule:
@@ -61,6 +64,8 @@ class StreamSchedule:
             if lockstep and (mid in HANDSHAKE_STREAMS or rate == 0):
                 continue  # once per control step instead
             self.defaults_us[mid] = max(round(1e6 / (rate or telemetry_rate_hz)), min_period_us)
+        if lockstep:
+            self.defaults_us[ATTITUDE_TARGET_STREAM] = 0  # until asked for
         self.lockstep = lockstep
         self.min_period_us = min_period_us
         self.periods_us = dict(self.defaults_us)
@@ -103,7 +108,9 @@ class StreamSchedule:
         if not (math.isfinite(msg_id_f) and math.isfinite(interval_us_f)):
             return MAV_RESULT_UNSUPPORTED
         key: object = int(msg_id_f)
-        if key in self.per_step():
+        if self.lockstep and key == MSG_ATTITUDE_TARGET:
+            key = ATTITUDE_TARGET_STREAM
+        elif key in self.per_step():
             return MAV_RESULT_ACCEPTED  # fixed by the lockstep handshake
         if key not in self.defaults_us:
             return MAV_RESULT_UNSUPPORTED

@@ -13,6 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.autopilot import MAV_RESULT_UNSUPPORTED
 from sim_bridge.commands import (
+    ATTITUDE_TARGET_STREAM,
     MOCAP,
     MSG_ATTITUDE,
     MSG_ATTITUDE_QUATERNION,
@@ -117,6 +118,7 @@ class SimServer:
                 MSG_LOCAL_POSITION_NED: params.local_position_rate_hz})
         self._answered = False
         self._setpoint_seen = False
+        self._step_end = False
         self._last_vehicle_frames: dict[int, bytes] = {}  # newest sent, per message id
         self._sample_t_us = -1
         self._sample: tuple = ()
@@ -236,6 +238,11 @@ class SimServer:
                 s = core.state
                 self._enqueue(self.enc.global_position(core.time_boot_ms, s.pos_ned_m,
                                                        s.vel_ned_m_s, s.yaw_rad))
+        elif key == ATTITUDE_TARGET_STREAM:
+            # at a step end the step's own ATTITUDE_TARGET follows the state: it must stay
+            # the step's last message (the handshake)
+            if not self._telemetry_cut() and not self._step_end:
+                self._enqueue(self.enc.attitude_target(core.time_boot_ms, ap))
         elif key == OBSTACLE_HEARTBEAT:
             for enc in self.obs_enc:
                 self._enqueue(enc.heartbeat(), tracks=True)
@@ -248,9 +255,11 @@ class SimServer:
                 if sample is not None:
                     self._enqueue(enc.local_position(t_ms, sample), tracks=True)
 
-    def _substep(self) -> None:
+    def _substep(self, *, step_end: bool = False) -> None:
         self.core.substep()
+        self._step_end = step_end
         self._emit_periodic()
+        self._step_end = False
 
     # ----------------------------------------------------------------- input
     def _receive(self, *, until_answer: bool = False) -> None:
@@ -436,8 +445,8 @@ class SimServer:
                 self._receive()
             last_step_wall = time.monotonic()
             self._process_inbound_due()
-            for _ in range(n_sub):
-                self._substep()
+            for i in range(n_sub):
+                self._substep(step_end=i == n_sub - 1)
                 self._process_inbound_due()
             self._emit_vehicle(self.schedule.per_step())
             self._flush()

@@ -114,9 +114,10 @@ def test_every_scenario_keeps_r_obs_with_150_ms_of_latency(name, tmp_path, share
 def test_the_echo_gives_the_delay_in_a_hover_at_once(tmp_path, shared_planner, link_ms,
                                                      vehicle_ms):
     """A hover excites nothing, so the attitude fit says nothing; the ATTITUDE_TARGET echo
-    gives the delay within half its period (lockstep: 50 ms) half a second into OFFBOARD
-    (before it the echo is the autopilot's own setpoint), and it is the delay compensated
-    until the fit is accepted."""
+    gives the delay within 20 ms (the simulator streams it at the 50 Hz asked for, at its
+    own phase within the lockstep step) half a second into OFFBOARD (before it the echo is
+    the autopilot's own setpoint), and it is the delay compensated until the fit is
+    accepted."""
     s = fly(load_scenario("hover"), CompanionConfig(), out_dir=tmp_path / "h",
             planner=shared_planner,
             sim_args=("--vehicle", str(_vehicle(tmp_path, vehicle_ms)),
@@ -127,7 +128,7 @@ def test_the_echo_gives_the_delay_in_a_hover_at_once(tmp_path, shared_planner, l
     echo = log["echo_delay_ms"]
     later = t > 0.5 + truth / 1000.0
     assert later.sum() > 20 and np.all(np.isfinite(echo[later]))
-    assert np.all(np.abs(echo[later] - truth) <= 25.0 + 1.0), (truth, echo[later][[0, -1]])
+    assert np.all(np.abs(echo[later] - truth) <= 20.0), (truth, echo[later][[0, -1]])
     assert np.allclose(log["delay_ms"][later], echo[later])
 
 

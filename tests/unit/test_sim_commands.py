@@ -6,6 +6,7 @@ import pytest
 
 from sim_bridge.autopilot import MAV_RESULT_ACCEPTED, MAV_RESULT_UNSUPPORTED
 from sim_bridge.commands import (
+    ATTITUDE_TARGET_STREAM,
     MOCAP,
     MSG_ATTITUDE,
     MSG_ATTITUDE_QUATERNION,
@@ -113,9 +114,14 @@ def test_set_message_interval_in_lockstep():
     assert MSG_LOCAL_POSITION_NED not in s.per_step()
     assert s.set_interval(MSG_LOCAL_POSITION_NED, 0, 0) == MAV_RESULT_ACCEPTED
     assert count(s, MSG_LOCAL_POSITION_NED, 1.0) == 30
-    # Per-step messages stay per step (the default vehicle's position among them).
-    assert s.set_interval(MSG_ATTITUDE_TARGET, 1e5, 0) == MAV_RESULT_ACCEPTED
+    # Per-step messages stay per step (the default vehicle's position among them); a rate
+    # asked for ATTITUDE_TARGET adds its stream within the step, as PX4 streams it.
+    assert count(s, ATTITUDE_TARGET_STREAM, 1.0) == 0  # not before it is asked for
+    assert s.set_interval(MSG_ATTITUDE_TARGET, 2e4, 0) == MAV_RESULT_ACCEPTED
     assert MSG_ATTITUDE_TARGET in s.per_step()
+    assert count(s, ATTITUDE_TARGET_STREAM, 1.0) == 50
+    assert s.set_interval(MSG_ATTITUDE_TARGET, -1, 0) == MAV_RESULT_ACCEPTED
+    assert count(s, ATTITUDE_TARGET_STREAM, 1.0) == 0 and MSG_ATTITUDE_TARGET in s.per_step()
     d = StreamSchedule(telemetry_rate_hz=50, mocap_rate_hz=100, lockstep=True,
                        min_period_us=5000)
     assert d.set_interval(MSG_LOCAL_POSITION_NED, 2e4, 0) == MAV_RESULT_ACCEPTED
