@@ -248,16 +248,21 @@ class Runner:
                 logger.warning("asked for %s at %.0f Hz: %s (flying with what it sends)",
                                name, rate, exc)
 
-    def _next_vehicle_cycle(self, last_ms: int, stale_s: float) -> VehicleState | None:
+    def _next_vehicle_cycle(self, last_ms: int, stale_s: float, due_s: float | None
+                            ) -> VehicleState | None:
         """Vehicle clock (lockstep): the next step's state, once the step's telemetry is
         complete (its ATTITUDE_TARGET, the last message of a step, arrived; an autopilot
         that sends none is taken as it comes). When the position comes with every step, a
-        step whose position was lost is skipped, as the simulator skips waiting for it."""
+        step whose position was lost is skipped, as the simulator skips waiting for it.
+        A state before the cycle is due (``due_s``: a message at its own rate within the
+        step) is returned as it comes, for its samples only."""
         deadline = time.monotonic() + stale_s
         while True:
             new = self.client.wait_state_after(last_ms, max(0.0, deadline - time.monotonic()),
                                                newest=True)
             if new is None or self.client.attitude_target_ms is None:
+                return new
+            if due_s is not None and new.newest_ms / 1000.0 + _DUE_TOLERANCE_S < due_s:
                 return new
             if not self.client.wait_attitude_target(new.newest_ms, _STEP_COMPLETE_WAIT_S):
                 logger.debug("no ATTITUDE_TARGET for %d ms: cycling without it", new.newest_ms)
@@ -378,7 +383,7 @@ class Runner:
             if new is not None and time.monotonic() - new.recv_monotonic_s > sf.stale_state_s:
                 new = None
             return new, cycle_t
-        new = self._next_vehicle_cycle(loop.last_ms, sf.stale_state_s)
+        new = self._next_vehicle_cycle(loop.last_ms, sf.stale_state_s, loop.next_due_s)
         return new, 0.0 if new is None else new.newest_ms / 1000.0
 
     def _fail_safe(self, reason: str, time_boot_ms: int, outcome: str = "failsafe", *,

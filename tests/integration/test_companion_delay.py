@@ -148,3 +148,24 @@ def test_the_echo_stops_the_ringing_before_the_fit_is_accepted(tmp_path, shared_
         ring[name] = ringing_std_rad(log["time_s"][early], log["cmd_roll_rad"][early])[0]
     assert ring["no_echo"] > 0.05, ring
     assert ring["echo"] < 0.3 * ring["no_echo"], ring
+
+
+def test_the_companion_flies_px4s_rates_in_lockstep_with_the_echo_streamed(tmp_path,
+                                                                          shared_planner):
+    """px4_sih: position at its own rate within the step, the ATTITUDE_TARGET stream asked
+    for at 50 Hz on top of the step's own. Every step is answered (no lockstep timeout, no
+    free run), a cycle every 50 ms, and the echo gives the preset's command latency (its
+    setpoint path; the link is clean) within 20 ms."""
+    from sim_bridge.vehicle import VehicleParams
+
+    truth_ms = VehicleParams.from_preset("px4_sih").command_latency_ms
+    s = fly(load_scenario("projectile"), CompanionConfig(), out_dir=tmp_path / "p",
+            planner=shared_planner, sim_args=("--vehicle", "px4_sih"))
+    sim = s["sim"]
+    assert sim["lockstep_timeouts"] == 0 and sim["free_run_steps"] == 0, sim
+    assert s["end"] == "stop requested" and s["cycle_period_ms"]["max"] == 50.0, s
+    assert s["state_rates_hz"]["ATTITUDE_TARGET"] > 40.0  # the stream, not one per step
+    log = _offboard(s)
+    later = log["time_s"] - log["time_s"][0] > 0.5
+    assert np.all(np.abs(log["echo_delay_ms"][later] - truth_ms) <= 20.0)
+    assert s["collisions"] == 0 and s["radius_violations"] == 0
