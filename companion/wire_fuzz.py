@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavlink_io.records import ClientStats
+from mavlink_io.records import CLIENT_RECORD_FIELDS, ClientStats
 from mavlink_io.tracks import FUTURE_TOLERANCE_S, OBSTACLE_COMPONENT
 from sim_bridge.fastpack import frame
 
@@ -89,13 +89,18 @@ KINDS: tuple[FuzzKind, ...] = (
 KIND_BY_NAME = {k.name: k for k in KINDS}
 
 
+# the flat table's prefix of each of CLIENT_RECORD_FIELDS
+_NESTED = {name: "tracks" if name == "tracks_link" else name for name in CLIENT_RECORD_FIELDS}
+
+
 def flat_counters(stats: ClientStats) -> dict[str, int]:
-    """Every counter of a client as one flat table (links as ``link.X`` / ``tracks.X``)."""
+    """Every counter of a client as one flat table (links as ``link.X`` / ``tracks.X``,
+    stream connections as ``transport.X``)."""
     out: dict[str, int] = {}
     for name in ClientStats.__dataclass_fields__:
         value = getattr(stats, name)
-        if name in ("link", "tracks_link"):
-            prefix = "link" if name == "link" else "tracks"
+        if name in _NESTED:
+            prefix = _NESTED[name]
             if value is not None:
                 out.update({f"{prefix}.{k}": int(v) for k, v in vars(value).items()})
         else:

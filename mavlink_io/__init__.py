@@ -4,8 +4,7 @@ NED <-> NWU frames."""
 from .autopilot import AutopilotClient
 from .link import LinkUrl, MavlinkLink
 from .px4 import CommandDenied, CommandError, CommandTimeout, px4_mode_name, px4_mode_numbers
-from .records import ClientStats, LinkStats, ObstacleMeasurement, VehicleState
-from .transport import TransportStats
+from .records import ClientStats, LinkStats, ObstacleMeasurement, TransportStats, VehicleState
 
 __all__ = [
     "AutopilotClient",

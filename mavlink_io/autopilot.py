@@ -29,7 +29,14 @@ from .px4 import (
     px4_mode_name,
 )
 from .ratelimit import RateLimitedLog
-from .records import AttitudeTargetEcho, ClientStats, ObstacleMeasurement, VehicleState
+from .records import (
+    CLIENT_RECORD_FIELDS,
+    AttitudeTargetEcho,
+    ClientStats,
+    ObstacleMeasurement,
+    TransportStats,
+    VehicleState,
+)
 from .setpoint import TYPE_MASK_ATTITUDE_THRUST, MessageRates, checked_setpoint
 from .signing import SigningKey
 from .tracks import MAX_SAMPLE_RATE_HZ, OBSTACLE_COMPONENT, ObstacleIntake
@@ -107,7 +114,7 @@ class AutopilotClient(AutopilotCommands):
         self._have_att_quat = False
         self._state: VehicleState | None = None
         self._counts = {k: 0 for k in ClientStats.__dataclass_fields__
-                        if k not in ("link", "tracks_link")}
+                        if k not in CLIENT_RECORD_FIELDS}
         self._intake = ObstacleIntake(queue_len=obstacle_queue_len,
                                       component=obstacle_component,
                                       tracks_clock=tracks_clock, counts=self._counts,
@@ -250,8 +257,14 @@ class AutopilotClient(AutopilotCommands):
     def stats(self) -> ClientStats:
         with self._cond:
             counts = dict(self._counts)
-        tracks = self._tracks_link.stats() if self._tracks_link is not None else None
-        return ClientStats(link=self._link.stats(), tracks_link=tracks, **counts)
+        tl = self._tracks_link
+
+        def streamed(link: MavlinkLink | None) -> TransportStats | None:
+            return link.transport_stats() if link is not None and link.url.stream else None
+
+        return ClientStats(link=self._link.stats(), tracks_link=tl.stats() if tl else None,
+                           transport=streamed(self._link), tracks_transport=streamed(tl),
+                           **counts)
 
     # --------------------------------------------------------------- commands
     def send_attitude_target(self, time_boot_ms: int, q_wxyz: Any, thrust_norm: float) -> bool:

@@ -110,11 +110,27 @@ class LinkStats:
 
 
 @dataclass(frozen=True)
+class TransportStats:
+    """Connection counters of a stream transport (all zero for UDP)."""
+
+    connects: int = 0  # connections made, the first one included
+    outages: int = 0  # connections lost (closed, reset, device gone)
+    connect_failures: int = 0  # attempts that failed while down
+    refused_peers: int = 0  # tcpin: connections refused (a second peer, or another host)
+
+
+# ClientStats fields that hold a link's or transport's record, not a counter
+CLIENT_RECORD_FIELDS = ("link", "tracks_link", "transport", "tracks_transport")
+
+
+@dataclass(frozen=True)
 class ClientStats:
     """Counters of an AutopilotClient (and its links)."""
 
     link: LinkStats
     tracks_link: LinkStats | None = None
+    transport: TransportStats | None = None  # connections of a stream link (None for UDP)
+    tracks_transport: TransportStats | None = None
     heartbeats_rx: int = 0
     states: int = 0
     obstacles: int = 0

@@ -16,12 +16,12 @@ import socket
 import threading
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
 from typing import Any
 
 import serial
 
 from .ratelimit import RateLimitedLog
+from .records import TransportStats
 
 logger = logging.getLogger(__name__)
 
@@ -39,16 +39,6 @@ TCP_KEEPALIVE_COUNT = 3
 
 class NotConnectedError(ConnectionError):
     """A stream transport between connections."""
-
-
-@dataclass(frozen=True)
-class TransportStats:
-    """Connection counters of a stream transport (all zero for UDP)."""
-
-    connects: int = 0  # connections made, the first one included
-    outages: int = 0  # connections lost (closed, reset, device gone)
-    connect_failures: int = 0  # attempts that failed while down
-    refused_peers: int = 0  # tcpin: connections refused (a second peer, or another host)
 
 
 class Transport(ABC):

@@ -190,3 +190,19 @@ def test_signed_links_over_tcp_refuse_unsigned_frames():
         assert wait_until(lambda: ap.stats().bad_signatures == 3, WAIT_S)
         assert seen.xs() == [float(i) for i in range(20)]
         plain.close()
+
+
+def test_the_clients_stats_carry_the_stream_links_connections():
+    """ClientStats holds a stream link's connects and outages (None for UDP), so a flight's
+    summary shows a link that came and went."""
+    from mavlink_io.autopilot import AutopilotClient
+
+    with AutopilotClient.connect("udpin:127.0.0.1:0") as udp:
+        assert udp.stats().transport is None
+    with AutopilotClient.connect("tcpin:127.0.0.1:0") as client:
+        port = client.link.local_address[1]
+        peer = tcp_client(port)
+        assert wait_until(lambda: client.stats().transport.connects == 1, WAIT_S)
+        peer.close()
+        assert wait_until(lambda: client.stats().transport.outages == 1, WAIT_S)
+        assert client.stats().tracks_transport is None

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from mavlink_io.records import ClientStats
+from mavlink_io.records import CLIENT_RECORD_FIELDS, ClientStats
 from mavlink_io.tracks import OBSTACLE_COMPONENT, ObstacleIntake
 
 
 def _intake(rate_hz: float) -> tuple[ObstacleIntake, dict[str, int]]:
-    counts = {k: 0 for k in ClientStats.__dataclass_fields__ if k not in ("link", "tracks_link")}
+    counts = {k: 0 for k in ClientStats.__dataclass_fields__ if k not in CLIENT_RECORD_FIELDS}
     return ObstacleIntake(queue_len=100_000, component=OBSTACLE_COMPONENT,
                           tracks_clock="vehicle", counts=counts, max_rate_hz=rate_hz), counts
 
