@@ -68,6 +68,8 @@ class EchoDelay:
         self._matched_t_s: float | None = None  # the newest command an echo has shown
         self.matches = 0
         self.unmatched = 0
+        self._estimate_s: float | None = None
+        self._stale = False  # a lag or an echo gap came since _estimate_s was computed
 
     def sent(self, t_s: float, q_wxyz: Sequence[float], thrust_norm: float) -> None:
         """The command computed for cycle time ``t_s`` (autopilot clock, s) went out."""
@@ -91,6 +93,7 @@ class EchoDelay:
         last = self._last_echo_t_s
         if last is not None and echo_t_s > last:
             self._gaps.append(echo_t_s - last)
+            self._stale = True
         self._last_echo_t_s = echo_t_s
         close = (np.abs(self._cmd_v - v).max(axis=1) <= ECHO_MATCH_TOL) \
             & (self._cmd_t <= echo_t_s)  # empty slots (NaN time) compare False
@@ -105,6 +108,7 @@ class EchoDelay:
         self._matched_t_s = t_cmd
         sample = EchoSample(t_cmd, echo_t_s)
         self._lags.append(sample.lag_s)
+        self._stale = True
         self.matches += 1
         return sample
 
@@ -114,7 +118,14 @@ class EchoDelay:
         return float(np.median(self._gaps)) if self._gaps else None
 
     def estimate_s(self) -> float | None:
-        """The delay (s), bounded to [0, max_delay_s]; None before ``min_samples`` lags."""
+        """The delay (s), bounded to [0, max_delay_s]; None before ``min_samples`` lags.
+        Computed once per new lag or echo, however often it is asked for."""
+        if self._stale:
+            self._estimate_s = self._estimate()
+            self._stale = False
+        return self._estimate_s
+
+    def _estimate(self) -> float | None:
         period = self.period_s
         if len(self._lags) < self.min_samples or period is None:
             return None

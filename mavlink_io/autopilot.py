@@ -29,6 +29,7 @@ from .px4 import (
     px4_mode_name,
 )
 from .ratelimit import RateLimitedLog
+from .rates import MessageRates
 from .records import (
     CLIENT_RECORD_FIELDS,
     AttitudeTargetEcho,
@@ -37,7 +38,7 @@ from .records import (
     TransportStats,
     VehicleState,
 )
-from .setpoint import TYPE_MASK_ATTITUDE_THRUST, MessageRates, checked_setpoint
+from .setpoint import TYPE_MASK_ATTITUDE_THRUST, checked_setpoint
 from .signing import SigningKey
 from .tracks import MAX_SAMPLE_RATE_HZ, OBSTACLE_COMPONENT, ObstacleIntake
 
@@ -344,8 +345,9 @@ class AutopilotClient(AutopilotCommands):
             self._on_attitude(msg)
         elif mtype == "ATTITUDE_TARGET":
             thrust = float(msg.thrust)
+            thrust_ok = math.isfinite(thrust) and 0.0 <= thrust <= 1.0
             with self._cond:
-                if math.isfinite(thrust) and 0.0 <= thrust <= 1.0:
+                if thrust_ok:
                     self._thrust_target = thrust
                 else:
                     self._counts["ignored_messages"] += 1
@@ -353,7 +355,7 @@ class AutopilotClient(AutopilotCommands):
                     self._target_ms = int(msg.time_boot_ms)
                     self._note_rate("ATTITUDE_TARGET", self._target_ms)
                     q = tuple(float(c) for c in msg.q)
-                    if 0.0 <= thrust <= 1.0 and all(math.isfinite(c) for c in q):
+                    if thrust_ok and all(math.isfinite(c) for c in q):
                         self._echoes.append(AttitudeTargetEcho(self._target_ms, q, thrust))
                     self._cond.notify_all()
         elif mtype == "EXTENDED_SYS_STATE":

@@ -118,7 +118,6 @@ class SimServer:
                 MSG_LOCAL_POSITION_NED: params.local_position_rate_hz})
         self._answered = False
         self._setpoint_seen = False
-        self._step_end = False
         self._last_vehicle_frames: dict[int, bytes] = {}  # newest sent, per message id
         self._sample_t_us = -1
         self._sample: tuple = ()
@@ -212,17 +211,17 @@ class SimServer:
             elif mid == MSG_ATTITUDE_TARGET:
                 self._enqueue(self.enc.attitude_target(t_ms, core.autopilot))
 
-    def _emit_periodic(self) -> None:
+    def _emit_periodic(self, *, step_end: bool = False) -> None:
         vehicle = []
         for key in self.schedule.due(self.core.t_us):
             if key in VEHICLE_STREAMS:
                 vehicle.append(key)
             else:
-                self._emit_stream(key)
+                self._emit_stream(key, step_end=step_end)
         if vehicle:
             self._emit_vehicle(vehicle)
 
-    def _emit_stream(self, key: object) -> None:
+    def _emit_stream(self, key: object, *, step_end: bool = False) -> None:
         core = self.core
         ap = core.autopilot
         if key == MSG_HEARTBEAT:
@@ -241,7 +240,7 @@ class SimServer:
         elif key == ATTITUDE_TARGET_STREAM:
             # at a step end the step's own ATTITUDE_TARGET follows the state: it must stay
             # the step's last message (the handshake)
-            if not self._telemetry_cut() and not self._step_end:
+            if not self._telemetry_cut() and not step_end:
                 self._enqueue(self.enc.attitude_target(core.time_boot_ms, ap))
         elif key == OBSTACLE_HEARTBEAT:
             for enc in self.obs_enc:
@@ -257,9 +256,7 @@ class SimServer:
 
     def _substep(self, *, step_end: bool = False) -> None:
         self.core.substep()
-        self._step_end = step_end
-        self._emit_periodic()
-        self._step_end = False
+        self._emit_periodic(step_end=step_end)
 
     # ----------------------------------------------------------------- input
     def _receive(self, *, until_answer: bool = False) -> None:
