@@ -259,21 +259,25 @@ class MavlinkLink:
         if peer is None:
             self._count("tx_no_peer")
             return False
+        # packed and sent under one lock: frames leave in the order of their signing
+        # timestamps and sequence numbers (two threads sending, the heartbeat's and the
+        # cycle's, could otherwise swap them, and the receiver drops the older as a replay)
         with self._send_lock:
             if self._clock is not None:
                 self._encoder.signing.timestamp = self._clock.next(
                     self._parser.signing.timestamp)
             buf = msg.pack(self._encoder)
             self._encoder.seq = (self._encoder.seq + 1) % 256
-        try:
-            self._transport.send(buf, peer)
-        except NotConnectedError:  # the stream dropped since peer_address was read
-            self._count("tx_no_peer")
-            return False
-        except OSError as exc:
-            self._count("tx_errors")
-            self._rlog.warning("tx", "link %s: send to %s failed: %s", self.name, peer, exc)
-            return False
+            try:
+                self._transport.send(buf, peer)
+            except NotConnectedError:  # the stream dropped since peer_address was read
+                self._count("tx_no_peer")
+                return False
+            except OSError as exc:
+                self._count("tx_errors")
+                self._rlog.warning("tx", "link %s: send to %s failed: %s", self.name, peer,
+                                   exc)
+                return False
         self._count("frames_tx")
         return True
 
