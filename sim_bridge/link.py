@@ -17,7 +17,6 @@ import math
 import socket
 from dataclasses import dataclass, field
 
-import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.signing import require_signatures
@@ -76,13 +75,44 @@ class LinkStats:
         self.rejected_reasons[reason] = self.rejected_reasons.get(reason, 0) + 1
 
 
+MAVLINK2_STX = 0xFD
+
+
+def frame_content(frame: bytes) -> bytes:
+    """A frame's header and payload without the sequence number, and so without the
+    checksum and signature, which cover it."""
+    if frame[:1] == bytes((MAVLINK2_STX,)) and len(frame) >= 10:
+        return frame[:4] + frame[5:10 + frame[1]]  # STX len incompat compat | sys comp id3
+    return frame[:2] + frame[3:6 + frame[1]] if len(frame) >= 6 else frame  # MAVLink 1
+
+
+class ContentDraws:
+    """Two seeded uniforms per message, keyed by its content (:func:`frame_content`) and
+    how often that content came before: a message's fate does not depend on how many
+    others (repeats, heartbeats on the wall clock) went before it, so a seeded run loses
+    and delays the same messages every time."""
+
+    def __init__(self, seed: int, salt: bytes = b"") -> None:
+        self._seed = int(seed).to_bytes(8, "little", signed=True) + salt
+        self._occurrences: dict[bytes, int] = {}
+
+    def uniforms(self, frame: bytes) -> tuple[float, float]:
+        key = frame_content(frame)
+        n = self._occurrences.get(key, 0)
+        self._occurrences[key] = n + 1
+        digest = hashlib.blake2b(key + n.to_bytes(4, "little") + self._seed,
+                                 digest_size=16).digest()
+        return (int.from_bytes(digest[:8], "little") / 2.0**64,
+                int.from_bytes(digest[8:], "little") / 2.0**64)
+
+
 class OutboundQueue:
-    """Datagrams waiting for their (simulated) delivery time."""
+    """Datagrams (unsigned frames) waiting for their (simulated) delivery time."""
 
     def __init__(self, faults: FaultConfig, seed: int, stats: LinkStats) -> None:
         self.faults = faults
         self.stats = stats
-        self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0x0B]))
+        self._draws = ContentDraws(seed, b"out")
         self._heap: list[tuple[int, int, socket.socket, bytes, tuple[Address, ...]]] = []
         self._seq = 0
 
@@ -91,10 +121,11 @@ class OutboundQueue:
         f = self.faults
         delay_us = 0
         if f.active:
-            if f.loss > 0.0 and self._rng.random() < f.loss:
+            u_loss, u_jit = self._draws.uniforms(data)
+            if u_loss < f.loss:
                 self.stats.out_dropped += 1
                 return
-            delay_us = round(1000.0 * (f.latency_ms + f.jitter_ms * self._rng.random()))
+            delay_us = round(1000.0 * (f.latency_ms + f.jitter_ms * u_jit))
         self._seq += 1
         heapq.heappush(self._heap, (t_us + delay_us, self._seq, sock, data, addrs))
 
@@ -122,18 +153,10 @@ class InboundFaults:
     def __init__(self, faults: FaultConfig, seed: int) -> None:
         self.faults = faults
         self.seed = int(seed)
-        self._occurrences: dict[bytes, int] = {}
+        self._draws = ContentDraws(seed)
 
     def _uniforms(self, msg: mavlink2.MAVLink_message) -> tuple[float, float]:
-        buf = bytes(msg.get_msgbuf())
-        key = buf[:4] + buf[5:]  # without the sequence number
-        n = self._occurrences.get(key, 0)
-        self._occurrences[key] = n + 1
-        digest = hashlib.blake2b(key + n.to_bytes(4, "little") + self.seed.to_bytes(8, "little",
-                                 signed=True), digest_size=16).digest()
-        a = int.from_bytes(digest[:8], "little") / 2.0**64
-        b = int.from_bytes(digest[8:], "little") / 2.0**64
-        return a, b
+        return self._draws.uniforms(bytes(msg.get_msgbuf()))
 
     def delay_us(self, msg: mavlink2.MAVLink_message) -> int | None:
         """Delay for this message in microseconds, or None when it is lost."""

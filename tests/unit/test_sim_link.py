@@ -84,6 +84,40 @@ def test_inbound_faults_are_keyed_by_content_not_arrival_order():
     assert all(10_000 <= d <= 15_000 for d in ra if d is not None)
 
 
+def test_a_messages_fate_does_not_depend_on_its_sequence_number():
+    """The same setpoint sent with another sequence number (the sender sent more
+    heartbeats before it, on its own clock) is lost or delayed the same: the checksum and
+    signature, which cover the sequence number, are not part of the key."""
+    faults = FaultConfig(loss=0.3, latency_ms=10.0, jitter_ms=5.0)
+    first, second = InboundFaults(faults, seed=5), InboundFaults(faults, seed=5)
+    for k in range(100):
+        ENC.seq = k % 256
+        a = MavlinkDecoder(LinkStats()).decode(setpoint_bytes(50 * k))[0]
+        ENC.seq = (k + 37) % 256
+        b = MavlinkDecoder(LinkStats()).decode(setpoint_bytes(50 * k))[0]
+        assert bytes(a.get_msgbuf()) != bytes(b.get_msgbuf())
+        assert first.delay_us(a) == second.delay_us(b)
+
+
+def test_outbound_faults_are_keyed_by_content_not_by_what_went_before():
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    faults = FaultConfig(loss=0.3, latency_ms=10.0, jitter_ms=5.0)
+    try:
+        plain, busy = OutboundQueue(faults, 2, LinkStats()), OutboundQueue(faults, 2, LinkStats())
+        hb = bytes(ENC.heartbeat_encode(2, 12, 0, 0, 4).pack(ENC))
+        frames = [setpoint_bytes(50 * k) for k in range(100)]
+        for k, f in enumerate(frames):
+            plain.push(0, sock, f, (("127.0.0.1", 9),))
+            for _ in range(k % 3):  # repeats and heartbeats on the sender's own clock
+                busy.push(0, sock, hb, (("127.0.0.1", 9),))
+            busy.push(0, sock, f, (("127.0.0.1", 9),))
+        got_plain = [(d[1]) for d in plain.pop_due(10**9)]
+        got_busy = [d[1] for d in busy.pop_due(10**9) if d[1] != hb]
+        assert got_plain == got_busy and 10 < len(frames) - len(got_plain) < 50
+    finally:
+        sock.close()
+
+
 def test_outbound_queue_delays_in_sim_time_and_drops_seeded():
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
