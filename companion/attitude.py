@@ -76,6 +76,7 @@ class ThrustMap:
 # learn a 0.62 vehicle from 0.5 in the 1.2 s of streaming before OFFBOARD, slow enough that
 # a few wrong samples cannot drop the vehicle.
 HOVER_RATE_MAX_PER_S = 0.15
+AUTOPILOT_HOVER_RATE_MAX_PER_S = 0.6  # learning from the autopilot's own hover throttle
 # What a sample must look like to teach the hover throttle (both estimators):
 LEVEL_VZ_MAX_M_S = 0.15  # the autopilot's own hover: nearly no climb or sink ...
 LEVEL_TILT_COS_MIN = 0.97  # ... and nearly level (14 deg)
@@ -123,11 +124,16 @@ class HoverThrottleEstimator:
         if not SAMPLE_DT_S[0] < dt < SAMPLE_DT_S[1]:
             return self.hover_throttle
         alpha = dt / (AUTOPILOT_THROTTLE_TAU_S + dt)
-        return self._move(alpha * (throttle - self.hover_throttle), dt)
+        # a measurement, not an inference from noisy accelerations: it may move faster, so
+        # the estimate has settled when OFFBOARD starts (at the in-flight rate it was short
+        # by up to 0.03 on a vehicle hovering at 0.7, which then sank 0.3 m after the switch)
+        return self._move(alpha * (throttle - self.hover_throttle), dt,
+                          AUTOPILOT_HOVER_RATE_MAX_PER_S)
 
-    def _move(self, step: float, dt: float) -> float:
+    def _move(self, step: float, dt: float, rate_per_s: float = HOVER_RATE_MAX_PER_S
+              ) -> float:
         """Apply one step, rate-limited and clamped into [minimum, maximum]."""
-        lim = HOVER_RATE_MAX_PER_S * dt
+        lim = rate_per_s * dt
         est = self.hover_throttle + min(lim, max(-lim, step))
         self.hover_throttle = min(self._max, max(self._min, est))
         return self.hover_throttle

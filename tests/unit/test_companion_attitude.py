@@ -100,13 +100,35 @@ def test_linear_thrust_curve_and_its_hover_estimate():
 
 
 def test_hover_throttle_estimate_moves_at_a_bounded_rate():
-    from companion.attitude import HOVER_RATE_MAX_PER_S, HoverThrottleEstimator
+    from companion.attitude import (
+        AUTOPILOT_HOVER_RATE_MAX_PER_S,
+        HOVER_RATE_MAX_PER_S,
+        HoverThrottleEstimator,
+    )
 
     est = HoverThrottleEstimator(0.5, time_constant_s=1.5, gravity_m_s2=9.81, drag_z_per_s=0.2,
                                  minimum=0.15, maximum=0.9)
-    for k in range(11):  # 0.5 s of an absurd 0.95 throttle from the autopilot's target
+    for k in range(3):  # 0.1 s of an absurd 0.95 throttle from the autopilot's target
         est.observe_autopilot(0.05 * k, 0.95, 0.0, 1.0)
-    assert est.hover_throttle == pytest.approx(0.5 + 0.5 * HOVER_RATE_MAX_PER_S)
-    for k in range(11, 200):  # a true 0.62 is learnt within the streaming time
+    assert est.hover_throttle == pytest.approx(0.5 + 0.1 * AUTOPILOT_HOVER_RATE_MAX_PER_S)
+    for k in range(3, 200):  # a true 0.62 is learnt within the streaming time
         est.observe_autopilot(0.05 * k, 0.62, 0.0, 1.0)
     assert est.hover_throttle == pytest.approx(0.62, abs=1e-3)
+    # in flight the estimate comes from accelerations: it moves at the slower rate
+    start = est.hover_throttle
+    for k in range(11):
+        est.update(10.0 + 0.05 * k, 3.0 * k * 0.05, 1.0, 9.81)  # climbing hard on hover thrust
+    assert abs(est.hover_throttle - start) <= 0.5 * HOVER_RATE_MAX_PER_S + 1e-9
+
+
+def test_the_autopilots_hover_throttle_is_learnt_within_the_streaming_time():
+    """A vehicle hovering at 0.7 (the default guess 0.5) is known to 1 % when OFFBOARD
+    starts, after the config's streaming time."""
+    from companion.config import CompanionConfig
+
+    est = HoverThrottleEstimator(0.5, time_constant_s=1.5, gravity_m_s2=9.81, drag_z_per_s=0.2,
+                                 minimum=0.15, maximum=0.9)
+    dt = 0.05
+    for k in range(round(CompanionConfig().safety.offboard_stream_s / dt)):
+        est.observe_autopilot(dt * k, 0.7, 0.0, 1.0)
+    assert est.hover_throttle == pytest.approx(0.7, abs=0.007)
