@@ -25,10 +25,13 @@ import numpy as np
 
 from companion import config as cfgmod
 from companion import flightlog
+from companion.campaign import avoid
 from companion.config import CompanionConfig
 from companion.demo import fly, load_scenario
 from companion.metrics import hold_error_m, ringing_std_rad
 from companion.safety import FlightState
+from sim_bridge import scenario as sim_scenario
+from sim_bridge.vehicle import VehicleParams
 
 logger = logging.getLogger(__name__)
 
@@ -104,6 +107,10 @@ def fly_case(case: Case, out_dir: Path, planner: Any = None,
             seed=case.seed, sim_args=sim_args, planner=planner)
     log = flightlog.load(s["log"])
     off = log[log["safety_state"] == int(FlightState.OFFBOARD)]
+    bounds = avoid.scenario_bounds_m(sim_scenario.load_scenario(case.scenario),
+                                     VehicleParams.load(_vehicle_args(case.vehicle)[-1]
+                                                        if case.vehicle != "model" else None),
+                                     case.latency_ms)
     t = off["time_s"]
     out: dict[str, Any] = {
         "scenario": case.scenario, "vehicle": case.vehicle, "latency_ms": case.latency_ms,
@@ -111,7 +118,9 @@ def fly_case(case: Case, out_dir: Path, planner: Any = None,
         "obstacles": [{"id": o["id"], "r_obs_m": o["r_obs_m"],
                        "min_distance_m": o["min_distance_m"],
                        "margin_m": None if o["min_distance_m"] is None
-                       else round(o["min_distance_m"] - o["r_obs_m"], 4)}
+                       else round(o["min_distance_m"] - o["r_obs_m"], 4),
+                       "bound_m": None if bounds.get(o["id"]) is None
+                       else round(bounds[o["id"]], 4)}
                       for o in s["obstacles"]],
         "collisions": s["collisions"], "radius_violations": s["radius_violations"],
         "solve_ms": s["solve_ms"], "loop_overhead_ms": s["loop_overhead_ms"],
@@ -147,7 +156,8 @@ def cases(seeds: tuple[int, ...], px4_preset: str | None) -> list[Case]:
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    """Min distance (margin to r_obs) per case: base | new."""
+    """Min distance per case: base | new; with the avoidability rule's bound (the best the
+    vehicle could keep, campaign/avoid.py) where it is within twice r_obs."""
     key = {}
     for r in rows:
         k = (Path(r["scenario"]).stem, r["vehicle"], r["latency_ms"], r["seed"])
@@ -158,7 +168,10 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         def fmt(r: dict[str, Any] | None) -> tuple[str, str]:
             if r is None:
                 return "-", "-"
-            d = " / ".join(f"{o['min_distance_m']:.3f}" for o in r["obstacles"]) or "-"
+            d = " / ".join(f"{o['min_distance_m']:.3f}" + (
+                f" (bound {o['bound_m']:.3f})" if o.get("bound_m") is not None
+                and o["bound_m"] < 2.0 * o["r_obs_m"] else "")
+                for o in r["obstacles"]) or "-"
             nan = float("nan")
             h = f"{r.get('hold_rms_m', nan):.3f} / {r.get('ringing_rad', nan):.3f}"
             return d, h
@@ -173,6 +186,10 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     for variant in ("base", "new"):
         rs = [r for r in rows if r["variant"] == variant]
         margins = [o["margin_m"] for r in rs for o in r["obstacles"] if o["margin_m"] is not None]
+        # the avoidability rule's bound (campaign/avoid.py): r_obs within the vehicle's reach
+        avoidable = [o for r in rs for o in r["obstacles"]
+                     if o["margin_m"] is not None and (o["bound_m"] is None
+                                                      or o["bound_m"] >= o["r_obs_m"])]
         solve = [r["solve_ms"]["p99"] for r in rs if r["solve_ms"]["p99"] is not None]
         over = [r["loop_overhead_ms"]["p99"] for r in rs if r["loop_overhead_ms"]["p99"]]
         out[variant] = {
@@ -180,6 +197,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "radius_violations": int(sum(r["radius_violations"] for r in rs)),
             "collisions": int(sum(r["collisions"] for r in rs)),
             "worst_margin_m": min(margins) if margins else None,
+            "violations_avoidable": sum(o["margin_m"] < 0.0 for o in avoidable),
+            "obstacles_unavoidable": sum(o["bound_m"] is not None and o["bound_m"] < o["r_obs_m"]
+                                         for r in rs for o in r["obstacles"]),
             "solve_ms_p99_median": float(np.median(solve)) if solve else None,
             "loop_overhead_ms_p99_median": float(np.median(over)) if over else None,
         }

@@ -21,6 +21,7 @@ from companion.campaign.spec import CampaignSpec, vehicle_params
 OBSTACLE_ID0 = 100
 _STREAMS = {"scenario": 1, "vehicle": 2, "link": 3, "tracking": 4}
 _G_NED = np.array((0.0, 0.0, 9.81))
+REACH_SPARE_S = 0.5  # reach curves flown this far past the last arrival
 
 
 @dataclass(frozen=True)
@@ -77,17 +78,11 @@ def _heading(az_deg: float) -> np.ndarray:
 
 def _path(table: dict[str, Any], dt_s: float, t_end_s: float) -> np.ndarray:
     """Positions from launch on, every dt_s, as the simulator integrates them."""
-    from sim_bridge.scenario import ObstacleSpec, ObstacleState, step_obstacle
+    from sim_bridge.scenario import ObstacleSpec
 
-    spec = ObstacleSpec(**{**table, "launch_s": 0.0, "first_detection_s": None,
-                           "pos0_ned_m": tuple(table["pos0_ned_m"]),
-                           "vel0_ned_m_s": tuple(table["vel0_ned_m_s"])})
-    obs = ObstacleState.initial(spec)
-    out = [obs.pos_ned_m.copy()]
-    for k in range(round(t_end_s / dt_s)):
-        step_obstacle(obs, k * dt_s, dt_s)
-        out.append(obs.pos_ned_m.copy())
-    return np.array(out)
+    return avoid.obstacle_path(ObstacleSpec(**{
+        **table, "first_detection_s": None, "pos0_ned_m": tuple(table["pos0_ned_m"]),
+        "vel0_ned_m_s": tuple(table["vel0_ned_m_s"])}), dt_s, t_end_s)
 
 
 def _shoot(table: dict[str, Any], target: np.ndarray, t_s: float, dt_s: float) -> list[float]:
@@ -108,19 +103,6 @@ def _shoot(table: dict[str, Any], target: np.ndarray, t_s: float, dt_s: float) -
                          - p) / 1e-4
         v = v + np.linalg.solve(jac, err)
     return v.tolist()
-
-
-def _closest(table: dict[str, Any], hold: np.ndarray, dt_s: float,
-             t_end_s: float) -> tuple[float, float, float, float]:
-    """Miss distance, time to it, speed and path elevation there (held-still vehicle)."""
-    path = _path(table, dt_s, t_end_s)
-    d = np.linalg.norm(path - hold, axis=1)
-    k = int(np.argmin(d))
-    k0, k1 = max(k - 1, 0), min(k + 1, len(path) - 1)
-    vel = (path[k1] - path[k0]) / (dt_s * max(k1 - k0, 1))
-    speed = float(np.linalg.norm(vel))
-    elev = math.asin(max(-1.0, min(1.0, -vel[2] / speed))) if speed > 0 else 0.0
-    return float(d[k]), k * dt_s, speed, elev
 
 
 def _ball_table(oid: int, p: dict[str, Any], launch_s: float, dt_s: float) -> dict[str, Any]:
@@ -271,6 +253,13 @@ def draw_run(spec: CampaignSpec, seed: int) -> RunDraw:
     in_flight = tracking["first_detection"] == "in_flight"
     obstacles = []
     horizon = spec.duration_s + 1.0
+    n_steps = round(horizon / dt_s)
+    paths, radii, starts = [], [], []
+    latency = vp.command_latency_ms + link["to_vehicle.latency_ms"] \
+        + link["from_vehicle.latency_ms"]
+    reaction = avoid.reaction_s(rate_hz=tracking["rate_hz"], dropout=tracking["dropout"],
+                                latency_ms=latency)
+    delay = tracking["detection_delay_s"] if in_flight else 0.0
     for table, kind in zip(tables, kinds, strict=True):
         if in_flight:
             table["first_detection_s"] = table["launch_s"] + tracking["detection_delay_s"]
@@ -279,17 +268,28 @@ def draw_run(spec: CampaignSpec, seed: int) -> RunDraw:
             obstacles.append(ObstacleDraw(table["id"], kind, table, table["r_obs_m"], miss,
                                           None, None))
             continue
-        miss, tta, speed, elev = _closest(table, hold, dt_s, horizon - table["launch_s"])
+        path = _path(table, dt_s, horizon - table["launch_s"])
+        miss, tta, speed, elev = avoid.closest_approach(path, hold, dt_s)
         obstacles.append(ObstacleDraw(table["id"], kind, table, table["r_obs_m"], miss, tta,
                                       speed, elev))
-    latency = vp.command_latency_ms + link["to_vehicle.latency_ms"] \
-        + link["from_vehicle.latency_ms"]
-    reaction = avoid.reaction_s(rate_hz=tracking["rate_hz"], dropout=tracking["dropout"],
-                                latency_ms=latency)
-    delay = tracking["detection_delay_s"] if in_flight else 0.0
+        # on the run's clock: at its release point until launch
+        wait = round(table["launch_s"] / dt_s)
+        paths.append(np.concatenate([np.repeat(path[:1], wait, axis=0), path])[:n_steps + 1])
+        radii.append(table["r_obs_m"])
+        starts.append(table["launch_s"] + reaction + delay)
+    # the curves as far as the last arrival, on the run's clock from the first launch
+    arrivals = [o.table["launch_s"] + o.time_to_arrival_s for o in obstacles
+                if o.time_to_arrival_s is not None]
+    launches = [o.table["launch_s"] for o in obstacles if o.time_to_arrival_s is not None]
+    reach = avoid.reach_curves(vp, math.ceil(2.0 * (max(arrivals) - min(launches))) / 2.0
+                               + REACH_SPARE_S) if arrivals else None
+    covered = None
+    if paths and not waypoints:  # the joint test is about the hold point
+        covered = avoid.covered_at_s(np.stack(paths), np.asarray(radii), hold, min(starts),
+                                     reach, dt_s)
     avoidability = avoid.assess([avoid.ObstacleCase(o.r_obs_m, o.miss_m, o.time_to_arrival_s,
                                                     o.path_elevation_rad, delay)
-                                 for o in obstacles], reaction)
+                                 for o in obstacles], reaction, reach, covered)
     scenario = {
         "name": f"{spec.name}-{seed}", "description": f"campaign {spec.name}, seed {seed}",
         "duration_s": spec.duration_s, "vehicle_radius_m": spec.scenario.vehicle_radius_m,
