@@ -107,10 +107,13 @@ def fly_case(case: Case, out_dir: Path, planner: Any = None,
             seed=case.seed, sim_args=sim_args, planner=planner)
     log = flightlog.load(s["log"])
     off = log[log["safety_state"] == int(FlightState.OFFBOARD)]
-    bounds = avoid.scenario_bounds_m(sim_scenario.load_scenario(case.scenario),
-                                     VehicleParams.load(_vehicle_args(case.vehicle)[-1]
-                                                        if case.vehicle != "model" else None),
-                                     case.latency_ms)
+    scen = sim_scenario.load_scenario(case.scenario)
+    # the rule's bound is about a vehicle at its hold point: with several obstacles the
+    # vehicle may be elsewhere when a later one comes, so only a lone obstacle gets one
+    moving = [o for o in scen.obstacles if o.motion != "static"]
+    bounds = avoid.scenario_bounds_m(scen, VehicleParams.load(
+        _vehicle_args(case.vehicle)[-1] if case.vehicle != "model" else None),
+        case.latency_ms) if len(moving) == 1 else {}
     t = off["time_s"]
     out: dict[str, Any] = {
         "scenario": case.scenario, "vehicle": case.vehicle, "latency_ms": case.latency_ms,
