@@ -19,7 +19,7 @@ RUNTIME_FIELDS = frozenset({
     "backend", "fallback_backends", "deadline_ms", "rti_max_iterations",
     "rti_violation_tol_m", "rti_fast_path", "rti_codegen_slots", "hpipm_mode",
     "hpipm_iter_max", "hpipm_warm_start", "max_abs_angle_rad", "max_speed_m_s",
-    "safety_radius_max_m"})
+    "safety_radius_max_m", "escape_offset_m", "escape_trigger_m"})
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,10 @@ class PlannerConfig:
     slack_weight_lin: float = 1.0e4
     slack_weight_quad: float = 1.0e4
     # SQP real-time iteration: extra iterations when the predicted clearance is violated.
+    # Plans that cannot keep their clearance are solved again from the warm start moved up
+    # and down by this much at the horizon's end (0: never); the least violating is kept.
+    escape_offset_m: float = 0.3
+    escape_trigger_m: float = 1.0e-3  # ... when the predicted clearance is violated by more
     rti_max_iterations: int = 4
     rti_violation_tol_m: float = 1.0e-4
     rti_margin_m: float = 0.01
@@ -110,6 +114,8 @@ class PlannerConfig:
             finite_pos(name)
         finite_pos("safety_radius_max_m", allow_zero=True)
         finite_pos("rti_margin_m", allow_zero=True)
+        finite_pos("escape_offset_m", allow_zero=True)
+        finite_pos("escape_trigger_m", allow_zero=True)
         finite_pos("rti_inside_weight_z")
         for name, n in (("drag_1_s", 3), ("q_x", 8), ("q_u", 3), ("q_du", 3), ("u_min", 3),
                         ("u_max", 3)):

@@ -33,6 +33,7 @@ logger = logging.getLogger(__name__)
 
 PROJECTION_TOL = 1e-7
 FALLBACK_SHARE = 0.5  # share of the deadline a fallback back-end needs and may use
+ESCAPE_SHARE = 0.5  # share of the deadline the first solve and its escape starts may use
 
 
 @dataclass(frozen=True)
@@ -144,6 +145,9 @@ class Planner:
             if i > 0 and left < FALLBACK_SHARE * deadline:
                 break
             r_i = self._run(be, guess, p, left)
+            if i == 0 and r_i.ok and self.cfg.escape_offset_m > 0.0 \
+                    and r_i.max_clearance_violation_m > self.cfg.escape_trigger_m:
+                r_i = self._escape_starts(be, guess, p, r_i, t0, deadline)
             if r_i.ok:
                 res, used = r_i, be.name
                 late = (time.perf_counter() - t0) * 1e3 > deadline
@@ -198,10 +202,41 @@ class Planner:
                 continue
             self.backends.append(be)
 
-    def _run(self, be: Backend, guess: np.ndarray, p: np.ndarray, left_ms: float
-             ) -> BackendResult:
+    def _escape_starts(self, be: Backend, guess: np.ndarray, p: np.ndarray,
+                       best: BackendResult, t0: float, deadline_ms: float) -> BackendResult:
+        """The plan cannot keep its clearance: solve again from the warm start moved up and
+        down (ramped to escape_offset_m at the horizon's end) and keep the plan with the
+        smallest predicted violation, then the cheapest.
+
+        The linearisation picks the side an obstacle is passed on from the guess, and a
+        ball aimed at the vehicle leaves that choice to noise; from a guess already on one
+        side the iteration keeps to it, so each side gets its own solve. A start runs only
+        if, taking as long as the first solve did, it ends within ESCAPE_SHARE of the
+        deadline (a late plan counts as not ok), and it is given what is left of that share.
+        """
+        lay = self.layout
+        rows = np.array([lay.z_idx(k) + 2 for k in range(1, lay.n + 1)])  # height (NWU z)
+        ramp = self.cfg.escape_offset_m * np.arange(1, lay.n + 1) / lay.n
+        first_ms = (time.perf_counter() - t0) * 1e3
+        for sign in (1.0, -1.0):
+            left = ESCAPE_SHARE * deadline_ms - (time.perf_counter() - t0) * 1e3
+            if left < first_ms:
+                break
+            start = guess.copy()
+            start[rows] += sign * ramp
+            r = self._run(be, start, p, left, shift_duals=False)
+            self.stats["escape_starts"] += 1
+            if r.ok and (r.max_clearance_violation_m, r.cost) \
+                    < (best.max_clearance_violation_m, best.cost):
+                best = r
+                self.stats["escape_taken"] += 1
+        return best
+
+    def _run(self, be: Backend, guess: np.ndarray, p: np.ndarray, left_ms: float, *,
+             shift_duals: bool | None = None) -> BackendResult:
+        shift = self._v_prev is not None if shift_duals is None else shift_duals
         try:
-            return be.solve(guess, p, max(left_ms, 0.0), shift_duals=self._v_prev is not None)
+            return be.solve(guess, p, max(left_ms, 0.0), shift_duals=shift)
         except Exception as exc:  # numerical trouble must never escape solve()
             logger.exception("back-end %s raised", be.name)
             self.stats["exceptions"] += 1

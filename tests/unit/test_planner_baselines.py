@@ -101,7 +101,8 @@ def closed_loop(apf, x, tracks, steps):
     xs, us = [x.copy()], []
     for k in range(steps):
         moved = [(np.asarray(p0) + k * TS * np.asarray(v), v) for p0, v in tracks]
-        plan = apf.solve(x, u, HOVER_X, *obstacles(*moved))
+        # the law's behaviour, not its timing: a loaded machine must not make it "late"
+        plan = apf.solve(x, u, HOVER_X, *obstacles(*moved), deadline_ms=1e4)
         assert plan.ok and plan.backend == "apf"
         u = plan.u0
         x = euler_np(x, u, cfg=CFG)

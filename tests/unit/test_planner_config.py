@@ -46,6 +46,7 @@ def test_from_toml_unknown_key(tmp_path):
     ("u_max", (9.0, 0.35, 0.35)), ("q_x", (1.0,) * 7), ("q_u", (-1.0, 1.0, 1.0)),
     ("max_obstacles", 0), ("deadline_ms", -1.0), ("backend", "osqp"),
     ("fallback_backends", ("nope",)), ("safety_radius_max_m", -0.1), ("hpipm_mode", "fast"),
+    ("escape_offset_m", -0.1), ("escape_trigger_m", float("nan")),
 ])
 def test_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):

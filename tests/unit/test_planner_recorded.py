@@ -42,8 +42,10 @@ LONG_DEADLINE_MS = 1e4  # no result may depend on the machine's load
 
 
 def _config(backend: str) -> PlannerConfig:
+    # one start per solve: the recording pins each back-end's solution from the warm start;
+    # the escape starts (a choice between such solutions) are tested on their own
     return replace(PlannerConfig(), backend=backend, fallback_backends=(),
-                   deadline_ms=LONG_DEADLINE_MS)
+                   deadline_ms=LONG_DEADLINE_MS, escape_offset_m=0.0)
 
 
 def _case_inputs(cfg: PlannerConfig, count: int, t0_s: float, k: int
