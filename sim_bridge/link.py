@@ -152,7 +152,6 @@ class InboundFaults:
 
     def __init__(self, faults: FaultConfig, seed: int) -> None:
         self.faults = faults
-        self.seed = int(seed)
         self._draws = ContentDraws(seed)
 
     def _uniforms(self, msg: mavlink2.MAVLink_message) -> tuple[float, float]:

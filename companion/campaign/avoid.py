@@ -74,8 +74,12 @@ class Reach:
     down_m: np.ndarray
 
     def at(self, curve: np.ndarray, time_s: float | np.ndarray) -> np.ndarray:
-        t = np.arange(len(curve)) * self.dt_s
-        return np.interp(np.maximum(time_s, 0.0), t, curve)
+        # the curves are on a uniform grid: interpolate in step units, no time axis built
+        k = np.minimum(np.maximum(np.asarray(time_s, dtype=float), 0.0) / self.dt_s,
+                       len(curve) - 1)
+        lo = np.floor(k).astype(int)
+        hi = np.minimum(lo + 1, len(curve) - 1)
+        return curve[lo] + (k - lo) * (curve[hi] - curve[lo])
 
 
 def _fly(vehicle: Any, tilt_max_rad: float, thrust_of: Any, n: int, ts_s: float,
