@@ -34,6 +34,7 @@ logger = logging.getLogger(__name__)
 PROJECTION_TOL = 1e-7
 FALLBACK_SHARE = 0.5  # share of the deadline a fallback back-end needs and may use
 ESCAPE_SHARE = 0.5  # share of the deadline the first solve and its escape starts may use
+ESCAPE_STARTS = 2  # up, down
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,8 @@ class Planner:
         self.stats: Counter[str] = Counter()
         self.limits = self.problem.limits
         self._v_prev: np.ndarray | None = None
+        # the last plan could not keep its clearance: this one shares its time with the starts
+        self._escaping = False
         self._model: ModelParams | None = None
         # fallbacks the cache holds load in a thread (deserialising leaves the interpreter
         # free) while the primary completes and is exercised here
@@ -144,10 +147,16 @@ class Planner:
             left = deadline - (time.perf_counter() - t0) * 1e3
             if i > 0 and left < FALLBACK_SHARE * deadline:
                 break
-            r_i = self._run(be, guess, p, left)
-            if i == 0 and r_i.ok and self.cfg.escape_offset_m > 0.0 \
-                    and r_i.max_clearance_violation_m > self.cfg.escape_trigger_m:
-                r_i = self._escape_starts(be, guess, p, r_i, t0, deadline)
+            escape = i == 0 and self.cfg.escape_offset_m > 0.0
+            budget = left
+            if escape and self._escaping:  # leave the starts their share of the time
+                budget = min(left, ESCAPE_SHARE * deadline / (1 + ESCAPE_STARTS))
+            r_i = self._run(be, guess, p, budget)
+            if escape:
+                self._escaping = r_i.ok \
+                    and r_i.max_clearance_violation_m > self.cfg.escape_trigger_m
+                if self._escaping:
+                    r_i = self._escape_starts(be, guess, p, r_i, t0, deadline)
             if r_i.ok:
                 res, used = r_i, be.name
                 late = (time.perf_counter() - t0) * 1e3 > deadline
@@ -185,6 +194,7 @@ class Planner:
     def reset(self) -> None:
         """Forget the warm start (e.g. after the companion re-engages)."""
         self._v_prev = None
+        self._escaping = False
         for be in self.backends:
             be.reset()
 
@@ -210,21 +220,27 @@ class Planner:
 
         The linearisation picks the side an obstacle is passed on from the guess, and a
         ball aimed at the vehicle leaves that choice to noise; from a guess already on one
-        side the iteration keeps to it, so each side gets its own solve. A start runs only
-        if, taking as long as the first solve did, it ends within ESCAPE_SHARE of the
-        deadline (a late plan counts as not ok), and it is given what is left of that share.
+        side the iteration keeps to it, so each side gets its own solve. The starts share
+        ESCAPE_SHARE of the deadline with the first solve (a late plan counts as not ok):
+        while plans keep failing their clearance, the first solve is given a third of it
+        (it then stops after fewer SQP iterations), and each start an equal part of what
+        is left, if that part holds one SQP iteration of the first solve (it runs at least
+        one). The first plan to fail (an obstacle just appeared) had the whole deadline, so
+        its starts seldom fit.
         """
         lay = self.layout
         rows = np.array([lay.z_idx(k) + 2 for k in range(1, lay.n + 1)])  # height (NWU z)
         ramp = self.cfg.escape_offset_m * np.arange(1, lay.n + 1) / lay.n
         first_ms = (time.perf_counter() - t0) * 1e3
-        for sign in (1.0, -1.0):
+        iteration_ms = first_ms / max(1, best.sqp_iterations)
+        for k, sign in enumerate((1.0, -1.0)):
             left = ESCAPE_SHARE * deadline_ms - (time.perf_counter() - t0) * 1e3
-            if left < first_ms:
+            share = left / (ESCAPE_STARTS - k)
+            if share < iteration_ms:
                 break
             start = guess.copy()
             start[rows] += sign * ramp
-            r = self._run(be, start, p, left, shift_duals=False)
+            r = self._run(be, start, p, share, shift_duals=False)
             self.stats["escape_starts"] += 1
             if r.ok and (r.max_clearance_violation_m, r.cost) \
                     < (best.max_clearance_violation_m, best.cost):

@@ -89,6 +89,7 @@ class BackendResult:
     cost: float
     max_clearance_violation_m: float
     max_rate_violation_rad: float
+    sqp_iterations: int = 1  # linearisations (1 for a back-end that solves the NLP at once)
 
 
 class Backend(ABC):

@@ -476,9 +476,10 @@ class SqpRtiHpipm(Backend):
             if elapsed * (it + 1) / it > budget_ms:
                 break
         if best is None:
-            return self._result(var, v, p_k, qp_iters, ok=False, reason=reason)
-        if reason != "ok":
+            best = self._result(var, v, p_k, qp_iters, ok=False, reason=reason)
+        elif reason != "ok":
             best.reason = f"ok({reason} in iteration {it})"
+        best.sqp_iterations = it
         return best
 
     def _result(self, var: _Variant, v: np.ndarray, p: np.ndarray, iters: int,

@@ -1,5 +1,7 @@
 """Planner behaviour: hover, limits, the projectile run, fallbacks and input validation."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -373,3 +375,51 @@ def test_unstable_estimate_is_clipped_into_the_stable_box(planner):
     assert planner.stats["model_clipped"] >= 20
     clipped = bad.bounded()
     assert clipped.tau_phi_s == TAU_BOUNDS_S[0] and clipped.is_bounded()
+
+
+class Recording(SqpRtiHpipm):
+    """The default back-end, noting the time budget of every solve it is given."""
+
+    name = "recording"
+
+    def __init__(self, cfg, problem):
+        super().__init__(cfg, problem)
+        self.budgets_ms = []
+        self.called_s = []
+
+    def solve(self, v_guess, p, budget_ms, shift_duals):
+        self.budgets_ms.append(budget_ms)
+        self.called_s.append(time.perf_counter())
+        return super().solve(v_guess, p, budget_ms, shift_duals)
+
+
+def test_escape_starts_share_the_deadline_while_plans_fail(problem):
+    """On the wall clock: the first plan that cannot keep its clearance had the whole
+    deadline; while plans keep failing, the first solve gets a third of the escape share
+    and the starts no more than the rest; a feasible plan gives the deadline back."""
+    from planner.planner import ESCAPE_SHARE
+    be = Recording(CFG, problem)
+    pl = Planner(CFG, backends=[be])
+    obs, clr, act = no_obstacles()
+    clr[0], act[0] = 0.5, True
+    obs[0] = np.linspace([0.4, 0.0, 1.0], [-7.6, 0.0, 1.0], N + 1)  # on the vehicle in 0.1 s
+    u = np.array(CFG.u_ref)
+    share = ESCAPE_SHARE * CFG.deadline_ms
+    be.budgets_ms.clear()
+    first = pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
+    assert first.max_clearance_violation_m > CFG.escape_trigger_m
+    assert be.budgets_ms[0] > 0.9 * CFG.deadline_ms
+    for _ in range(3):
+        be.budgets_ms.clear()
+        be.called_s.clear()
+        plan = pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
+        assert_valid(plan, u)
+        assert be.budgets_ms[0] <= share / 3 + 1e-9
+        # no start is given time past the share (measured from the first solve's call)
+        for t_s, budget in zip(be.called_s[1:], be.budgets_ms[1:], strict=True):
+            assert (t_s - be.called_s[0]) * 1e3 + budget <= share + 1e-6
+    obs[0] = [3.0, 0.0, 1.0]  # far: the plan keeps its clearance
+    pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
+    be.budgets_ms.clear()
+    pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
+    assert be.budgets_ms == [pytest.approx(CFG.deadline_ms, rel=0.1)]
