@@ -33,6 +33,7 @@ def run(scenarios: tuple[str, ...], repeats: int = 1, seed: int = 1) -> dict[str
     cfg = CompanionConfig()
     t0 = time.monotonic()
     planner = Planner(planner_config(cfg))
+    planner.wait_ready()  # the loop's overhead with nothing loading beside it
     build_s = time.monotonic() - t0
     results: dict[str, object] = {}
     all_overhead: list[float] = []

@@ -101,6 +101,7 @@ class Runner:
         self._overhead_ms: list[float] = []
         self._cycles = 0
         self._stream_start_s: float | None = None
+        self._planner_wait_logged = False
         self._offboard_since_s: float | None = None
         self._offboard_attempts = 0
         self._offboard_seen = False
@@ -147,6 +148,21 @@ class Runner:
         if arm:
             self.client.arm()
 
+    def _planner_ready(self) -> bool:
+        """Every part of the planner loaded (it loads in the background after its first
+        variants), so that no solve in OFFBOARD waits for one: on the wall clock the loop
+        streams on until it is; in lockstep the cycle waits, so a run stays deterministic."""
+        planner = self.ctl.planner
+        if getattr(planner, "ready", True):
+            return True
+        if not self._wall:
+            planner.wait_ready()
+            return True
+        if not self._planner_wait_logged:
+            logger.info("planner still loading: OFFBOARD waits for it")
+            self._planner_wait_logged = True
+        return False
+
     def _engage(self, state: VehicleState) -> None:
         """After streaming long enough: OFFBOARD, then arm if allowed and needed.
 
@@ -162,6 +178,8 @@ class Runner:
             if not state.armed and not self.cfg.arm:
                 self.safety.to(FlightState.STOPPED, "vehicle is disarmed; pass --arm to arm it",
                                state.time_boot_ms)
+                return
+            if not self._planner_ready():
                 return
             if self._wall:
                 if self._commands is None:

@@ -318,6 +318,7 @@ def run(quick: bool = False, parts: tuple[str, ...] = ("fuzz", "ack_loss", "trac
 
     t0 = time.monotonic()
     planner = Planner(planner_config(CompanionConfig()))
+    planner.wait_ready()
     out: dict[str, Any] = {"quick": quick, "loadavg_start": os.getloadavg(),
                            "planner_build_s": round(time.monotonic() - t0, 2)}
     with tempfile.TemporaryDirectory(prefix="wire-bench-") as tmp_name:

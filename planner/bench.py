@@ -16,8 +16,9 @@ for the real-time iteration, NLP iterations for fatrop and ipopt); "sqp_iteratio
 the first solves counts linearisations of the real-time iteration.
 "build" times Planner construction in child processes: cold with an empty cache
 directory, then warm (a second process on the same directory), wall and CPU time (the
-CPU time is what a loaded machine changes least). "load" is os.getloadavg() before and
-after the run.
+CPU time is what a loaded machine changes least): "build_s" until the planner can plan
+(its first slot variants), "ready_s" until everything has loaded (Planner.wait_ready).
+"load" is os.getloadavg() before and after the run.
 "targets" checks the default back-end against the issue's targets.
 """
 
@@ -75,8 +76,11 @@ t1 = time.perf_counter()
 c1 = time.process_time()
 pl = Planner(PlannerConfig())
 t2 = time.perf_counter()
+pl.wait_ready()
+t3 = time.perf_counter()
 c = default_cache()
 print(json.dumps({"import_s": round(t1 - t0, 3), "build_s": round(t2 - t1, 3),
+                  "ready_s": round(t3 - t1, 3),
                   "build_cpu_s": round(time.process_time() - c1, 3),
                   "cache_hits": c.hits, "cache_misses": c.misses}))
 """
@@ -191,6 +195,7 @@ def run(backends: list[str], counts: tuple[int, ...], repeats: int, build: bool 
         cfg = replace(base, fallback_backends=())
         # built directly: optional back-ends (alpaqa_panoc) are not PlannerConfig.backend values
         planner = Planner(cfg, backends=[BACKEND_CLASSES[name](cfg, Problem(cfg))])
+        planner.wait_ready()  # the solves are timed with nothing loading beside them
         build_s = time.perf_counter() - t0
         res: dict = {"build_s": round(build_s, 3)}
         for count in counts:

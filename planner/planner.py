@@ -8,9 +8,11 @@ Plan.status values:
 Any status may end in "+u0_projected" when the final guard had to move u0 into the input
 box or the rate window of u_prev. Only "ok" has plan.ok == True.
 A fallback back-end runs only while half the deadline is left and is built with that half
-as its own time cap, so a failing step returns within about one deadline. Fallbacks that
-the disk cache (planner.cache) holds are loaded in a thread while the primary is loaded
-and exercised; __init__ returns when both are done.
+as its own time cap, so a failing step returns within about one deadline. __init__ returns
+once the primary can plan (its first slot variants loaded and exercised); the rest of the
+primary and the fallbacks that the disk cache (planner.cache) holds load in a thread
+(deserialising leaves the interpreter free), and a solve that needs a part not loaded yet
+waits for it. wait_ready() waits for everything (the companion calls it before OFFBOARD).
 """
 
 from __future__ import annotations
@@ -101,20 +103,30 @@ class Planner:
         # the last plan could not keep its clearance: this one shares its time with the starts
         self._escaping = False
         self._model: ModelParams | None = None
-        # fallbacks the cache holds load in a thread (deserialising leaves the interpreter
-        # free) while the primary completes and is exercised here
-        self._loader = threading.Thread(target=self._load_fallbacks, args=(pending,),
-                                        name="planner-fallbacks", daemon=True)
-        self._loader.start()
-        for be in self.backends[:1]:
-            be.complete()
+        # the fallbacks the cache holds load in one thread from now on, the primary's other
+        # slot variants in another once its first ones have been exercised
+        self._loaders = [threading.Thread(target=self._load_fallbacks, args=(pending,),
+                                          name="planner-fallbacks", daemon=True)]
+        self._loaders[0].start()
         self._warm_up(self.backends[:1])
-        # Nothing runs in the background once __init__ returns: a caller that measures solve
-        # times (delay compensation) would otherwise fly the first time differently.
-        self._loader.join()
+        self._loaders.append(threading.Thread(target=self._complete_primary,
+                                              name="planner-variants", daemon=True))
+        self._loaders[1].start()
         self.stats.clear()
 
     # ------------------------------------------------------------------ public
+    @property
+    def ready(self) -> bool:
+        """Everything loaded: no solve will wait for a part of the planner."""
+        return not any(t.is_alive() for t in self._loaders)
+
+    def wait_ready(self, timeout_s: float | None = None) -> bool:
+        """Wait until everything is loaded (``ready``); False if timeout_s passed first."""
+        end = None if timeout_s is None else time.monotonic() + timeout_s
+        for t in self._loaders:
+            t.join(None if end is None else max(0.0, end - time.monotonic()))
+        return self.ready
+
     def solve(self, x: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray,
               obs_pos_m: np.ndarray, clearance_m: np.ndarray, active: np.ndarray, *,
               model: ModelParams | None = None, deadline_ms: float | None = None) -> Plan:
@@ -199,6 +211,12 @@ class Planner:
             be.reset()
 
     # ----------------------------------------------------------------- helpers
+    def _complete_primary(self) -> None:
+        try:
+            self.backends[0].complete()
+        except Exception:  # a solve that needs the part loads it again, and says why
+            logger.exception("loading the rest of %s failed", self.backend_name)
+
     def _load_fallbacks(self, names: list[str]) -> None:
         """Build, exercise and append the fallbacks, each capped to FALLBACK_SHARE of the
         deadline (runs in a thread; the list append is atomic)."""

@@ -8,4 +8,6 @@ def shared_planner():
     from companion.controller import planner_config
     from planner import Planner
 
-    return Planner(planner_config(CompanionConfig()))
+    planner = Planner(planner_config(CompanionConfig()))
+    planner.wait_ready()  # flights on the wall clock start with nothing loading
+    return planner

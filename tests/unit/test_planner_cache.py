@@ -161,6 +161,7 @@ _START = textwrap.dedent("""
     from planner.cache import default_cache
     cfg = PlannerConfig(horizon_steps=10, max_obstacles=2, fallback_backends=("ipopt",))
     pl = Planner(cfg)
+    ready = pl.wait_ready(120.0)  # the rest loads in the background
     n = cfg.horizon_steps
     x = np.array([0.2, -0.1, 0.9, 0.0, 0.1, 0.0, 0.0, 0.0])
     ref = np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0])
@@ -168,7 +169,8 @@ _START = textwrap.dedent("""
     plan = pl.solve(x, np.array(cfg.u_ref), ref, obs, np.full((2, n + 1), 0.5),
                     np.array([True, False]))
     c = default_cache()
-    print(json.dumps({"hits": c.hits, "misses": c.misses, "refused": c.refused,
+    print(json.dumps({"ready": ready and pl.ready,
+                      "hits": c.hits, "misses": c.misses, "refused": c.refused,
                       "symbolic": "_symbolic_built" in pl.problem.__dict__,
                       "backends": [b.name for b in pl.backends],
                       "u": plan.u_traj.tolist(), "status": plan.status}))
@@ -184,6 +186,7 @@ def test_second_start_loads_everything_from_the_cache(tmp_path):
         return json.loads(out.stdout.splitlines()[-1])
 
     cold, warm = start(), start()
+    assert cold["ready"] and warm["ready"]
     assert cold["misses"] > 0 and cold["symbolic"]
     assert warm["misses"] == 0 and warm["refused"] == 0 and warm["hits"] >= cold["misses"]
     assert not warm["symbolic"]  # nothing was rebuilt from expressions

@@ -423,3 +423,22 @@ def test_escape_starts_share_the_deadline_while_plans_fail(problem):
     be.budgets_ms.clear()
     pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
     assert be.budgets_ms == [pytest.approx(CFG.deadline_ms, rel=0.1)]
+
+
+def test_a_planner_plans_before_everything_has_loaded(planner):
+    """The constructor returns with the first slot variants; a solve that needs a larger
+    one (five obstacles) at once waits for it and plans as a fully loaded planner does."""
+    planner.wait_ready()
+    fresh = Planner(CFG)
+    obs, clr, act = no_obstacles()
+    for i in range(5):
+        obs[i] = [2.0 + 0.3 * i, 1.5 - 0.7 * i, 1.0]
+        clr[i], act[i] = 0.5, True
+    u = np.array(CFG.u_ref)
+    planner.reset()
+    plans = [pl.solve(HOVER_X, u, HOVER_X, obs, clr, act, deadline_ms=1e4)
+             for pl in (fresh, planner)]
+    assert all(p.ok for p in plans)
+    np.testing.assert_allclose(plans[0].u_traj, plans[1].u_traj, atol=1e-9)
+    assert fresh.wait_ready(120.0) and fresh.ready
+    assert [b.name for b in fresh.backends] == [b.name for b in planner.backends]
