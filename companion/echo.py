@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import statistics
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -115,7 +116,8 @@ class EchoDelay:
     @property
     def period_s(self) -> float | None:
         """The echo's period (median stamp gap), None before two echoes."""
-        return float(np.median(self._gaps)) if self._gaps else None
+        # statistics on a few dozen floats: numpy's per-call overhead is ten times the sort
+        return statistics.median(self._gaps) if self._gaps else None
 
     def estimate_s(self) -> float | None:
         """The delay (s), bounded to [0, max_delay_s]; None before ``min_samples`` lags.
@@ -129,6 +131,7 @@ class EchoDelay:
         period = self.period_s
         if len(self._lags) < self.min_samples or period is None:
             return None
-        lo, hi = np.percentile(np.asarray(self._lags), (10.0, 90.0))
-        d = 0.5 * (float(lo) + float(hi)) - 0.5 * period
+        # deciles with linear interpolation between order statistics (numpy's default)
+        deciles = statistics.quantiles(self._lags, n=10, method="inclusive")
+        d = 0.5 * (deciles[0] + deciles[-1]) - 0.5 * period
         return min(max(d, 0.0), self.max_delay_s)

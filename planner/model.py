@@ -63,23 +63,25 @@ class ModelParams:
         return self.bounded() == self
 
 
+def _xdot_floats(x: list[float], u: list[float], th: list[float], g: float) -> list[float]:
+    """Eq. 1 on Python floats (the one copy behind xdot_np and the delay prediction)."""
+    vx, vy, vz, phi, theta = x[3], x[4], x[5], x[6], x[7]
+    thrust = u[0]
+    c_phi = math.cos(phi)
+    return [vx, vy, vz,
+            thrust * c_phi * math.sin(theta) - th[4] * vx,
+            -thrust * math.sin(phi) - th[5] * vy,
+            thrust * c_phi * math.cos(theta) - g - th[6] * vz,
+            (th[2] * u[1] - phi) / th[0],
+            (th[3] * u[2] - theta) / th[1]]
+
+
 def xdot_np(x: np.ndarray, u: np.ndarray, *, cfg: PlannerConfig,
             model: ModelParams | None = None) -> np.ndarray:
     """Continuous-time dynamics (numpy twin); ``model`` overrides the config's parameters."""
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
-    th = (model or ModelParams.from_config(cfg)).as_vector()
-    v = x[3:6]
-    phi, theta = x[6], x[7]
-    thrust = u[0]
-    acc = np.array([
-        thrust * np.cos(phi) * np.sin(theta),
-        -thrust * np.sin(phi),
-        thrust * np.cos(phi) * np.cos(theta) - cfg.gravity_m_s2,
-    ]) - th[4:7] * v
-    dphi = (th[2] * u[1] - phi) / th[0]
-    dtheta = (th[3] * u[2] - theta) / th[1]
-    return np.concatenate([v, acc, [dphi, dtheta]])
+    th = (model or ModelParams.from_config(cfg)).as_vector().tolist()
+    return np.array(_xdot_floats(np.asarray(x, dtype=float).tolist(),
+                                 np.asarray(u, dtype=float).tolist(), th, cfg.gravity_m_s2))
 
 
 def xdot_ca(x: ca.SX | ca.MX, u: ca.SX | ca.MX, *, cfg: PlannerConfig,
@@ -146,6 +148,9 @@ def predict_over_delay(x: np.ndarray, pending: list[tuple[float, np.ndarray]],
     x = np.asarray(x, dtype=float).copy()
     if delay_s <= 0.0 or not pending:
         return x
+    th = (model or ModelParams.from_config(cfg)).as_vector().tolist()
+    g = cfg.gravity_m_s2
+    xs = x.tolist()  # on floats: a few dozen steps of 8 numbers, numpy's overhead dominates
     t = 0.0
     for i, (start, u) in enumerate(pending):
         end = pending[i + 1][0] if i + 1 < len(pending) else delay_s
@@ -154,10 +159,11 @@ def predict_over_delay(x: np.ndarray, pending: list[tuple[float, np.ndarray]],
             continue
         n = max(1, math.ceil((b - a) / max_step_s - 1e-9))
         h = (b - a) / n
+        us = np.asarray(u, dtype=float).tolist()
         for _ in range(n):
-            x = euler_np(x, u, cfg=cfg, model=model, dt_s=h)
+            xs = [xi + h * di for xi, di in zip(xs, _xdot_floats(xs, us, th, g), strict=True)]
         t = b
-    return x
+    return np.array(xs)
 
 
 def euler_function(cfg: PlannerConfig) -> ca.Function:

@@ -108,3 +108,19 @@ def test_echo_settings_are_checked():
         from_mapping({"delay": {"echo_window": 10, "echo_min_samples": 20}})
     with pytest.raises(ConfigError, match=r"delay\.echo"):
         from_mapping({"delay": {"echo": "yes"}})
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_estimate_is_the_lags_decile_midpoint_less_half_the_echo_period(seed):
+    """The estimate's formula against numpy's percentile and median on the same lags and
+    echo gaps (the version it replaced), to 1e-12 s."""
+    rng = np.random.default_rng(seed)
+    est = EchoDelay(window=int(rng.integers(5, 41)), min_samples=5, max_delay_s=0.4)
+    cmds = _commands(rng, 120)
+    echo_t = np.cumsum(rng.uniform(0.012, 0.03, 300))
+    _fly(est, cmds, echo_t, float(rng.uniform(0.0, 0.2)))
+    lags, gaps = list(est._lags), list(est._gaps)
+    assert len(lags) >= est.min_samples
+    lo, hi = np.percentile(lags, (10.0, 90.0))
+    want = min(max(0.5 * (lo + hi) - 0.5 * float(np.median(gaps)), 0.0), est.max_delay_s)
+    assert est.estimate_s() == pytest.approx(want, abs=1e-12)
