@@ -262,7 +262,7 @@ class OnlineIdentifier:
         m = self._model
         roll, pitch = fits
         reasons = [f"{n}: {f.reason}" for n, f in zip(("roll", "pitch"), fits, strict=True)
-                   if not f.ok]
+                   if f.reason]
         tau = [m.tau_phi_s, m.tau_theta_s]
         gain = [m.k_phi, m.k_theta]
         for i, f in enumerate(fits):

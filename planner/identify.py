@@ -72,7 +72,8 @@ class AttitudeFit:
     """meas' = (gain * cmd(t - delay_s) + bias_rad - meas) / tau_s on one axis.
 
     rms_rad and r2 are output-error figures: the fitted model simulated over the whole record
-    from the first measurement, against the measurement. Values are NaN when no fit ran.
+    from the first measurement, against the measurement. Values are NaN when no fit ran. A
+    response outside the model's bounds is fitted at the bound (ok, with a note in reason).
     """
 
     delay_s: float
@@ -195,6 +196,17 @@ def fit_attitude(t_s: np.ndarray, cmd_rad: np.ndarray, meas_rad: np.ndarray, *,
     i_best, j_best = np.unravel_index(int(np.argmin(cost)), cost.shape)
     delay = _parabola_min(d_loc, cost[:, j_best], int(i_best))
     tau = math.exp(_parabola_min(np.log(taus), cost[i_best, :], int(j_best)))
+    notes = []
+    if not TAU_BOUNDS_S[0] <= tau <= TAU_BOUNDS_S[1]:
+        # a response faster (slower) than the model can hold: the bound is the nearest model
+        # it can, with the delay refitted for it (a clipped tau shifts the lag into the delay)
+        notes.append(f"tau_s {tau:.3g} clipped into {TAU_BOUNDS_S}")
+        tau = _clip(tau, TAU_BOUNDS_S)
+        a_b = math.exp(-h / tau)
+        xs_b = _simulate_first_order(ub_loc, np.full(d_loc.size, a_b))
+        dec_b = np.broadcast_to((a_b ** np.arange(n))[:, None], xs_b.shape)
+        cost_b = _batched_sse([xs_b, 1.0 - dec_b, dec_b], y)[0]
+        delay = _parabola_min(d_loc, cost_b, int(np.argmin(cost_b)))
     # Final linear LS and figures at the refined (delay, tau).
     a1 = math.exp(-h / tau)
     x1 = _simulate_first_order(ubar(np.array([delay])), np.array([a1]))[:, 0]
@@ -206,15 +218,14 @@ def fit_attitude(t_s: np.ndarray, cmd_rad: np.ndarray, meas_rad: np.ndarray, *,
     rms = float(np.sqrt(np.mean(resid**2)))
     var = float(np.var(y))
     r2 = 1.0 - float(np.mean(resid**2)) / var if var > 0.0 else math.nan
-    problems = [p for p in (_outside("delay_s", delay, DELAY_BOUNDS_S),
-                            _outside("tau_s", tau, TAU_BOUNDS_S),
-                            _outside("gain", float(gain), GAIN_BOUNDS)) if p]
-    if not r2 >= min_r2:
-        problems.insert(0, f"poor fit (r2 {r2:.2f} < {min_r2})")
+    notes += [f"{p} (clipped)" for p in (_outside("delay_s", delay, DELAY_BOUNDS_S),
+                                           _outside("gain", float(gain), GAIN_BOUNDS)) if p]
+    ok = r2 >= min_r2
+    if not ok:
+        notes.insert(0, f"poor fit (r2 {r2:.2f} < {min_r2})")
     logger.debug("attitude fit: delay %.3f s tau %.3f s K %.3f r2 %.3f", delay, tau, gain, r2)
-    return AttitudeFit(_clip(delay, DELAY_BOUNDS_S), _clip(tau, TAU_BOUNDS_S),
-                       _clip(float(gain), GAIN_BOUNDS), float(bias), rms, r2, excitation,
-                       int(t.size), not problems, "; ".join(problems))
+    return AttitudeFit(_clip(delay, DELAY_BOUNDS_S), tau, _clip(float(gain), GAIN_BOUNDS),
+                       float(bias), rms, r2, excitation, int(t.size), ok, "; ".join(notes))
 
 
 # -- translational part: drag and thrust ------------------------------------------------------

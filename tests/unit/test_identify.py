@@ -113,10 +113,22 @@ def test_attitude_fit_outside_the_bounds_is_clipped_and_flagged():
     cmd = excitation(t, seed=6)
     meas = plant(t, cmd, delay_s=0.05, tau_s=0.03, gain=2.5, noise_rad=0.002)
     fit = fit_attitude(t, cmd, meas)
-    assert not fit.ok and "outside" in fit.reason
-    assert TAU_BOUNDS_S[0] <= fit.tau_s <= TAU_BOUNDS_S[1]
-    assert GAIN_BOUNDS[0] <= fit.gain <= GAIN_BOUNDS[1]
+    assert fit.ok and "clipped" in fit.reason  # the nearest model the planner can hold
+    assert fit.tau_s == TAU_BOUNDS_S[0] and fit.gain == GAIN_BOUNDS[1]
     assert DELAY_BOUNDS_S[0] <= fit.delay_s <= DELAY_BOUNDS_S[1]
+
+
+def test_a_response_faster_than_the_bound_moves_its_lag_into_the_delay():
+    """A vehicle with tau under the bound is fitted at the bound, its delay refitted for it:
+    the model's lag (delay + tau) stays the vehicle's, rather than the prior being kept."""
+    t = stamps(20.0, seed=8)
+    cmd = excitation(t, seed=8)
+    meas = plant(t, cmd, delay_s=0.12, tau_s=0.06, gain=0.95, noise_rad=0.002)
+    fit = fit_attitude(t, cmd, meas)
+    assert fit.ok and fit.tau_s == TAU_BOUNDS_S[0], fit.reason
+    assert fit.delay_s < 0.12 - 0.02  # part of the missing lag moved into the delay
+    assert fit.delay_s + fit.tau_s == pytest.approx(0.12 + 0.06, abs=0.03)
+    assert fit.gain == pytest.approx(0.95, abs=0.05) and fit.r2 > 0.95
 
 
 def translational(t, *, hover, exponent, drag, delay_s=0.1, seed=0):
