@@ -73,7 +73,7 @@ class AttitudeFit:
 
     rms_rad and r2 are output-error figures: the fitted model simulated over the whole record
     from the first measurement, against the measurement. Values are NaN when no fit ran. A
-    response outside the model's bounds is fitted at the bound (ok, with a note in reason).
+    response faster than TAU_BOUNDS_S allows is fitted at its floor (ok, noted in reason).
     """
 
     delay_s: float
@@ -197,11 +197,12 @@ def fit_attitude(t_s: np.ndarray, cmd_rad: np.ndarray, meas_rad: np.ndarray, *,
     delay = _parabola_min(d_loc, cost[:, j_best], int(i_best))
     tau = math.exp(_parabola_min(np.log(taus), cost[i_best, :], int(j_best)))
     notes = []
-    if not TAU_BOUNDS_S[0] <= tau <= TAU_BOUNDS_S[1]:
-        # a response faster (slower) than the model can hold: the bound is the nearest model
-        # it can, with the delay refitted for it (a clipped tau shifts the lag into the delay)
-        notes.append(f"tau_s {tau:.3g} clipped into {TAU_BOUNDS_S}")
-        tau = _clip(tau, TAU_BOUNDS_S)
+    if tau < TAU_BOUNDS_S[0]:
+        # a response faster than the model can hold (its floor is 2 Ts, for the integration,
+        # not for plausibility): the floor is the nearest model, with the delay refitted for
+        # it (the lag the clipped tau misses moves into the delay)
+        notes.append(f"tau_s {tau:.3g} clipped to {TAU_BOUNDS_S[0]}")
+        tau = TAU_BOUNDS_S[0]
         a_b = math.exp(-h / tau)
         xs_b = _simulate_first_order(ub_loc, np.full(d_loc.size, a_b))
         dec_b = np.broadcast_to((a_b ** np.arange(n))[:, None], xs_b.shape)
@@ -218,14 +219,17 @@ def fit_attitude(t_s: np.ndarray, cmd_rad: np.ndarray, meas_rad: np.ndarray, *,
     rms = float(np.sqrt(np.mean(resid**2)))
     var = float(np.var(y))
     r2 = 1.0 - float(np.mean(resid**2)) / var if var > 0.0 else math.nan
-    notes += [f"{p} (clipped)" for p in (_outside("delay_s", delay, DELAY_BOUNDS_S),
-                                           _outside("gain", float(gain), GAIN_BOUNDS)) if p]
-    ok = r2 >= min_r2
-    if not ok:
-        notes.insert(0, f"poor fit (r2 {r2:.2f} < {min_r2})")
+    # anything else outside the box is no vehicle the model should take: a slower attitude,
+    # or a gain or delay at its bound, is what fitting a limit cycle gives (one frequency)
+    problems = [p for p in (_outside("delay_s", delay, DELAY_BOUNDS_S),
+                            _outside("tau_s", tau, TAU_BOUNDS_S),
+                            _outside("gain", float(gain), GAIN_BOUNDS)) if p]
+    if not r2 >= min_r2:
+        problems.insert(0, f"poor fit (r2 {r2:.2f} < {min_r2})")
     logger.debug("attitude fit: delay %.3f s tau %.3f s K %.3f r2 %.3f", delay, tau, gain, r2)
-    return AttitudeFit(_clip(delay, DELAY_BOUNDS_S), tau, _clip(float(gain), GAIN_BOUNDS),
-                       float(bias), rms, r2, excitation, int(t.size), ok, "; ".join(notes))
+    return AttitudeFit(_clip(delay, DELAY_BOUNDS_S), _clip(tau, TAU_BOUNDS_S),
+                       _clip(float(gain), GAIN_BOUNDS), float(bias), rms, r2, excitation,
+                       int(t.size), not problems, "; ".join(problems + notes))
 
 
 # -- translational part: drag and thrust ------------------------------------------------------

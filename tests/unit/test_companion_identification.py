@@ -7,7 +7,7 @@ import pytest
 
 from companion.identification import IdentificationConfig, OnlineIdentifier
 from planner.identify import DELAY_BOUNDS_S
-from planner.model import GAIN_BOUNDS, TAU_BOUNDS_S, ModelParams
+from planner.model import ModelParams
 from tests.unit.test_identify import excitation, plant, stamps
 
 PRIOR = ModelParams(0.5, 0.5, 1.0, 1.0, (0.1, 0.1, 0.2))
@@ -62,7 +62,7 @@ def test_online_fit_converges_to_the_plant():
     assert est.last_refit_ms < 200.0
 
 
-def test_a_plant_outside_the_bounds_is_flown_at_the_bounds_and_the_model_stays_stable():
+def test_a_plant_outside_the_bounds_is_rejected_and_the_model_stays_stable():
     t = stamps(30.0, seed=4)
     cmd = excitation(t, seed=4)
     fast = plant(t, cmd, delay_s=0.05, tau_s=0.02, gain=3.0, seed=4)
@@ -70,10 +70,7 @@ def test_a_plant_outside_the_bounds_is_flown_at_the_bounds_and_the_model_stays_s
     feed(ident, t, cmd, cmd, fast, fast)
     est = ident.estimate()
     assert est.model.is_bounded()
-    # not the prior: the fastest, strongest model the planner can hold, said in the reason
-    assert est.attitude_identified == (True, True) and "clipped" in est.reason
-    assert est.model.tau_phi_s == pytest.approx(TAU_BOUNDS_S[0])
-    assert est.model.k_theta == pytest.approx(GAIN_BOUNDS[1])
+    assert not any(est.attitude_identified) and "outside" in est.reason
     assert DELAY_BOUNDS_S[0] <= est.delay_s <= DELAY_BOUNDS_S[1]
 
 

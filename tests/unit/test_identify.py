@@ -113,8 +113,9 @@ def test_attitude_fit_outside_the_bounds_is_clipped_and_flagged():
     cmd = excitation(t, seed=6)
     meas = plant(t, cmd, delay_s=0.05, tau_s=0.03, gain=2.5, noise_rad=0.002)
     fit = fit_attitude(t, cmd, meas)
-    assert fit.ok and "clipped" in fit.reason  # the nearest model the planner can hold
-    assert fit.tau_s == TAU_BOUNDS_S[0] and fit.gain == GAIN_BOUNDS[1]
+    assert not fit.ok and "gain" in fit.reason and "outside" in fit.reason
+    assert TAU_BOUNDS_S[0] <= fit.tau_s <= TAU_BOUNDS_S[1]
+    assert GAIN_BOUNDS[0] <= fit.gain <= GAIN_BOUNDS[1]
     assert DELAY_BOUNDS_S[0] <= fit.delay_s <= DELAY_BOUNDS_S[1]
 
 
