@@ -109,6 +109,17 @@ def planner_config(cfg: CompanionConfig) -> PlannerConfig:
         raise ValueError(f"planner: {exc}") from None
 
 
+def prior_model(cfg: CompanionConfig) -> ModelParams:
+    """The model flown until identification accepts a fit: the planner table's, with the
+    attitude time constants of ``identification.prior_tau_s`` where the table sets none."""
+    m = ModelParams.from_config(planner_config(cfg))
+    tau = cfg.identification.prior_tau_s
+    if tau > 0.0:
+        m = dataclasses.replace(m, tau_phi_s=cfg.planner.get("tau_phi_s", tau),
+                                tau_theta_s=cfg.planner.get("tau_theta_s", tau))
+    return m.bounded()
+
+
 def _finite(a: np.ndarray) -> bool:
     return bool(np.isfinite(a).all())
 
@@ -160,7 +171,7 @@ class Controller:
         self._deadline_ms = None if cfg.link.cycle_clock == "wall" else LOCKSTEP_DEADLINE_MS
         # the config's model (an identified vehicle) even when the planner object is shared:
         # the model is a runtime parameter of the planner
-        self._prior_model = ModelParams.from_config(planner_config(cfg)).bounded()
+        self._prior_model = prior_model(cfg)
         icfg = dataclasses.replace(cfg.identification,
                                    thrust_exponent=THRUST_CURVES[th.curve],
                                    initial_delay_s=(cfg.delay.initial_latency_ms or 0.0) / 1000.0)

@@ -34,7 +34,7 @@ from planner.identify import (
     fit_drag,
     fit_thrust,
 )
-from planner.model import ModelParams
+from planner.model import TAU_BOUNDS_S, ModelParams
 
 logger = logging.getLogger(__name__)
 
@@ -58,6 +58,12 @@ class IdentificationConfig:
     # (the wall clock: a thread would hold the GIL the cycle needs), else on a thread
     background: bool = True
     grid_dt_s: float = 0.02  # resampling step of the attitude fit (sub-step delay anyway)
+    # attitude time constant (both axes) flown until a fit is accepted, unless the config's
+    # [planner] table sets tau_phi_s / tau_theta_s (an identified vehicle); 0: the planner's.
+    # Near the PX4 logs' fits (0.14-0.19 s) rather than the Crazyflie's 0.5 s: a model slower
+    # than the vehicle over-commands, and an underdamped cascade rings into a limit cycle
+    # that no fit can then resolve (docs/vehicle.md)
+    prior_tau_s: float = 0.2
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, why: str) -> None:
@@ -68,7 +74,7 @@ class IdentificationConfig:
             need(isinstance(getattr(self, name), bool), name, "must be true or false")
         for name in ("window_s", "min_window_s", "update_period_s", "min_excitation_rad", "min_r2",
                      "smoothing_s", "initial_delay_s", "min_speed_std_m_s",
-                     "thrust_exponent", "grid_dt_s"):
+                     "thrust_exponent", "grid_dt_s", "prior_tau_s"):
             v = getattr(self, name)
             need(not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v),
                  name, "must be a finite number")
@@ -86,6 +92,8 @@ class IdentificationConfig:
         need(self.min_speed_std_m_s > 0.0, "min_speed_std_m_s", "must be > 0")
         need(self.thrust_exponent in (1.0, 2.0), "thrust_exponent", "must be 1 or 2")
         need(0.002 <= self.grid_dt_s <= 0.05, "grid_dt_s", "must be within 0.002 .. 0.05 s")
+        need(self.prior_tau_s == 0.0 or TAU_BOUNDS_S[0] <= self.prior_tau_s <= TAU_BOUNDS_S[1],
+             "prior_tau_s", f"must be 0 (the planner's) or within {TAU_BOUNDS_S} s")
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ TESTS_DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 # What "base" switches off: the compensation parts of the vehicle issue.
 BASE_CHANGES: dict[str, dict[str, Any]] = {
     "delay": {"compensate": False},
-    "identification": {"enabled": False},
+    "identification": {"enabled": False, "prior_tau_s": 0.0},
     "margins": {"tracking": False},
     "estimator": {"enabled": False},
     "obstacles": {"uncertainty_margins": False},

@@ -363,7 +363,7 @@ def _check_timing(spec: CampaignSpec) -> None:
 
 
 def load(path: str | Path) -> tuple[CampaignSpec, str]:
-    """A spec file (or a packaged spec by name: paper, mismatched, faulty_link) and its text."""
+    """A spec file (or a packaged spec: paper, mismatched, px4like, faulty_link) and its text."""
     p = Path(path)
     if not p.suffix and not p.exists():
         packaged = resources.files("companion.campaign") / "specs" / f"{path}.toml"

@@ -24,7 +24,8 @@ def _vehicle(tmp_path: Path, latency_ms: float) -> Path:
 
 
 def _waypoint_flight(tmp_path, planner, *, latency_ms: float, delay: dict) -> np.ndarray:
-    cfg = cfgmod.replace(CompanionConfig(), delay=delay,
+    # the prior is the plant's own model (the planner's): what is compared is the prediction
+    cfg = cfgmod.replace(CompanionConfig(), delay=delay, identification={"prior_tau_s": 0.0},
                          mission={"waypoints_ned_m": ((0.0, 0.0, -1.0), (0.8, -0.5, -1.3))})
     s = fly(load_scenario("hover"), cfg, out_dir=tmp_path / f"d{latency_ms:.0f}",
             planner=planner, sim_args=("--vehicle", str(_vehicle(tmp_path, latency_ms))))
@@ -134,12 +135,14 @@ def test_the_echo_gives_the_delay_in_a_hover_at_once(tmp_path, shared_planner, l
 
 def test_the_echo_stops_the_ringing_before_the_fit_is_accepted(tmp_path, shared_planner):
     """Mismatched vehicle behind 2 x 150 ms of link, a plain hover (the fit never accepts
-    a delay): without the echo the command rings from the start; with it, it does not."""
+    a delay), under the paper's slow attitude prior: without the echo the command rings from
+    the start; with it, it does not."""
     from companion.metrics import ringing_std_rad
 
     ring = {}
     for name, changes in (("echo", {}), ("no_echo", {"echo": False})):
-        cfg = cfgmod.replace(CompanionConfig(), delay=changes)
+        cfg = cfgmod.replace(CompanionConfig(), delay=changes,
+                             identification={"prior_tau_s": 0.0})
         s = fly(load_scenario("hover"), cfg, out_dir=tmp_path / name, planner=shared_planner,
                 sim_args=("--vehicle", str(MISMATCHED), "--latency-ms", "150"))
         log = _offboard(s)

@@ -168,7 +168,10 @@ def test_escaping_throws_never_dives_into_the_floor(floor, tmp_path, shared_plan
     radius violation; with safety.min_altitude_m the vehicle stays above it and clear."""
     from companion import config as cfgmod
 
-    cfg = cfgmod.replace(CompanionConfig(), safety={"min_altitude_m": floor})
+    # under the paper's attitude prior, with which the case was drawn (with the companion's
+    # faster prior it sinks to 0.10 m without the floor: close, but no dive to test)
+    cfg = cfgmod.replace(CompanionConfig(), safety={"min_altitude_m": floor},
+                         identification={"prior_tau_s": 0.0})
     s = fly(load_scenario(str(DIVE / "dive_to_floor.toml")), cfg, out_dir=tmp_path / "dive",
             planner=shared_planner,
             sim_args=("--vehicle", str(DIVE / "dive_to_floor_vehicle.toml")))

@@ -18,9 +18,10 @@ from companion.cli import main
 
 
 def test_packaged_specs_load_and_hash_only_what_defines_a_flight():
-    assert set(packaged_specs()) >= {"paper", "mismatched", "faulty_link"}
-    specs = {n: load(n)[0] for n in ("paper", "mismatched", "faulty_link")}
-    assert len({s.hash for s in specs.values()}) == 3
+    names = ("paper", "mismatched", "px4like", "faulty_link")
+    assert set(packaged_specs()) >= set(names)
+    specs = {n: load(n)[0] for n in names}
+    assert len({s.hash for s in specs.values()}) == len(names)
     paper = specs["paper"]
     assert dataclasses.replace(paper, runs=3, base_seed=9, name="x").hash == paper.hash
     assert dataclasses.replace(paper, duration_s=6.0).hash != paper.hash

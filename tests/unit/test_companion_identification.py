@@ -112,7 +112,7 @@ def test_disabled_identifier_returns_the_prior():
 @pytest.mark.parametrize(("field", "value"), [
     ("window_s", 2.0), ("update_period_s", 0.0), ("min_r2", 1.5), ("smoothing_s", -1.0),
     ("initial_delay_s", 0.9), ("min_excitation_rad", math.nan), ("enabled", 1),
-    ("thrust_exponent", 3.0)])
+    ("thrust_exponent", 3.0), ("prior_tau_s", 0.05), ("prior_tau_s", 2.0)])
 def test_config_errors_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         IdentificationConfig(**{field: value})
@@ -147,3 +147,20 @@ def test_without_waiting_the_refits_run_on_a_worker_process_and_agree():
         assert b.model.tau_phi_s == pytest.approx(a.model.tau_phi_s, rel=0.05)
     finally:
         free.close()
+
+
+def test_the_prior_is_the_identification_prior_unless_the_planner_table_sets_one():
+    from companion import config as cfgmod
+    from companion.config import CompanionConfig
+    from companion.controller import prior_model
+    from planner.config import PlannerConfig
+
+    paper = PlannerConfig()
+    cfg = cfgmod.replace(CompanionConfig(), identification={"prior_tau_s": 0.25})
+    m = prior_model(cfg)
+    assert (m.tau_phi_s, m.tau_theta_s) == (0.25, 0.25) and m.k_phi == paper.k_phi
+    identified = cfgmod.replace(cfg, planner={"tau_phi_s": 0.3, "tau_theta_s": 0.4})
+    m = prior_model(identified)
+    assert (m.tau_phi_s, m.tau_theta_s) == (0.3, 0.4)  # e.g. written by companion identify
+    m = prior_model(cfgmod.replace(cfg, identification={"prior_tau_s": 0.0}))
+    assert (m.tau_phi_s, m.tau_theta_s) == (paper.tau_phi_s, paper.tau_theta_s)
