@@ -73,7 +73,9 @@ class AttitudeFit:
 
     rms_rad and r2 are output-error figures: the fitted model simulated over the whole record
     from the first measurement, against the measurement. Values are NaN when no fit ran. A
-    response faster than TAU_BOUNDS_S allows is fitted at its floor (ok, noted in reason).
+    response faster than TAU_BOUNDS_S allows is fitted at its floor, a gain above
+    GAIN_BOUNDS is clipped to its ceiling (ok, noted in reason); either only makes the plans
+    gentler. Out of the box the other way the fit is refused.
     """
 
     delay_s: float
@@ -219,11 +221,18 @@ def fit_attitude(t_s: np.ndarray, cmd_rad: np.ndarray, meas_rad: np.ndarray, *,
     rms = float(np.sqrt(np.mean(resid**2)))
     var = float(np.var(y))
     r2 = 1.0 - float(np.mean(resid**2)) / var if var > 0.0 else math.nan
-    # anything else outside the box is no vehicle the model should take: a slower attitude,
-    # or a gain or delay at its bound, is what fitting a limit cycle gives (one frequency)
+    if gain > GAIN_BOUNDS[1]:
+        # a stronger response than the box holds (an underdamped attitude excited near its
+        # resonance fits K 1.5-1.9): the ceiling, like the tau floor, only makes the plans
+        # gentler than the vehicle would allow
+        notes.append(f"gain {gain:.3g} clipped to {GAIN_BOUNDS[1]}")
+    # out of the box the other way, the model would plan harder than the vehicle: a slower
+    # attitude, a weaker gain or a delay at its bound is what a fit of a limit cycle gives
+    # (its data hold one frequency), so such fits are refused
     problems = [p for p in (_outside("delay_s", delay, DELAY_BOUNDS_S),
                             _outside("tau_s", tau, TAU_BOUNDS_S),
-                            _outside("gain", float(gain), GAIN_BOUNDS)) if p]
+                            _outside("gain", min(float(gain), GAIN_BOUNDS[1]), GAIN_BOUNDS))
+                if p]
     if not r2 >= min_r2:
         problems.insert(0, f"poor fit (r2 {r2:.2f} < {min_r2})")
     logger.debug("attitude fit: delay %.3f s tau %.3f s K %.3f r2 %.3f", delay, tau, gain, r2)

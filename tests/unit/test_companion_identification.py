@@ -7,7 +7,7 @@ import pytest
 
 from companion.identification import IdentificationConfig, OnlineIdentifier
 from planner.identify import DELAY_BOUNDS_S
-from planner.model import ModelParams
+from planner.model import GAIN_BOUNDS, TAU_BOUNDS_S, ModelParams
 from tests.unit.test_identify import excitation, plant, stamps
 
 PRIOR = ModelParams(0.5, 0.5, 1.0, 1.0, (0.1, 0.1, 0.2))
@@ -65,13 +65,25 @@ def test_online_fit_converges_to_the_plant():
 def test_a_plant_outside_the_bounds_is_rejected_and_the_model_stays_stable():
     t = stamps(30.0, seed=4)
     cmd = excitation(t, seed=4)
+    slow = plant(t, cmd, delay_s=0.05, tau_s=3.0, gain=0.2, seed=4)
+    ident = OnlineIdentifier(IdentificationConfig(), PRIOR)
+    feed(ident, t, cmd, cmd, slow, slow)
+    est = ident.estimate()
+    assert est.model.is_bounded() and est.model == PRIOR.bounded()
+    assert not any(est.attitude_identified) and "outside" in est.reason
+    assert DELAY_BOUNDS_S[0] <= est.delay_s <= DELAY_BOUNDS_S[1]
+
+
+def test_a_plant_faster_and_stronger_than_the_bounds_is_flown_at_their_edge():
+    t = stamps(30.0, seed=4)
+    cmd = excitation(t, seed=4)
     fast = plant(t, cmd, delay_s=0.05, tau_s=0.02, gain=3.0, seed=4)
     ident = OnlineIdentifier(IdentificationConfig(), PRIOR)
     feed(ident, t, cmd, cmd, fast, fast)
     est = ident.estimate()
-    assert est.model.is_bounded()
-    assert not any(est.attitude_identified) and "outside" in est.reason
-    assert DELAY_BOUNDS_S[0] <= est.delay_s <= DELAY_BOUNDS_S[1]
+    assert est.model.is_bounded() and est.attitude_identified == (True, True)
+    assert est.model.tau_phi_s == pytest.approx(TAU_BOUNDS_S[0])
+    assert est.model.k_theta == pytest.approx(GAIN_BOUNDS[1]) and "clipped" in est.reason
 
 
 def test_a_prior_outside_the_bounds_is_clipped():

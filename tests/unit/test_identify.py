@@ -113,10 +113,22 @@ def test_attitude_fit_outside_the_bounds_is_clipped_and_flagged():
     cmd = excitation(t, seed=6)
     meas = plant(t, cmd, delay_s=0.05, tau_s=0.03, gain=2.5, noise_rad=0.002)
     fit = fit_attitude(t, cmd, meas)
-    assert not fit.ok and "gain" in fit.reason and "outside" in fit.reason
-    assert TAU_BOUNDS_S[0] <= fit.tau_s <= TAU_BOUNDS_S[1]
-    assert GAIN_BOUNDS[0] <= fit.gain <= GAIN_BOUNDS[1]
+    # faster and stronger than the box: flown at its edge, which only makes plans gentler
+    assert fit.ok and "clipped" in fit.reason
+    assert fit.tau_s == TAU_BOUNDS_S[0] and fit.gain == GAIN_BOUNDS[1]
     assert DELAY_BOUNDS_S[0] <= fit.delay_s <= DELAY_BOUNDS_S[1]
+
+
+def test_attitude_fit_slower_or_weaker_than_the_box_is_refused():
+    """Out of the box the other way the model would plan harder than the vehicle allows."""
+    t = stamps(20.0, seed=6)
+    cmd = excitation(t, seed=6)
+    for tau_s, gain in ((3.0, 0.8), (0.3, 0.2)):
+        meas = plant(t, cmd, delay_s=0.05, tau_s=tau_s, gain=gain, noise_rad=0.002)
+        fit = fit_attitude(t, cmd, meas)
+        assert not fit.ok and "outside" in fit.reason, (tau_s, gain, fit)
+        assert TAU_BOUNDS_S[0] <= fit.tau_s <= TAU_BOUNDS_S[1]
+        assert GAIN_BOUNDS[0] <= fit.gain <= GAIN_BOUNDS[1]
 
 
 def test_a_response_faster_than_the_bound_moves_its_lag_into_the_delay():
