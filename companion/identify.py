@@ -248,7 +248,7 @@ def report_text(ident: ModelIdentification, series: LogSeries) -> str:
     out = [f"{series.source}: {series.t_s.size} samples, "
            f"{series.t_s[-1] - series.t_s[0]:.1f} s of OFFBOARD"]
     for name, f in (("roll", ident.roll), ("pitch", ident.pitch)):
-        status = (f"ok ({f.reason})" if f.reason else "ok") if f.ok else f"NOT USED ({f.reason})"
+        status = ("ok" if f.ok else "NOT USED") + (f" ({f.reason})" if f.reason else "")
         out.append(f"  {name:5s}: delay {1e3 * f.delay_s:6.1f} ms  tau {f.tau_s:.3f} s  "
                    f"K {f.gain:.3f}  rms {f.rms_rad:.4f} rad  r2 {f.r2:.3f}  "
                    f"cmd std {f.excitation_rad:.3f} rad  {status}")

@@ -231,7 +231,7 @@ def fit_attitude(t_s: np.ndarray, cmd_rad: np.ndarray, meas_rad: np.ndarray, *,
     # (its data hold one frequency), so such fits are refused
     problems = [p for p in (_outside("delay_s", delay, DELAY_BOUNDS_S),
                             _outside("tau_s", tau, TAU_BOUNDS_S),
-                            _outside("gain", min(float(gain), GAIN_BOUNDS[1]), GAIN_BOUNDS))
+                            "" if gain >= GAIN_BOUNDS[0] else _outside("gain", gain, GAIN_BOUNDS))
                 if p]
     if not r2 >= min_r2:
         problems.insert(0, f"poor fit (r2 {r2:.2f} < {min_r2})")

@@ -62,25 +62,25 @@ def test_online_fit_converges_to_the_plant():
     assert est.last_refit_ms < 200.0
 
 
-def test_a_plant_outside_the_bounds_is_rejected_and_the_model_stays_stable():
+def _identified(tau_s: float, gain: float):
+    """The estimate after 30 s of an excited plant with this attitude response."""
     t = stamps(30.0, seed=4)
     cmd = excitation(t, seed=4)
-    slow = plant(t, cmd, delay_s=0.05, tau_s=3.0, gain=0.2, seed=4)
+    meas = plant(t, cmd, delay_s=0.05, tau_s=tau_s, gain=gain, seed=4)
     ident = OnlineIdentifier(IdentificationConfig(), PRIOR)
-    feed(ident, t, cmd, cmd, slow, slow)
-    est = ident.estimate()
+    feed(ident, t, cmd, cmd, meas, meas)
+    return ident.estimate()
+
+
+def test_a_plant_outside_the_bounds_is_rejected_and_the_model_stays_stable():
+    est = _identified(tau_s=3.0, gain=0.2)
     assert est.model.is_bounded() and est.model == PRIOR.bounded()
     assert not any(est.attitude_identified) and "outside" in est.reason
     assert DELAY_BOUNDS_S[0] <= est.delay_s <= DELAY_BOUNDS_S[1]
 
 
 def test_a_plant_faster_and_stronger_than_the_bounds_is_flown_at_their_edge():
-    t = stamps(30.0, seed=4)
-    cmd = excitation(t, seed=4)
-    fast = plant(t, cmd, delay_s=0.05, tau_s=0.02, gain=3.0, seed=4)
-    ident = OnlineIdentifier(IdentificationConfig(), PRIOR)
-    feed(ident, t, cmd, cmd, fast, fast)
-    est = ident.estimate()
+    est = _identified(tau_s=0.02, gain=3.0)
     assert est.model.is_bounded() and est.attitude_identified == (True, True)
     assert est.model.tau_phi_s == pytest.approx(TAU_BOUNDS_S[0])
     assert est.model.k_theta == pytest.approx(GAIN_BOUNDS[1]) and "clipped" in est.reason
