@@ -36,7 +36,10 @@ logger = logging.getLogger(__name__)
 PROJECTION_TOL = 1e-7
 FALLBACK_SHARE = 0.5  # share of the deadline a fallback back-end needs and may use
 ESCAPE_SHARE = 0.5  # share of the deadline the first solve and its escape starts may use
-ESCAPE_STARTS = 2  # up, down
+# the escape starts, in order: the warm start moved up (+1), down (-1), and hover at the
+# state (0)
+ESCAPE_SIGNS: tuple[float, ...] = (1.0, -1.0, 0.0)
+ESCAPE_STARTS = len(ESCAPE_SIGNS)
 
 
 @dataclass(frozen=True)
@@ -233,31 +236,38 @@ class Planner:
     def _escape_starts(self, be: Backend, guess: np.ndarray, p: np.ndarray,
                        best: BackendResult, t0: float, deadline_ms: float) -> BackendResult:
         """The plan cannot keep its clearance: solve again from the warm start moved up and
-        down (ramped to escape_offset_m at the horizon's end) and keep the plan with the
-        smallest predicted violation, then the cheapest.
+        down (ramped to escape_offset_m at the horizon's end) and from hover at the current
+        state, and keep the plan with the smallest predicted violation, then the cheapest.
 
-        The linearisation picks the side an obstacle is passed on from the guess, and a
-        ball aimed at the vehicle leaves that choice to noise; from a guess already on one
-        side the iteration keeps to it, so each side gets its own solve. The starts share
-        ESCAPE_SHARE of the deadline with the first solve (a late plan counts as not ok):
-        while plans keep failing their clearance, the first solve is given a third of it
-        (it then stops after fewer SQP iterations), and each start an equal part of what
-        is left, if that part holds one SQP iteration of the first solve (it runs at least
-        one). The first plan to fail (an obstacle just appeared) had the whole deadline, so
-        its starts seldom fit.
+        The linearisation picks the side an obstacle is passed on from the guess. The warm
+        start carries the side the last plans chose, on a ball's first predictions (0.19 m
+        median error at the pass, 50 ms after release, for the mismatched campaign's
+        throws); from a guess on one side the iteration keeps to it. The start from hover
+        linearises about the state itself, so the newest prediction picks the side again;
+        the moved starts try each side. The starts share ESCAPE_SHARE of the deadline
+        with the first solve (a late plan counts as not ok): while plans keep failing their
+        clearance, the first solve is given 1 / (1 + ESCAPE_STARTS) of it (it then stops
+        after fewer SQP iterations), and each start an equal part of what is left, if that
+        part holds one SQP iteration of the first solve (it runs at least one). The first
+        plan to fail (an obstacle just appeared) had the whole deadline, so its starts
+        seldom fit.
         """
         lay = self.layout
         rows = np.array([lay.z_idx(k) + 2 for k in range(1, lay.n + 1)])  # height (NWU z)
         ramp = self.cfg.escape_offset_m * np.arange(1, lay.n + 1) / lay.n
         first_ms = (time.perf_counter() - t0) * 1e3
         iteration_ms = first_ms / max(1, best.sqp_iterations)
-        for k, sign in enumerate((1.0, -1.0)):
+        z0 = guess[:NZ]
+        for k, sign in enumerate(ESCAPE_SIGNS):
             left = ESCAPE_SHARE * deadline_ms - (time.perf_counter() - t0) * 1e3
-            share = left / (ESCAPE_STARTS - k)
+            share = left / (len(ESCAPE_SIGNS) - k)
             if share < iteration_ms:
                 break
-            start = guess.copy()
-            start[rows] += sign * ramp
+            if sign == 0.0:
+                start = self._hover_guess(z0[:NX], z0[NX:])
+            else:
+                start = guess.copy()
+                start[rows] += sign * ramp
             r = self._run(be, start, p, share, shift_duals=False)
             self.stats["escape_starts"] += 1
             if r.ok and (r.max_clearance_violation_m, r.cost) \
@@ -337,9 +347,7 @@ class Planner:
         blk = NZ + NW
         old = self._v_prev
         if old is None or not all_finite(old):
-            z = np.tile(np.concatenate([x, u_prev]), (lay.n + 1, 1))
-            w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (lay.n, 1))
-            return lay.stack(z, w)
+            return self._hover_guess(x, u_prev)
         v = np.empty_like(old)
         v[: lay.n_var - blk] = old[blk:]  # z_k <- z_{k+1}, w_k <- w_{k+1}
         iw, iz = lay.w_idx(lay.n - 1), lay.z_idx(lay.n)
@@ -348,6 +356,13 @@ class Planner:
         v[:NX] = x
         v[NX:NZ] = u_prev
         return v
+
+    def _hover_guess(self, x: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """The state held over the horizon under the hover input."""
+        lay = self.layout
+        z = np.tile(np.concatenate([x, u_prev]), (lay.n + 1, 1))
+        w = np.tile(np.concatenate([self.cfg.u_ref, [0.0]]), (lay.n, 1))
+        return lay.stack(z, w)
 
     def _shifted(self, guess: np.ndarray, p: np.ndarray) -> BackendResult:
         """The shifted previous plan, projected onto box and rate limits from u_prev."""
