@@ -37,9 +37,8 @@ PROJECTION_TOL = 1e-7
 FALLBACK_SHARE = 0.5  # share of the deadline a fallback back-end needs and may use
 ESCAPE_SHARE = 0.5  # share of the deadline the first solve and its escape starts may use
 # the escape starts, in order: the warm start moved up (+1), down (-1), and hover at the
-# state (0)
+# state (0); their count sets the first solve's part of the escape share
 ESCAPE_SIGNS: tuple[float, ...] = (1.0, -1.0, 0.0)
-ESCAPE_STARTS = len(ESCAPE_SIGNS)
 
 
 @dataclass(frozen=True)
@@ -165,7 +164,7 @@ class Planner:
             escape = i == 0 and self.cfg.escape_offset_m > 0.0
             budget = left
             if escape and self._escaping:  # leave the starts their share of the time
-                budget = min(left, ESCAPE_SHARE * deadline / (1 + ESCAPE_STARTS))
+                budget = min(left, ESCAPE_SHARE * deadline / (1 + len(ESCAPE_SIGNS)))
             r_i = self._run(be, guess, p, budget)
             if escape:
                 self._escaping = r_i.ok \
@@ -246,7 +245,7 @@ class Planner:
         linearises about the state itself, so the newest prediction picks the side again;
         the moved starts try each side. The starts share ESCAPE_SHARE of the deadline
         with the first solve (a late plan counts as not ok): while plans keep failing their
-        clearance, the first solve is given 1 / (1 + ESCAPE_STARTS) of it (it then stops
+        clearance, the first solve is given 1 / (1 + number of starts) of it (it then stops
         after fewer SQP iterations), and each start an equal part of what is left, if that
         part holds one SQP iteration of the first solve (it runs at least one). The first
         plan to fail (an obstacle just appeared) had the whole deadline, so its starts
@@ -257,14 +256,13 @@ class Planner:
         ramp = self.cfg.escape_offset_m * np.arange(1, lay.n + 1) / lay.n
         first_ms = (time.perf_counter() - t0) * 1e3
         iteration_ms = first_ms / max(1, best.sqp_iterations)
-        z0 = guess[:NZ]
         for k, sign in enumerate(ESCAPE_SIGNS):
             left = ESCAPE_SHARE * deadline_ms - (time.perf_counter() - t0) * 1e3
             share = left / (len(ESCAPE_SIGNS) - k)
             if share < iteration_ms:
                 break
             if sign == 0.0:
-                start = self._hover_guess(z0[:NX], z0[NX:])
+                start = self._hover_guess(guess[:NX], guess[NX:NZ])
             else:
                 start = guess.copy()
                 start[rows] += sign * ramp

@@ -5,7 +5,7 @@ import numpy as np
 
 from companion.campaign.run import RunTask, fly_task
 from companion.campaign.spec import load, loads
-from planner.planner import ESCAPE_STARTS
+from planner.planner import ESCAPE_SIGNS
 
 
 def test_a_ball_the_single_start_lets_through_is_passed_clear():
@@ -52,5 +52,5 @@ def test_feasible_plans_run_no_escape_start(shared_planner):
     # is tried when the deadline leaves time for them
     obs[0] = np.linspace([0.4, 0.0, 1.0], [-7.6, 0.0, 1.0], n1)
     plan = shared_planner.solve(x, np.array(cfg.u_ref), x, obs, clr, act, deadline_ms=1e4)
-    assert shared_planner.stats["escape_starts"] == before + ESCAPE_STARTS  # all (lockstep)
+    assert shared_planner.stats["escape_starts"] == before + len(ESCAPE_SIGNS)  # all (lockstep)
     assert np.isfinite(plan.u0).all()

@@ -396,9 +396,9 @@ class Recording(SqpRtiHpipm):
 def test_escape_starts_share_the_deadline_while_plans_fail(problem):
     """On the wall clock: the first plan that cannot keep its clearance had the whole
     deadline; while plans keep failing, the first solve gets its part of the escape share
-    (one of 1 + ESCAPE_STARTS) and the starts no more than the rest; a feasible plan gives
+    (one of 1 + the number of starts) and the starts no more than the rest; a feasible plan gives
     the deadline back."""
-    from planner.planner import ESCAPE_SHARE, ESCAPE_STARTS
+    from planner.planner import ESCAPE_SHARE, ESCAPE_SIGNS
     be = Recording(CFG, problem)
     pl = Planner(CFG, backends=[be])
     obs, clr, act = no_obstacles()
@@ -415,7 +415,7 @@ def test_escape_starts_share_the_deadline_while_plans_fail(problem):
         be.called_s.clear()
         plan = pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
         assert_valid(plan, u)
-        assert be.budgets_ms[0] <= share / (1 + ESCAPE_STARTS) + 1e-9
+        assert be.budgets_ms[0] <= share / (1 + len(ESCAPE_SIGNS)) + 1e-9
         # no start is given time past the share (measured from the first solve's call)
         for t_s, budget in zip(be.called_s[1:], be.budgets_ms[1:], strict=True):
             assert (t_s - be.called_s[0]) * 1e3 + budget <= share + 1e-6
