@@ -257,15 +257,16 @@ class Planner:
         first_ms = (time.perf_counter() - t0) * 1e3
         iteration_ms = first_ms / max(1, best.sqp_iterations)
         for k, sign in enumerate(ESCAPE_SIGNS):
-            left = ESCAPE_SHARE * deadline_ms - (time.perf_counter() - t0) * 1e3
-            share = left / (len(ESCAPE_SIGNS) - k)
-            if share < iteration_ms:
-                break
             if sign == 0.0:
                 start = self._hover_guess(guess[:NX], guess[NX:NZ])
             else:
                 start = guess.copy()
                 start[rows] += sign * ramp
+            # measured after the start is built, so the start's budget ends within the share
+            left = ESCAPE_SHARE * deadline_ms - (time.perf_counter() - t0) * 1e3
+            share = left / (len(ESCAPE_SIGNS) - k)
+            if share < iteration_ms:
+                break
             r = self._run(be, start, p, share, shift_duals=False)
             self.stats["escape_starts"] += 1
             if r.ok and (r.max_clearance_violation_m, r.cost) \

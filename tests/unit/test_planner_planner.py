@@ -416,9 +416,10 @@ def test_escape_starts_share_the_deadline_while_plans_fail(problem):
         plan = pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
         assert_valid(plan, u)
         assert be.budgets_ms[0] <= share / (1 + len(ESCAPE_SIGNS)) + 1e-9
-        # no start is given time past the share (measured from the first solve's call)
+        # no start is given time past the share (measured from the first solve's call; the
+        # planner's clock starts earlier, the 0.5 ms allow for a preempted call in between)
         for t_s, budget in zip(be.called_s[1:], be.budgets_ms[1:], strict=True):
-            assert (t_s - be.called_s[0]) * 1e3 + budget <= share + 1e-6
+            assert (t_s - be.called_s[0]) * 1e3 + budget <= share + 0.5
     obs[0] = [3.0, 0.0, 1.0]  # far: the plan keeps its clearance
     pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
     be.budgets_ms.clear()
