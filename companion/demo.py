@@ -98,15 +98,12 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
                          mission={"hold_ned_m": scenario.hold_ned_m},
                          link={"connect": "udpin:127.0.0.1:0",
                                "cycle_clock": "wall" if realtime else "vehicle"})
-    controller = Controller(cfg, planner=planner)
     key_file = cfg.link.signing_key_file
     client = AutopilotClient.connect(
         cfg.link.connect, signing=SigningKey.from_file(key_file) if key_file else None,
         **client_options(cfg))
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = Path(cfg.log_path) if cfg.log_path else out_dir / "flight.csv"
-    log = FlightLog(log_path, horizon_steps=controller.pcfg.horizon_steps,
-                    meta={"scenario": scenario.name, "config": repr(cfg)})
     summary_path = out_dir / "sim_summary.json"
     cmd = [sys.executable, "-m", "sim_bridge", "--scenario", str(scenario.path),
            "--bind", str(free_udp_port()), "--target", f"127.0.0.1:{client.link.local_address[1]}",
@@ -130,6 +127,17 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
         finished.set()
 
     threading.Thread(target=_watch, name="sim-watch", daemon=True).start()
+    # built while the simulator starts (its lockstep waits for the first command)
+    try:
+        controller = Controller(cfg, planner=planner)
+    except BaseException:
+        proc.terminate()
+        proc.wait(timeout=10)
+        client.close()
+        sim_log.close()
+        raise
+    log = FlightLog(log_path, horizon_steps=controller.pcfg.horizon_steps,
+                    meta={"scenario": scenario.name, "config": repr(cfg)})
     runner = Runner(controller, client, log)
     try:
         try:
@@ -221,11 +229,18 @@ def run_demo(args: argparse.Namespace, cfg: CompanionConfig) -> int:
         if not 0.0 <= v <= hi:
             raise DemoError(f"must be within 0..{hi:g}, got {value!r}", flag)
         sim_args += [flag, str(v)]
-    summary = fly(scenario, cfg, out_dir=out_dir, realtime=args.realtime, seed=args.seed,
-                  sim_args=tuple(sim_args))
+    plots = None
     if not args.no_plots:
-        from companion.plots import plot_log
-        summary["plots"] = [str(p) for p in plot_log(Path(summary["log"]), out_dir)]
+        from companion.plot_worker import PlotWorker
+        plots = PlotWorker()  # warms up while the vehicle flies
+    try:
+        summary = fly(scenario, cfg, out_dir=out_dir, realtime=args.realtime, seed=args.seed,
+                      sim_args=tuple(sim_args))
+        if plots is not None:
+            summary["plots"] = [str(p) for p in plots.plot(Path(summary["log"]), out_dir)]
+    finally:
+        if plots is not None:
+            plots.close()
     if args.json:
         sys.stdout.write(json.dumps(summary) + "\n")
     else:

@@ -22,13 +22,15 @@ import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from companion.controller import CycleRecord
 from companion.safety import FlightState, Transition
 from mavlink_io import frames
+
+if TYPE_CHECKING:  # the controller (planner, casadi) is not needed to read a log
+    from companion.controller import CycleRecord
 
 logger = logging.getLogger(__name__)
 

@@ -40,11 +40,6 @@ def _avoidance_start(data: np.ndarray, k: int, radius: float) -> int | None:
 def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
     """Write paths.png, distances.png, solve_time.png, e_traj.png, attitude.png; return
     their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     data = load(log_path)
     if data.size < 2 or data.dtype.names is None or "time_s" not in data.dtype.names:
         raise ValueError(f"{log_path}: not a flight log with at least two rows")
@@ -55,7 +50,7 @@ def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
     slots = [k for k in _slots(data) if np.any(data[f"obs{k}_id"] >= 0)]
     written: list[Path] = []
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    fig, axes = new_figure((11, 4.5), 1, 2, margins=(0.06, 0.99, 0.11, 0.91, 0.2, 0.2))
     for ax, (a, b, la, lb) in zip(axes, (("pos_e_m", "pos_n_m", "east (m)", "north (m)"),
                                          ("pos_n_m", "pos_d_m", "north (m)", "up (m)")),
                                   strict=True):
@@ -82,7 +77,7 @@ def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
     fig.suptitle(f"paths {title}")
     written.append(save_figure(fig, out_dir / "paths.png"))
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = new_figure((8, 4))
     for k in slots:
         m = data[f"obs{k}_id"] >= 0
         oid = int(np.max(data[f"obs{k}_id"]))
@@ -92,17 +87,18 @@ def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
     ax.set_xlabel("time (s)")
     ax.set_ylabel("distance (m)")
     ax.grid(True)
-    ax.legend(fontsize=8)
+    if slots:
+        ax.legend(fontsize=8)
     written.append(save_figure(fig, out_dir / "distances.png"))
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = new_figure((8, 4))
     ax.plot(t, data["solve_ms"], ".-", lw=1)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("solve time (ms)")
     ax.grid(True)
     written.append(save_figure(fig, out_dir / "solve_time.png"))
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = new_figure((8, 4))
     for k in slots:
         oid = int(np.max(data[f"obs{k}_id"]))
         for c in CLASS_NAMES:
@@ -113,15 +109,16 @@ def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
     if slots:
         ax.legend(fontsize=7)
     written.append(save_figure(fig, out_dir / "e_traj.png"))
-    written.append(_attitude_figure(plt, data, t, out_dir))
+    written.append(_attitude_figure(data, t, out_dir))
     return written
 
 
-def _attitude_figure(plt: Any, data: np.ndarray, t: np.ndarray, out_dir: Path) -> Path:
+def _attitude_figure(data: np.ndarray, t: np.ndarray, out_dir: Path) -> Path:
     """Commanded against measured roll and pitch in OFFBOARD, with the command's ringing
     (std above RINGING_CUT_HZ) and the delay and model the planner flew."""
     off = data["safety_state"] == int(FlightState.OFFBOARD)
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    fig, axes = new_figure((9, 7.5), 3, 1, margins=(0.09, 0.98, 0.07, 0.96, 0.2, 0.3),
+                           sharex=True)
     for ax, (cmd, meas, name) in zip(axes[:2], (("cmd_roll_rad", "roll_rad", "roll"),
                                                 ("cmd_pitch_rad", "pitch_rad", "pitch")),
                                      strict=True):
@@ -145,12 +142,32 @@ def _attitude_figure(plt: Any, data: np.ndarray, t: np.ndarray, out_dir: Path) -
     return save_figure(fig, out_dir / "attitude.png")
 
 
-def save_figure(fig: object, path: Path, dpi: int = 110) -> Path:
-    """Lay out, write and close a figure; its path."""
-    import matplotlib.pyplot as plt
+# left, right, bottom, top, wspace, hspace (figure fractions): set, not computed per
+# figure (tight_layout draws every figure twice, a third of the plotting time)
+DEFAULT_MARGINS = (0.09, 0.98, 0.12, 0.95, 0.2, 0.2)
+PNG_COMPRESS_LEVEL = 1  # zlib level: the files are 20 % larger, written 5x faster
 
-    fig.tight_layout()  # type: ignore[attr-defined]
-    fig.savefig(path, dpi=dpi)  # type: ignore[attr-defined]
-    plt.close(fig)  # type: ignore[arg-type]
+
+def new_figure(size_in: tuple[float, float], rows: int = 1, cols: int = 1, *,
+               margins: tuple[float, ...] | None = DEFAULT_MARGINS, **kw: Any
+               ) -> tuple[Any, Any]:
+    """A matplotlib Figure on the Agg canvas (no pyplot, no global state) and its axes
+    (``Figure.subplots``). ``margins`` None: laid out tight at save time instead."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size_in)
+    axes = fig.subplots(rows, cols, **kw)
+    if margins is not None:
+        left, right, bottom, top, wspace, hspace = margins
+        fig.subplots_adjust(left=left, right=right, bottom=bottom, top=top, wspace=wspace,
+                            hspace=hspace)
+    else:
+        fig.set_layout_engine("tight")
+    return fig, axes
+
+
+def save_figure(fig: Any, path: Path, dpi: int = 110) -> Path:
+    """Write a figure of new_figure as PNG; its path."""
+    fig.savefig(path, dpi=dpi, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
     logger.info("wrote %s", path)
     return path

@@ -12,25 +12,15 @@ from typing import Any
 import numpy as np
 
 from companion.campaign.summary import TTA_EDGES_S, wilson
-from companion.plots import save_figure
+from companion.plots import new_figure, save_figure
 
 logger = logging.getLogger(__name__)
-
-
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def margin_distribution(rows: Sequence[dict[str, Any]], variants: Sequence[str],
                         path: Path) -> Path:
     """Histogram of each run's smallest distance minus r_obs, per variant."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = new_figure((7, 4), margins=None)
     vals = {v: [r["min_margin_m"] for r in rows if r["variant"] == v
                 and r["failure"] is None and r["min_margin_m"] is not None] for v in variants}
     every = [x for xs in vals.values() for x in xs]
@@ -48,8 +38,7 @@ def margin_distribution(rows: Sequence[dict[str, Any]], variants: Sequence[str],
 
 def rate_vs_tta(rows: Sequence[dict[str, Any]], variants: Sequence[str], path: Path) -> Path:
     """Violation rate per time-to-arrival bin with 95% Wilson intervals."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = new_figure((7, 4), margins=None)
     edges = TTA_EDGES_S
     for i, v in enumerate(variants):
         xs, ys, lo, hi = [], [], [], []
@@ -81,8 +70,9 @@ def worst_paths(runs: Sequence[tuple[dict[str, Any], Path]], path: Path) -> Path
     runs = [(r, d) for r, d in runs if (d / "truth.csv").is_file()]
     if not runs:
         return None
-    plt = _plt()
-    fig, axes = plt.subplots(2, len(runs), figsize=(4.2 * len(runs), 7.5), squeeze=False)
+    from matplotlib.patches import Circle
+
+    fig, axes = new_figure((4.2 * len(runs), 7.5), 2, len(runs), margins=None, squeeze=False)
     for col, (row, folder) in enumerate(runs):
         data = np.genfromtxt(folder / "truth.csv", delimiter=",", names=True, dtype=None,
                              encoding="utf-8")
@@ -95,7 +85,7 @@ def worst_paths(runs: Sequence[tuple[dict[str, Any], Path]], path: Path) -> Path
             d = np.linalg.norm(o - pos, axis=1)
             k = int(np.argmin(d))
             top.plot(o[:, 1], o[:, 0], "-", alpha=0.7, label=f"obstacle {oid}")
-            top.add_patch(plt.Circle((o[k, 1], o[k, 0]), r_obs, fill=False, color="r",
+            top.add_patch(Circle((o[k, 1], o[k, 0]), r_obs, fill=False, color="r",
                                      linestyle="--"))
             top.plot(pe[k], pn[k], "ko", markersize=4)
             dist.plot(data["t_s"], d, label=f"obstacle {oid}")

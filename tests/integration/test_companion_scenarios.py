@@ -185,3 +185,25 @@ def test_escaping_throws_never_dives_into_the_floor(floor, tmp_path, shared_plan
         assert s["collisions"] == 0 and s["radius_violations"] == 0, s["obstacles"]
         for o in s["obstacles"]:
             assert o["min_distance_m"] >= o["r_obs_m"], o
+
+
+def test_the_plot_worker_draws_a_log_and_falls_back_to_this_process(tmp_path, monkeypatch):
+    import subprocess
+
+    import companion.plot_worker as pw
+
+    s = fly(load_scenario("hover"), CompanionConfig(), out_dir=tmp_path / "flight")
+    log = Path(s["log"])
+    names = {"paths.png", "distances.png", "solve_time.png", "e_traj.png", "attitude.png"}
+    written = pw.PlotWorker().plot(log, tmp_path / "child")
+    assert {p.name for p in written} == names and all(p.stat().st_size > 10_000
+                                                      for p in written)
+    with pytest.raises(ValueError, match="not a flight log"):
+        pw.PlotWorker().plot(tmp_path / "flight" / "sim.log", tmp_path / "bad")
+
+    def no_child(*args, **kw):
+        raise OSError("no interpreter")
+
+    monkeypatch.setattr(subprocess, "Popen", no_child)
+    written = pw.PlotWorker().plot(log, tmp_path / "here")
+    assert {p.name for p in written} == names

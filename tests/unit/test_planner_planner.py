@@ -444,3 +444,59 @@ def test_a_planner_plans_before_everything_has_loaded(planner):
     np.testing.assert_allclose(plans[0].u_traj, plans[1].u_traj, atol=1e-9)
     assert fresh.wait_ready(120.0) and fresh.ready
     assert [b.name for b in fresh.backends] == [b.name for b in planner.backends]
+
+
+class NeverOk(SqpRtiHpipm):
+    """A primary whose every plan fails (the fallback chain takes over)."""
+
+    name = "sqp_rti_hpipm"
+
+    def solve(self, v_guess, p, budget_ms, shift_duals):
+        res = super().solve(v_guess, p, budget_ms, shift_duals)
+        return self.result(res.v, p, False, "qp_failed", res.iterations)
+
+
+FALLBACK_LOAD_S = 1.5
+
+
+def _slow_ipopt():
+    from planner.backends.nlp import IpoptBackend
+
+    class SlowIpopt(IpoptBackend):
+        """ipopt from the disk cache, FALLBACK_LOAD_S slower to load."""
+
+        @classmethod
+        def is_cached(cls, cfg):
+            return True  # loaded in the background, as a cached fallback is
+
+        def __init__(self, cfg, problem):
+            time.sleep(FALLBACK_LOAD_S)
+            super().__init__(cfg, problem)
+
+    return SlowIpopt
+
+
+def test_a_failing_primary_waits_for_a_loading_fallback_when_the_deadline_allows(monkeypatch):
+    """Lockstep's long deadline: the solve waits for the fallback still loading and plans
+    with it, as a loaded planner would; on the wall clock's deadline it does not wait
+    past the fallback's share and shifts the last plan instead."""
+    from dataclasses import replace
+
+    from planner.backends import BACKEND_CLASSES
+    from planner.planner import FALLBACK_SHARE
+    half = replace(CFG, deadline_ms=FALLBACK_SHARE * CFG.deadline_ms)
+    BACKEND_CLASSES["ipopt"](half, Problem(CFG))  # in the disk cache from here on
+    monkeypatch.setitem(BACKEND_CLASSES, "sqp_rti_hpipm", NeverOk)
+    monkeypatch.setitem(BACKEND_CLASSES, "ipopt", _slow_ipopt())
+    u = np.array(CFG.u_ref)
+    wall = Planner(CFG)
+    assert not wall.ready
+    t = time.perf_counter()
+    plan = wall.solve(HOVER_X, u, HOVER_X, *no_obstacles())
+    assert plan.status.startswith("fallback:shifted")
+    assert (time.perf_counter() - t) * 1e3 < CFG.deadline_ms + 20.0
+    lockstep = Planner(CFG)
+    assert not lockstep.ready
+    plan = lockstep.solve(HOVER_X, u, HOVER_X, *no_obstacles(), deadline_ms=1e4)
+    assert plan.status.startswith("fallback:ipopt"), plan.status
+    assert_valid(plan, u)
