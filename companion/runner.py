@@ -149,12 +149,14 @@ class Runner:
             self.client.arm()
 
     def _planner_ready(self) -> bool:
-        """On the wall clock: every part of the planner loaded (it loads in the background
-        after its first variants), so that no solve in OFFBOARD waits for one; the loop
-        streams on until it is. In lockstep at once: a solve there waits for any part it
-        needs (a slot variant, a fallback), so a run is the same whenever loading ends."""
+        """Every part of the planner loaded (it loads in the background after its first
+        variants), so that no solve in OFFBOARD waits for one: on the wall clock the loop
+        streams on until it is; in lockstep the cycle waits, so a run stays deterministic."""
         planner = self.ctl.planner
-        if not self._wall or getattr(planner, "ready", True):
+        if getattr(planner, "ready", True):
+            return True
+        if not self._wall:
+            planner.wait_ready()
             return True
         if not self._planner_wait_logged:
             logger.info("planner still loading: OFFBOARD waits for it")

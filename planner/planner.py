@@ -12,10 +12,7 @@ as its own time cap, so a failing step returns within about one deadline. __init
 once the primary can plan (its first slot variants loaded and exercised); the rest of the
 primary and the fallbacks that the disk cache (planner.cache) holds load in a thread
 (deserialising leaves the interpreter free), and a solve that needs a part not loaded yet
-waits for it; a primary that fails waits for the fallbacks for as long as the deadline
-leaves them their share (the whole wait in lockstep, with its long deadline, so a lockstep
-run is the same whatever is loaded when). wait_ready() waits for everything (the companion
-calls it before OFFBOARD on the wall clock).
+waits for it. wait_ready() waits for everything (the companion calls it before OFFBOARD).
 """
 
 from __future__ import annotations
@@ -180,9 +177,6 @@ class Planner:
                 status = ("late" if late else "ok") if i == 0 else f"fallback:{be.name}:{reason}"
                 break
             reason = reason or f"{be.name}_{r_i.reason}"
-            if i == 0:
-                self._await_fallbacks(deadline - (time.perf_counter() - t0) * 1e3
-                                      - FALLBACK_SHARE * deadline)
             if i == 0 and r_i.iterations > 0 and np.isfinite(r_i.v).all():
                 iterate = r_i.v  # the back-end keeps its own duals of that iterate
             else:
@@ -219,13 +213,6 @@ class Planner:
             be.reset()
 
     # ----------------------------------------------------------------- helpers
-    def _await_fallbacks(self, wait_ms: float) -> None:
-        """The primary failed: wait up to ``wait_ms`` for fallbacks still loading, so that
-        a solve given the time (lockstep's long deadline) is the same whenever it runs."""
-        loader = self._loaders[0]
-        if wait_ms > 0.0 and loader.is_alive():
-            loader.join(wait_ms / 1e3)
-
     def _complete_primary(self) -> None:
         try:
             self.backends[0].complete()

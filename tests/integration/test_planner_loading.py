@@ -1,6 +1,5 @@
-"""A planner still loading in the background: on the wall clock the companion streams on
-and asks for OFFBOARD only once everything is loaded; in lockstep it does not wait, and
-the flight is the one a loaded planner flies (companion.runner.Runner._planner_ready)."""
+"""A planner still loading in the background: the companion streams on and asks for
+OFFBOARD only once everything is loaded (companion.runner.Runner._planner_ready)."""
 
 import re
 import time
@@ -16,19 +15,13 @@ LOAD_S = 3.0
 
 
 class SlowToComplete(SqpRtiHpipm):
-    """The default back-end whose background loading takes load_s longer."""
-
-    load_s = LOAD_S
+    """The default back-end whose background loading takes LOAD_S longer."""
 
     def complete(self) -> None:
         if not getattr(self, "_slept", False):
             self._slept = True
-            time.sleep(self.load_s)
+            time.sleep(LOAD_S)
         super().complete()
-
-
-class VerySlowToComplete(SlowToComplete):
-    load_s = 30.0  # longer than any lockstep flight here, however busy the machine
 
 
 def test_offboard_waits_for_the_planner_on_the_wall_clock(tmp_path, caplog):
@@ -46,18 +39,3 @@ def test_offboard_waits_for_the_planner_on_the_wall_clock(tmp_path, caplog):
     # (the stream alone would have engaged at about 1.25 s)
     assert float(re.match(r"\s*([\d.]+)", engaged[0]).group(1)) >= LOAD_S - 1.0
     assert s["sim"]["offboard_engaged"] and s["end"] != "failsafe"
-
-
-def test_lockstep_does_not_wait_for_loading_and_flies_as_a_loaded_planner(tmp_path):
-    pcfg = planner_config(CompanionConfig())
-    loaded = Planner(pcfg)
-    assert loaded.wait_ready(120.0)
-    ref = fly(load_scenario("multiple"), CompanionConfig(), out_dir=tmp_path / "loaded",
-              planner=loaded)
-    slow = Planner(pcfg, backends=[VerySlowToComplete(pcfg, Problem(pcfg))])
-    s = fly(load_scenario("multiple"), CompanionConfig(), out_dir=tmp_path / "slow",
-            planner=slow)
-    assert not slow.ready  # flown while its larger variants were still loading
-    assert s["sim"]["offboard_engaged"] and s["end"] != "failsafe"
-    assert s["obstacles"] == ref["obstacles"]  # the same flight, bit for bit
-    assert s["sim"]["final_pos_ned_m"] == ref["sim"]["final_pos_ned_m"]
