@@ -98,6 +98,9 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
                          mission={"hold_ned_m": scenario.hold_ned_m},
                          link={"connect": "udpin:127.0.0.1:0",
                                "cycle_clock": "wall" if realtime else "vehicle"})
+    # built before the simulator starts: its lockstep waits for the first command only
+    # lockstep_timeout_s, and a build on a cold planner cache takes longer
+    controller = Controller(cfg, planner=planner)
     key_file = cfg.link.signing_key_file
     client = AutopilotClient.connect(
         cfg.link.connect, signing=SigningKey.from_file(key_file) if key_file else None,
@@ -127,15 +130,6 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
         finished.set()
 
     threading.Thread(target=_watch, name="sim-watch", daemon=True).start()
-    # built while the simulator starts (its lockstep waits for the first command)
-    try:
-        controller = Controller(cfg, planner=planner)
-    except BaseException:
-        proc.terminate()
-        proc.wait(timeout=10)
-        client.close()
-        sim_log.close()
-        raise
     log = FlightLog(log_path, horizon_steps=controller.pcfg.horizon_steps,
                     meta={"scenario": scenario.name, "config": repr(cfg)})
     runner = Runner(controller, client, log)
