@@ -17,7 +17,13 @@ import multiprocessing
 import time
 from collections import deque
 from collections.abc import Sequence
-from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import (
+    BrokenExecutor,
+    Executor,
+    Future,
+    ProcessPoolExecutor,
+    ThreadPoolExecutor,
+)
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +43,10 @@ from planner.identify import (
 from planner.model import TAU_BOUNDS_S, ModelParams
 
 logger = logging.getLogger(__name__)
+
+# refits lost to errors (a fit that raised, a worker process that died or never started)
+# before identification stops for the flight; the planner keeps the last accepted model
+REFIT_FAILURES_MAX = 3
 
 
 @dataclass(frozen=True)
@@ -194,6 +204,8 @@ class OnlineIdentifier:
         self.last_refit_ms = math.nan  # compute time of the last refit (worker thread)
         self.max_refit_ms = 0.0
         self._reason = "no data yet"
+        self._failures = 0
+        self._stopped = False  # REFIT_FAILURES_MAX refits failed
         if config.enabled and config.background and not wait_for_refit:
             # start the worker process now, before the flight: its start costs the caller
             # tens of ms (hundreds on a loaded machine)
@@ -211,7 +223,7 @@ class OnlineIdentifier:
                 theta_meas_rad: float, vel_nwu_m_s: Sequence[float], throttle: float) -> None:
         """One control cycle: the command (T m/s^2, phi_ref, theta_ref) sent at t_s, in the
         planner's world frame, with the world-frame tilt and velocity measured at t_s."""
-        if not self.config.enabled:
+        if not self.config.enabled or self._stopped:
             return
         row = (float(t_s), *(float(c) for c in u_cmd), float(phi_meas_rad),
                float(theta_meas_rad), *(float(v) for v in vel_nwu_m_s), float(throttle))
@@ -226,8 +238,13 @@ class OnlineIdentifier:
         while t - self._buf[0][0] > self.config.window_s:
             self._buf.popleft()
         if self._pending is not None and (self._wait or self._pending.done()):
-            self._apply(self._pending.result())
-            self._pending = None
+            pending, self._pending = self._pending, None
+            try:
+                result = pending.result()
+            except Exception as exc:  # a refit never stops the flight
+                self._refit_failed(exc)
+                return
+            self._apply(result)
         if self._pending is not None:
             return
         if self._next_refit_t is None:
@@ -236,19 +253,39 @@ class OnlineIdentifier:
                 self.config.min_window_s, 0.9 * self.config.window_s):
             self._next_refit_t = t + self.config.update_period_s
             snapshot, delay = np.array(self._buf), self._delay_s
-            if self.config.background:
-                if self._executor is None:
-                    self._executor = self._new_executor()
-                self._pending = self._executor.submit(fit_window, self.config, self._g,
-                                                      snapshot, delay)
-            else:
-                self._pending = _Done(fit_window(self.config, self._g, snapshot, delay))
+            try:
+                if self.config.background:
+                    if self._executor is None:
+                        self._executor = self._new_executor()
+                    self._pending = self._executor.submit(fit_window, self.config, self._g,
+                                                          snapshot, delay)
+                else:
+                    self._pending = _Done(fit_window(self.config, self._g, snapshot, delay))
+            except Exception as exc:  # a refit never stops the flight
+                self._refit_failed(exc)
 
     def _new_executor(self) -> Executor:
         if self._wait:
             return ThreadPoolExecutor(1, thread_name_prefix="identify")
         # spawn: a fork would copy the reader threads' locks in whatever state they are
         return ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+
+    def _refit_failed(self, exc: Exception) -> None:
+        """A refit raised or its worker failed: the model stays as it is; a broken worker
+        is replaced at the next refit, and after REFIT_FAILURES_MAX failures
+        identification stops for the flight."""
+        self._failures += 1
+        self._reason = f"refit failed: {type(exc).__name__}: {exc}"
+        if isinstance(exc, BrokenExecutor) and self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+        if self._failures >= REFIT_FAILURES_MAX:
+            self._stopped = True
+            self.close()
+            logger.error("identification stopped after %d failed refits (%s): the planner "
+                         "keeps the last accepted model", self._failures, self._reason)
+        else:
+            logger.warning("identification %s; the model stays", self._reason)
 
     def close(self) -> None:
         """Stop the worker (a refit in progress is dropped)."""

@@ -176,3 +176,53 @@ def test_the_prior_is_the_identification_prior_unless_the_planner_table_sets_one
     assert (m.tau_phi_s, m.tau_theta_s) == (0.3, 0.4)  # e.g. written by companion identify
     m = prior_model(cfgmod.replace(cfg, identification={"prior_tau_s": 0.0}))
     assert (m.tau_phi_s, m.tau_theta_s) == (paper.tau_phi_s, paper.tau_theta_s)
+
+
+def _excited(seconds, seed=2):
+    t = stamps(seconds, seed=seed)
+    phi_cmd, theta_cmd = excitation(t, seed=seed), excitation(t, seed=seed + 1)
+    phi = plant(t, phi_cmd, delay_s=0.12, tau_s=0.2, gain=0.8, seed=seed)
+    theta = plant(t, theta_cmd, delay_s=0.12, tau_s=0.3, gain=0.6, seed=seed + 1)
+    return t, phi_cmd, theta_cmd, phi, theta
+
+
+def test_a_refit_that_raises_keeps_the_model_and_stops_identification(monkeypatch, caplog):
+    import companion.identification as ci
+
+    def broken(*args, **kw):
+        raise np.linalg.LinAlgError("singular")
+
+    monkeypatch.setattr(ci, "fit_window", broken)
+    ident = OnlineIdentifier(IdentificationConfig(), PRIOR)  # lockstep: waits for each refit
+    feed(ident, *_excited(20.0))  # observe() never raises
+    est = ident.estimate()
+    assert est.model == PRIOR and est.refits == 0
+    assert "refit failed: LinAlgError" in est.reason
+    assert any("identification stopped after 3 failed refits" in r.getMessage()
+               for r in caplog.records)
+
+
+def test_a_worker_process_that_dies_is_replaced_and_the_flight_goes_on(caplog):
+    import os
+    import signal
+    import time
+
+    t, phi_cmd, theta_cmd, phi, theta = _excited(25.0)
+    free = OnlineIdentifier(IdentificationConfig(smoothing_s=2.0), PRIOR, wait_for_refit=False)
+    killed_at = None
+    try:
+        for k in range(t.size):
+            free.observe(t[k], (G, phi_cmd[k], theta_cmd[k]), phi[k], theta[k], np.zeros(3),
+                         0.5)
+            while free._pending is not None and not free._pending.done():
+                time.sleep(0.005)
+            if killed_at is None and free.estimate().refits >= 2:
+                killed_at = free.estimate().refits
+                for pid in list(free._executor._processes):  # the worker dies (OOM, ...)
+                    os.kill(pid, signal.SIGKILL)
+        est = free.estimate()
+        assert killed_at is not None and est.refits > killed_at + 3  # a new worker refits
+        assert any("refit failed: BrokenProcessPool" in r.getMessage() for r in caplog.records)
+        assert est.model.tau_phi_s == pytest.approx(0.2, rel=0.25)
+    finally:
+        free.close()
