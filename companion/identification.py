@@ -209,8 +209,12 @@ class OnlineIdentifier:
         if config.enabled and config.background and not wait_for_refit:
             # start the worker process now, before the flight: its start costs the caller
             # tens of ms (hundreds on a loaded machine)
-            self._executor = self._new_executor()
-            self._executor.submit(int)
+            try:
+                self._executor = self._new_executor()
+                self._executor.submit(int)
+            except Exception as exc:  # no worker now: the first refit tries again
+                logger.warning("identification worker not started (%s)", exc)
+                self.close()
 
     def reset(self) -> None:
         """Forget the window (not the estimate): call when the data stops being ours."""

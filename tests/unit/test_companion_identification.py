@@ -226,3 +226,16 @@ def test_a_worker_process_that_dies_is_replaced_and_the_flight_goes_on(caplog):
         assert est.model.tau_phi_s == pytest.approx(0.2, rel=0.25)
     finally:
         free.close()
+
+
+def test_a_worker_that_cannot_start_does_not_stop_the_companion(monkeypatch, caplog):
+    def no_process(self):
+        raise OSError("cannot spawn")
+
+    monkeypatch.setattr(OnlineIdentifier, "_new_executor", no_process)
+    ident = OnlineIdentifier(IdentificationConfig(), PRIOR, wait_for_refit=False)
+    assert any("worker not started" in r.getMessage() for r in caplog.records)
+    feed(ident, *_excited(20.0))  # each refit fails to start its worker; flying goes on
+    est = ident.estimate()
+    assert est.model == PRIOR and "refit failed: OSError: cannot spawn" in est.reason
+    assert any("identification stopped" in r.getMessage() for r in caplog.records)
