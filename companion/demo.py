@@ -26,6 +26,7 @@ import numpy as np
 
 from companion import config as cfgmod
 from companion.config import CompanionConfig, client_options
+from companion.sim_process import SimLauncher, popen_sim
 
 logger = logging.getLogger(__name__)
 
@@ -84,8 +85,10 @@ def percentiles(values: list[float] | tuple[float, ...]) -> dict[str, float | No
 
 def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bool = False,
         seed: int = 1, sim_args: tuple[str, ...] = (), planner: Any = None,
-        wall_limit_s: float = 300.0, sim_grace_s: float = 5.0) -> dict[str, Any]:
-    """Fly one scenario end to end; returns the demo summary (the --json shape)."""
+        wall_limit_s: float = 300.0, sim_grace_s: float = 5.0,
+        launch_sim: SimLauncher = popen_sim) -> dict[str, Any]:
+    """Fly one scenario end to end; returns the demo summary (the --json shape).
+    ``launch_sim`` starts the simulator (companion.sim_process)."""
     from companion.controller import Controller
     from companion.flightlog import FlightLog
     from companion.runner import LinkError, Runner
@@ -108,16 +111,17 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = Path(cfg.log_path) if cfg.log_path else out_dir / "flight.csv"
     summary_path = out_dir / "sim_summary.json"
-    cmd = [sys.executable, "-m", "sim_bridge", "--scenario", str(scenario.path),
-           "--bind", str(free_udp_port()), "--target", f"127.0.0.1:{client.link.local_address[1]}",
-           "--seed", str(seed), "--summary-json", str(summary_path), *sim_args]
+    cmd = ["--scenario", str(scenario.path), "--bind", str(free_udp_port()),
+           "--target", f"127.0.0.1:{client.link.local_address[1]}", "--seed", str(seed),
+           "--summary-json", str(summary_path), *sim_args]
     if key_file:
         cmd += ["--signing-key", str(key_file)]
     if not realtime:
         cmd.append("--lockstep")
-    logger.info("starting simulator: %s", " ".join(cmd))
-    sim_log = (out_dir / "sim.log").open("w", encoding="utf-8")
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=sim_log)
+    logger.info("starting simulator: sim_bridge %s", " ".join(cmd))
+    sim_log = out_dir / "sim.log"
+    sim_log.write_text("", encoding="utf-8")
+    proc = launch_sim(cmd, sim_log)
     finished = threading.Event()
 
     def _watch() -> None:
@@ -139,8 +143,7 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
         except LinkError as exc:
             proc.terminate()
             proc.wait(timeout=10)
-            sim_log.flush()
-            tail = (out_dir / "sim.log").read_text(encoding="utf-8")[-2000:]
+            tail = sim_log.read_text(encoding="utf-8")[-2000:]
             what = "the simulator exited before its first heartbeat" if finished.is_set() \
                 else str(exc)
             raise DemoError(f"{what}; simulator exit code {proc.returncode}:\n{tail}") from None
@@ -156,9 +159,8 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
         log.close(runner.safety.transitions)
         controller.close()
         client.close()
-        sim_log.close()
     if not summary_path.is_file():
-        tail = (out_dir / "sim.log").read_text(encoding="utf-8")[-2000:]
+        tail = sim_log.read_text(encoding="utf-8")[-2000:]
         raise DemoError(f"simulator wrote no summary (exit code {proc.returncode}):\n{tail}")
     sim = json.loads(summary_path.read_text(encoding="utf-8"))
     summary: dict[str, Any] = {

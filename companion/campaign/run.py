@@ -179,6 +179,7 @@ def _span(a: float | None, b: float | None) -> float | None:
 def fly_task(task: RunTask) -> dict[str, Any]:
     """Fly one run; returns its row (``failure`` set when it broke)."""
     from companion.demo import fly, load_scenario
+    from companion.sim_process import forked_sim
 
     t0 = time.monotonic()
     draw = draw_run(task.spec, task.seed)
@@ -198,7 +199,8 @@ def fly_task(task: RunTask) -> dict[str, Any]:
         planner = shared_planner(cfg)
         t_fly = time.monotonic()
         summary = fly(load_scenario(str(scen_path)), cfg, out_dir=out, seed=task.seed,
-                      sim_args=sim_args, planner=planner, wall_limit_s=limit)
+                      sim_args=sim_args, planner=planner, wall_limit_s=limit,
+                      launch_sim=forked_sim)  # without the simulator's imports per run
         t_flown = time.monotonic()
         row["setup_s"] = round(t_fly - t0, 4)
         row.update(outcome_columns(summary, Path(summary["log"]), planner.cfg.deadline_ms,
