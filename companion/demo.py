@@ -110,6 +110,8 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
         **client_options(cfg))
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = Path(cfg.log_path) if cfg.log_path else out_dir / "flight.csv"
+    log = FlightLog(log_path, horizon_steps=controller.pcfg.horizon_steps,
+                    meta={"scenario": scenario.name, "config": repr(cfg)})
     summary_path = out_dir / "sim_summary.json"
     cmd = ["--scenario", str(scenario.path), "--bind", str(free_udp_port()),
            "--target", f"127.0.0.1:{client.link.local_address[1]}", "--seed", str(seed),
@@ -134,8 +136,6 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
         finished.set()
 
     threading.Thread(target=_watch, name="sim-watch", daemon=True).start()
-    log = FlightLog(log_path, horizon_steps=controller.pcfg.horizon_steps,
-                    meta={"scenario": scenario.name, "config": repr(cfg)})
     runner = Runner(controller, client, log)
     try:
         try:

@@ -10,6 +10,7 @@ send_signal, returncode).
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import os
 import subprocess
@@ -21,7 +22,15 @@ from typing import Any
 SimLauncher = Callable[[Sequence[str], Path], Any]  # (simulator argv, its stderr file)
 
 _PRELOAD = ["sim_bridge.cli", "companion.sim_process"]
-_CONTEXT: Any = None
+
+
+@functools.cache
+def _forkserver() -> Any:
+    """multiprocessing's forkserver context with the simulator preloaded (its server
+    starts at the first Process)."""
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(_PRELOAD)
+    return ctx
 
 
 def popen_sim(argv: Sequence[str], stderr_path: Path) -> subprocess.Popen:
@@ -49,12 +58,7 @@ class ForkedSim:
     """A simulator forked from the preloaded server, with Popen's interface."""
 
     def __init__(self, argv: Sequence[str], stderr_path: Path) -> None:
-        global _CONTEXT
-        if _CONTEXT is None:
-            ctx = multiprocessing.get_context("forkserver")
-            ctx.set_forkserver_preload(_PRELOAD)
-            _CONTEXT = ctx
-        self._proc = _CONTEXT.Process(target=_run_sim, args=(list(argv), str(stderr_path)),
+        self._proc = _forkserver().Process(target=_run_sim, args=(list(argv), str(stderr_path)),
                                       name="sim-bridge", daemon=False)
         self._proc.start()
         self.pid = self._proc.pid
@@ -83,6 +87,9 @@ class ForkedSim:
             os.kill(self.pid, sig)
 
 
-def forked_sim(argv: Sequence[str], stderr_path: Path) -> ForkedSim:
-    """The simulator forked from the preloaded server (started at the first call)."""
+def forked_sim(argv: Sequence[str], stderr_path: Path) -> ForkedSim | subprocess.Popen:
+    """The simulator forked from the preloaded server (started at the first call); where
+    the platform has no forkserver, ``popen_sim``."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return popen_sim(argv, stderr_path)
     return ForkedSim(argv, stderr_path)
