@@ -226,14 +226,19 @@ def run_demo(args: argparse.Namespace, cfg: CompanionConfig) -> int:
             raise DemoError(f"must be within 0..{hi:g}, got {value!r}", flag)
         sim_args += [flag, str(v)]
     plots = None
-    if not args.no_plots:
+    if not args.no_plots and not args.realtime:
+        # lockstep: a child warms up for the figures while the vehicle flies (on the wall
+        # clock it would take CPU from the flight, so the figures come after it)
         from companion.plot_worker import PlotWorker
-        plots = PlotWorker()  # warms up while the vehicle flies
+        plots = PlotWorker()
     try:
         summary = fly(scenario, cfg, out_dir=out_dir, realtime=args.realtime, seed=args.seed,
                       sim_args=tuple(sim_args))
         if plots is not None:
             summary["plots"] = [str(p) for p in plots.plot(Path(summary["log"]), out_dir)]
+        elif not args.no_plots:
+            from companion.plots import plot_log
+            summary["plots"] = [str(p) for p in plot_log(Path(summary["log"]), out_dir)]
     finally:
         if plots is not None:
             plots.close()
