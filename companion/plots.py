@@ -143,9 +143,9 @@ def _attitude_figure(data: np.ndarray, t: np.ndarray, out_dir: Path) -> Path:
 
 
 # left, right, bottom, top, wspace, hspace (figure fractions): set, not computed per
-# figure (tight_layout draws every figure twice, a third of the plotting time)
+# figure (tight_layout draws every figure twice: a quarter of the plotting time here)
 DEFAULT_MARGINS = (0.09, 0.98, 0.12, 0.95, 0.2, 0.2)
-PNG_COMPRESS_LEVEL = 1  # zlib level: the files are 20 % larger, written 5x faster
+PNG_COMPRESS_LEVEL = 1  # zlib level: files about 7 % larger, a figure about 8 % faster
 
 
 def new_figure(size_in: tuple[float, float], rows: int = 1, cols: int = 1, *,

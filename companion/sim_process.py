@@ -79,9 +79,6 @@ class ForkedSim:
     def terminate(self) -> None:
         self._proc.terminate()
 
-    def kill(self) -> None:
-        self._proc.kill()
-
     def send_signal(self, sig: int) -> None:
         if self._proc.exitcode is None and self.pid is not None:
             os.kill(self.pid, sig)
