@@ -27,7 +27,7 @@ import secrets
 import sys
 import tempfile
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -74,10 +74,26 @@ def library_versions() -> dict[str, str]:
 
 @dataclass
 class Bundle:
-    """What one cache entry holds."""
+    """What one cache entry holds. ``deferred``: serialised Functions a load was asked to
+    leave as text (``DiskCache.load(defer=...)``); function() turns them into Functions on
+    first use."""
 
     functions: dict[str, ca.Function] = field(default_factory=dict)
     blobs: dict[str, bytes] = field(default_factory=dict)
+    deferred: dict[str, bytes] = field(default_factory=dict)
+
+    def names(self) -> set[str]:
+        """Every Function the bundle holds, deserialised or not."""
+        return set(self.functions) | set(self.deferred)
+
+    def function(self, name: str) -> ca.Function:
+        """The Function ``name``, deserialised now if it was deferred (KeyError if absent)."""
+        f = self.functions.get(name)
+        if f is None:
+            with BUILD_LOCK:
+                f = self.functions[name] = ca.Function.deserialize(
+                    self.deferred.pop(name).decode())
+        return f
 
 
 class DiskCache:
@@ -119,16 +135,22 @@ class DiskCache:
     def path(self, key: str) -> Path:
         return self.directory / f"{key}{SUFFIX}"
 
-    def load(self, key: str) -> Bundle | None:
-        """The bundle under key, None (a miss) when absent, unreadable, corrupt or not ours."""
-        got = self._load(key)
+    def load(self, key: str, defer: Collection[str] = ()) -> Bundle | None:
+        """The bundle under key, None (a miss) when absent, unreadable, corrupt or not ours.
+
+        Functions named in ``defer`` stay serialised until ``Bundle.function`` asks for
+        them (deserialising costs about 20 ms per MB; a caller with a compiled twin may
+        never need them). A deferred Function that then fails to deserialise raises there:
+        the file's HMAC vouched for it, so that is a casadi fault, not a foreign file.
+        """
+        got = self._load(key, frozenset(defer))
         if got is None:
             self.misses += 1
         else:
             self.hits += 1
         return got
 
-    def _load(self, key: str) -> Bundle | None:
+    def _load(self, key: str, defer: frozenset[str]) -> Bundle | None:
         secret = self._key_material()
         if secret is None:
             return None
@@ -148,7 +170,7 @@ class DiskCache:
             logger.warning("cache file %s is corrupt or was not written here: rebuilding", path)
             return None
         try:
-            return _unpack(payload)
+            return _unpack(payload, defer)
         except (ValueError, KeyError, TypeError, RuntimeError, UnicodeDecodeError) as exc:
             self.refused += 1
             logger.warning("cache file %s does not load (%s): rebuilding", path, exc)
@@ -230,6 +252,7 @@ def _pack(bundle: Bundle) -> bytes:
     then the parts (serialised Functions as text, blobs raw). No base64 or big JSON: a
     background load holds the interpreter lock as little as possible."""
     parts = [(k, f.serialize().encode()) for k, f in bundle.functions.items()]
+    parts += list(bundle.deferred.items())
     blobs = list(bundle.blobs.items())
     header = json.dumps({"functions": [[k, len(b)] for k, b in parts],
                          "blobs": [[k, len(b)] for k, b in blobs]}).encode()
@@ -237,14 +260,18 @@ def _pack(bundle: Bundle) -> bytes:
                      *(b for _, b in blobs)])
 
 
-def _unpack(payload: bytes) -> Bundle:
+def _unpack(payload: bytes, defer: frozenset[str] = frozenset()) -> Bundle:
     view = memoryview(payload)
     n = int.from_bytes(view[:8], "little")
     header = json.loads(bytes(view[8: 8 + n]))
     o = 8 + n
     bundle = Bundle()
     for name, size in header["functions"]:
-        bundle.functions[name] = ca.Function.deserialize(bytes(view[o: o + size]).decode())
+        text = bytes(view[o: o + size])
+        if name in defer:
+            bundle.deferred[name] = text
+        else:
+            bundle.functions[name] = ca.Function.deserialize(text.decode())
         o += size
     for name, size in header["blobs"]:
         bundle.blobs[name] = bytes(view[o: o + size])

@@ -61,9 +61,10 @@ class PlannerConfig:
     rti_inside_weight_z: float = 3.0
     # Try the equality-constrained QP first (exact when no inequality is active).
     rti_fast_path: bool = True
-    # Variants with at most this many obstacle slots get linearisation and evaluation compiled
-    # to C (system C compiler, cached on disk; interpreted when there is none). 0 = never.
-    rti_codegen_slots: int = 1
+    # Variants with at most this many obstacle slots get linearisation, evaluation and the
+    # fast path's solve compiled to C (system C compiler, cached on disk; interpreted when
+    # there is none). 0 = never. Two: one obstacle near the floor.
+    rti_codegen_slots: int = 2
     hpipm_mode: str = "speed"
     hpipm_iter_max: int = 50
     hpipm_warm_start: int = 0

@@ -315,10 +315,12 @@ class Problem:
     def _cached(self, name: str, build: Callable[[], ca.Function]) -> ca.Function:
         f = self._functions.get(name)
         if f is None:
-            with BUILD_LOCK:
-                f = self._functions[name] = default_cache().get_or_build(
-                    f"problem_{name}", self.cfg.build_material(), lambda: Bundle({name: build()})
-                ).functions[name]
+            with BUILD_LOCK:  # checked again: another thread may have loaded it meanwhile
+                f = self._functions.get(name)
+                if f is None:
+                    f = self._functions[name] = default_cache().get_or_build(
+                        f"problem_{name}", self.cfg.build_material(),
+                        lambda: Bundle({name: build()})).functions[name]
         return f
 
     def bounds_function(self) -> ca.Function:

@@ -112,7 +112,15 @@ class Backend(ABC):
         self.cfg = cfg
         self.problem = problem
         self.layout = problem.layout
-        self._eval = Buffered(problem.evaluate_function())
+        self._eval_buf: Buffered | None = None
+
+    @property
+    def _eval(self) -> Buffered:
+        """The whole problem's plan evaluation, loaded on first use (back-ends that
+        evaluate on their own Functions may never need it; complete() loads it ahead)."""
+        if self._eval_buf is None:
+            self._eval_buf = Buffered(self.problem.evaluate_function())
+        return self._eval_buf
 
     @classmethod
     def is_cached(cls, cfg: PlannerConfig) -> bool:

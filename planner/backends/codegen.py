@@ -24,7 +24,8 @@ from planner.cache import Bundle, default_cache
 
 logger = logging.getLogger(__name__)
 
-CC_FLAGS = ("-O0", "-shared", "-fPIC")  # -O1 is no faster here and compiles 3x slower
+CC_FLAGS = ("-shared", "-fPIC")
+DEFAULT_OPT = "-O0"  # the optimisation level unless the caller picks one
 CC_TIMEOUT_S = 60.0
 
 
@@ -53,7 +54,7 @@ def _same_signature(f: ca.Function, g: ca.Function) -> bool:
 class Compilation:
     """One Function on its way to a shared library; result() waits for the compiler."""
 
-    def __init__(self, f: ca.Function) -> None:
+    def __init__(self, f: ca.Function, opt: str = DEFAULT_OPT) -> None:
         self.f = f
         self.library: bytes | None = None  # the compiled library, once result() succeeded
         self._tmp: str | None = None
@@ -70,7 +71,7 @@ class Compilation:
             cg.generate(self._tmp + os.sep)
             src = Path(self._tmp) / f"{name}.c"
             self._proc = subprocess.Popen(
-                [cc, *CC_FLAGS, "-o", str(Path(self._tmp) / "lib.so"), str(src)],
+                [cc, opt, *CC_FLAGS, "-o", str(Path(self._tmp) / "lib.so"), str(src)],
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
             logger.warning("code generation of %s failed, interpreted instead: %s", name, exc)
@@ -114,31 +115,31 @@ class Compilation:
         self._proc = None
 
 
-def start(f: ca.Function) -> Compilation:
+def start(f: ca.Function, opt: str = DEFAULT_OPT) -> Compilation:
     """Generate the C source of f now and start compiling it in a child process."""
-    return Compilation(f)
+    return Compilation(f, opt)
 
 
-def load(f: ca.Function, library: bytes) -> ca.Function:
-    """The compiled twin of f from a library's bytes (from the disk cache, which vouched
-    for them), or f when it does not load or does not match f."""
+def load(name: str, library: bytes) -> ca.Function | None:
+    """The compiled Function ``name`` from a library's bytes, None when it does not load.
+
+    The bytes come from the disk cache, which vouched for them: they were compiled from
+    the Function stored beside them and checked against its signature then
+    (Compilation.result), so the interpreted twin need not be deserialised to check again.
+    """
     tmp = None
     try:
         tmp = _work_dir()
         path = Path(tmp) / "lib.so"
         path.write_bytes(library)
-        g = ca.external(f.name(), str(path))  # loaded now: the file may go
+        return ca.external(name, str(path))  # loaded now: the file may go
     except (OSError, RuntimeError) as exc:
         logger.warning("cached library of %s does not load, interpreted instead: %s",
-                       f.name(), exc)
-        return f
+                       name, exc)
+        return None
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
-    if not _same_signature(f, g):
-        logger.warning("cached library of %s does not match it, interpreted instead", f.name())
-        return f
-    return g
 
 
 def compiled(f: ca.Function) -> ca.Function:
@@ -152,11 +153,15 @@ def compiled(f: ca.Function) -> ca.Function:
         return f
     cache = default_cache()
     material = {"function": hashlib.sha256(f.serialize().encode()).hexdigest(),
-                "compiler": cc, "flags": CC_FLAGS}
+                "compiler": cc, "flags": [DEFAULT_OPT, *CC_FLAGS]}
     key = cache.key(f"cc-{f.name()}", material)
     bundle = cache.load(key)
     if bundle is not None and "lib" in bundle.blobs:
-        return load(f, bundle.blobs["lib"])
+        g = load(f.name(), bundle.blobs["lib"])
+        if g is not None and _same_signature(f, g):
+            return g
+        logger.warning("cached library of %s does not match it: interpreted", f.name())
+        return f
     comp = start(f)
     g = comp.result()
     if comp.library is not None:

@@ -18,7 +18,8 @@ is known (HPIPM's multipliers, or the last fast solve, shifted one stage between
 with that active set held as equalities; a solution that meets the KKT conditions is the
 QP's and HPIPM is skipped. After a few misses the fast path rests for a while.
 Variants past the first EAGER_VARIANTS that the disk cache holds are loaded by complete()
-(the planner calls it before its first solve; a solve that needs one calls it first).
+(the planner calls it from a thread after its warm-up; a solve that needs one first waits
+for it).
 The fast paths cannot hold a slack above zero; such QPs (often the first after an
 obstacle appears) go to HPIPM.
 """
@@ -50,7 +51,15 @@ INACTIVE_BOUND = 50.0
 FAST_TOL = 1e-8  # inequality violation accepted from the fast path
 FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
 FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
-EAGER_VARIANTS = 2  # slot variants loaded in the constructor (the others: see complete())
+EAGER_VARIANTS = 2  # slot variants loaded in the constructor (the others: see complete());
+# two: one obstacle near the floor (the floor takes a slot) plans from the first cycle
+VARIANT_FUNCTIONS = {"lin", "eq", "act", "feedback", "h"}
+# The parts compiled to C (rti_codegen_slots), with gcc's optimisation level for each
+# (ms per call, interpreted -> -O0 / -O1 / -O2, 1-slot variant; compile s at -O2):
+# lin 0.133 -> 0.067 / 0.067 / 0.059 (26 s, so -O0: 4 s); eval 0.032 -> 0.017 / 0.008 /
+# 0.007 (2 s); eq 0.247 -> 0.877 / 0.468 / 0.139 (9 s). The active-set solve is slower
+# compiled (0.225 -> 0.286 ms at -O2) and stays interpreted.
+COMPILED_OPT = {"lin": "-O0", "eval": "-O2", "eq": "-O2"}
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 ACTIVE_LAM_TOL = 1e-6  # a multiplier above this (in size) marks its constraint active
 ACTIVE_GAP = 1e-6  # ... when its bound is met to this
@@ -67,13 +76,19 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
     return tuple(out)
 
 
+def _compiled_name(part: str, slots: int) -> str:
+    """Name of the Function behind a compiled part (the library's symbols carry it)."""
+    return {"lin": f"rti_lin_{slots}", "eq": "eq_qp", "eval": "evaluate"}[part]
+
+
 def _fast_solve(check: ca.Function, kkt_sp: ca.Sparsity) -> ca.Function:
     """(kkt, rhs, a_nz, lba, uba, lbx, ubx) -> (dv, viol, res): LDL solve, then check."""
     names = ["kkt", "rhs", "a", "lba", "uba", "lbx", "ubx"]
     ins = [ca.MX.sym("kkt", kkt_sp), ca.MX.sym("rhs", kkt_sp.size1())]
     ins += [ca.MX.sym(nm, check.sparsity_in(i + 1)) for i, nm in enumerate(names[2:])]
     x = ca.solve(ins[0], ins[1], "ldl")
-    return ca.Function("eq_qp", ins, list(check(x, *ins[2:])), names, ["dv", "viol", "res"])
+    return ca.Function(_compiled_name("eq", 0), ins, list(check(x, *ins[2:])), names,
+                       ["dv", "viol", "res"])
 
 
 def hover_lqr_gain(cfg: PlannerConfig) -> np.ndarray:
@@ -151,7 +166,7 @@ def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Fun
     assemble, check = equality_qp(problem, jac, hess_dm)
     # one Function linearises and assembles the fast path's KKT system
     outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
-    return {"lin": ca.Function(f"rti_lin_{m}", [v, p], outs),
+    return {"lin": ca.Function(_compiled_name("lin", m), [v, p], outs),
             "eq": _fast_solve(check, assemble.sparsity_out(0)),
             "act": active_set_qp(problem, jac, hess_dm),
             "feedback": _feedback_rollout(cfg, problem, hover_lqr_gain(cfg)),
@@ -179,20 +194,26 @@ class _Variant:
         cfg, problem = self.cfg, self.problem
         lay = problem.layout
         n, m = lay.n, lay.m
-        self._compiling: tuple[codegen.Compilation, codegen.Compilation] | None = None
+        self._compiling: dict[str, codegen.Compilation] = {}
         self._store: Bundle | None = None
         cg = m <= cfg.rti_codegen_slots and codegen.compiler() is not None
-        ev = problem.evaluate_function()
-        bundle = self._cache.load(self._key)
-        if bundle is None or set(bundle.functions) != {"lin", "eq", "act", "feedback", "h"} \
-                or (cg and set(bundle.blobs) != {"lin", "eval"}):
-            bundle = Bundle(_variant_functions(cfg, problem))
-            self._store = bundle
-            # compiled while the other variants are built; interpreted until finish_build()
-            if cg:
-                self._compiling = (codegen.start(bundle.functions["lin"]), codegen.start(ev))
+        # beside compiled twins in the cache the interpreted ones are not deserialised
+        bundle = self._cache.load(self._key, defer=COMPILED_OPT.keys() if cg else ())
+        if bundle is None or bundle.names() != VARIANT_FUNCTIONS:
+            bundle = self._store = Bundle(_variant_functions(cfg, problem))
+        compiled: dict[str, ca.Function] = {}
+        for part in COMPILED_OPT if cg else ():
+            lib = bundle.blobs.get(part)
+            g = None if lib is None else codegen.load(_compiled_name(part, m), lib)
+            if g is not None:
+                compiled[part] = g
+            else:  # compiled while the other variants load; interpreted until finish_build()
+                self._compiling[part] = codegen.start(self._interpreted(bundle, part),
+                                                      COMPILED_OPT[part])
+                self._store = bundle  # stored again with the library
+        lin, ev, eq = (compiled.get(k) or self._interpreted(bundle, k)
+                       for k in ("lin", "eval", "eq"))
         fs = bundle.functions
-        lin = fs["lin"]
         hess_dm = fs["h"]()["o0"]
         opts = {
             "N": n, "nx": [NZ] * (n + 1), "nu": [NW] * n + [0], "ng": [2 + m] * n + [0],
@@ -217,7 +238,7 @@ class _Variant:
         self.i_x = qp.name_out().index("x")
         self.eval = Buffered(ev)
         self.feedback = Buffered(fs["feedback"])
-        self.eq = Buffered(fs["eq"],
+        self.eq = Buffered(eq,
                            {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a, 6: ubx_a})
         self.act = Buffered(fs["act"], {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
         self.rows = np.array(ineq_rows(lay))
@@ -229,9 +250,6 @@ class _Variant:
         self._a_rows, self._a_cols = (np.asarray(i) for i in a_sp.get_triplet())
         self._n_con = a_sp.size1()
         self._slacks = np.array([lay.w_idx(k) + NU for k in range(n)])
-        if cg and self._store is None:
-            self.lin.rebind(codegen.load(lin, bundle.blobs["lin"]))
-            self.eval.rebind(codegen.load(ev, bundle.blobs["eval"]))
 
     def set_guess(self, lam_rows: np.ndarray, lam_u: np.ndarray) -> None:
         """Active set of the next fast path from a QP's multipliers (casadi's signs)."""
@@ -304,21 +322,22 @@ class _Variant:
         return self._qp_robust
 
     def finish_build(self) -> None:
-        """Switch to the compiled linearisation and evaluation once the compiler is done,
-        and store what a miss built in the disk cache."""
-        if self._compiling is not None:
-            lin, ev = self._compiling
-            self.lin.rebind(lin.result())
-            self.eval.rebind(ev.result())
-            self._compiling = None
-            if lin.library is None or ev.library is None:
-                return  # not compiled here: the next start tries again
-            assert self._store is not None
-            self._store.blobs.update(lin=lin.library, eval=ev.library)
+        """Switch to the compiled parts once the compiler is done, and store what this
+        load built or compiled in the disk cache (a part that did not compile stays
+        interpreted; the next start tries again)."""
+        for part, comp in self._compiling.items():
+            getattr(self, part).rebind(comp.result())
+            if comp.library is not None:
+                assert self._store is not None
+                self._store.blobs[part] = comp.library
+        self._compiling = {}
         if self._store is not None:
             self._cache.store(self._key, self._store)
             self._store = None
         self.ready = True
+
+    def _interpreted(self, bundle: Bundle, part: str) -> ca.Function:
+        return self.problem.evaluate_function() if part == "eval" else bundle.function(part)
 
 
 class SqpRtiHpipm(Backend):
@@ -368,6 +387,7 @@ class SqpRtiHpipm(Backend):
                 if not var.ready:
                     var.load()
                     var.finish_build()
+            _ = self._eval  # the shifted plan's evaluation, ready before a solve fails
 
     def _compact(self, p: np.ndarray) -> tuple[_Variant, np.ndarray]:
         """Pick the smallest variant holding every active slot; pack p for it."""

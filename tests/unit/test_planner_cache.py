@@ -49,6 +49,22 @@ def test_hit_in_a_new_cache_object(tmp_path):
     assert got.blobs == {"blob": b"\x00\x01payload"}
 
 
+def test_a_deferred_function_is_deserialised_on_first_use(tmp_path):
+    DiskCache(tmp_path, VERSIONS).get_or_build("probe", {"n": 1}, Builder())
+    cache = DiskCache(tmp_path, VERSIONS)
+    key = cache.key("probe", {"n": 1})
+    got = cache.load(key, defer=("f",))
+    assert "f" not in got.functions and got.names() == {"f"}
+    np.testing.assert_allclose(np.array(got.function("f")([0.3, -1.2])).ravel(),
+                               2.0 * np.sin([0.3, -1.2]))
+    assert got.functions["f"] is got.function("f") and not got.deferred
+    # a bundle still holding deferred text is stored whole
+    again = cache.load(key, defer=("f",))
+    cache.store(cache.key("copy", {}), again)
+    copy = cache.load(cache.key("copy", {}))
+    np.testing.assert_array_equal(_value(copy), _value(got))
+
+
 @pytest.mark.parametrize("change", ["material", "casadi", "numpy", "python", "planner"])
 def test_miss_on_changed_config_or_version(tmp_path, change):
     DiskCache(tmp_path, VERSIONS).get_or_build("probe", {"n": 1}, Builder())
@@ -188,7 +204,9 @@ def test_second_start_loads_everything_from_the_cache(tmp_path):
     cold, warm = start(), start()
     assert cold["ready"] and warm["ready"]
     assert cold["misses"] > 0 and cold["symbolic"]
-    assert warm["misses"] == 0 and warm["refused"] == 0 and warm["hits"] >= cold["misses"]
+    # every load a hit (fewer loads than the cold start's: beside a compiled twin in the
+    # cache the interpreted Function is not needed)
+    assert warm["misses"] == 0 and warm["refused"] == 0 and warm["hits"] > 0
     assert not warm["symbolic"]  # nothing was rebuilt from expressions
     assert warm["backends"] == cold["backends"] == ["sqp_rti_hpipm", "ipopt"]
     assert warm["status"] == cold["status"] == "ok"

@@ -62,3 +62,56 @@ def test_planner_with_and_without_codegen_agree():
         pb = b.solve(x, np.array(cfg.u_ref), ref, obs, clr, act)
         assert pa.status == pb.status == "ok"
         np.testing.assert_allclose(pa.u_traj, pb.u_traj, atol=1e-9)
+
+
+def test_a_warm_start_loads_the_compiled_twins_without_the_interpreted_ones(monkeypatch):
+    from planner import Planner, PlannerConfig
+    cfg = PlannerConfig(max_obstacles=1, fallback_backends=())
+    Planner(cfg)  # the cache holds the variant and its libraries from here on
+    seen: list[str] = []
+    real = ca.Function.deserialize
+
+    def recording(text: str) -> ca.Function:
+        f = real(text)
+        seen.append(f.name())
+        return f
+
+    monkeypatch.setattr(ca.Function, "deserialize", staticmethod(recording))
+    warm = Planner(cfg).backends[0].variants[1]
+    assert all(getattr(warm, k).f.is_a("External") for k in ("lin", "eval", "eq"))
+    assert not {"rti_lin_1", "eq_qp"} & set(seen)  # (evaluate is, once: the shifted plan's)
+    # a library that does not load: the interpreted twins are deserialised and compiled
+    # again (the constructor waits for the compiler)
+    monkeypatch.setattr(codegen, "load", lambda name, library: None)
+    seen.clear()
+    cold = Planner(cfg).backends[0].variants[1]
+    assert {"rti_lin_1", "eq_qp"} <= set(seen)
+    assert all(getattr(cold, k).f.is_a("External") for k in ("lin", "eval", "eq"))
+    v = np.zeros(cold.lin.ins[0].size)
+    p = np.linspace(0.0, 1.0, cold.lin.ins[1].size)
+    for var in (warm, cold):
+        var.lin.ins[0][:] = v
+        var.lin.ins[1][:] = p
+        var.lin()
+    for a, b in zip(warm.lin.outs, cold.lin.outs, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_a_failing_compiler_leaves_the_variant_interpreted_and_ready(tmp_path, monkeypatch):
+    from planner import Planner, PlannerConfig
+    from planner.backends import rti
+    monkeypatch.setenv("PLANNER_CACHE_DIR", str(tmp_path))
+    cfg = PlannerConfig(horizon_steps=10, max_obstacles=1, fallback_backends=())
+    monkeypatch.setattr(codegen, "compiler", lambda: shutil.which("false"))
+    broken = Planner(cfg)
+    var = broken.backends[0].variants[1]
+    assert var.ready and not var.lin.f.is_a("External")
+    assert broken.solve(np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0]), np.array(cfg.u_ref),
+                        np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0]), np.zeros((1, 11, 3)),
+                        np.zeros((1, 11)), np.array([False])).status == "ok"
+    # the next start compiles what is cached, without building the expressions again
+    monkeypatch.undo()
+    monkeypatch.setenv("PLANNER_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(rti, "_variant_functions", None)
+    again = Planner(cfg).backends[0].variants[1]
+    assert all(getattr(again, k).f.is_a("External") for k in ("lin", "eval", "eq"))
