@@ -4,8 +4,12 @@
 simulator in lockstep (one planner built for all) and prints one JSON object:
 per scenario the loop overhead (telemetry received to command sent, minus the
 solve time) median / p99 / max in ms, the solve time, sim and wall time,
-minimum distances and collisions. The anchor is the solve time of the same
-run: overhead is what the loop adds on top of it.
+minimum distances and collisions, and the load average before and after. The
+anchor is the solve time of the same run: overhead is what the loop adds on top
+of it. In lockstep the cycle also ingests the step's obstacle samples and waits
+for an identification refit when one is due; ``--realtime`` flies on the wall
+clock, where samples are ingested by a worker thread as they arrive and refits
+run in a worker process, as ``companion run`` flies.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import tempfile
 import time
@@ -27,7 +32,11 @@ from companion.demo import SCENARIOS, fly, load_scenario
 logger = logging.getLogger(__name__)
 
 
-def run(scenarios: tuple[str, ...], repeats: int = 1, seed: int = 1) -> dict[str, object]:
+TARGET_OVERHEAD_P99_MS = 1.0
+
+
+def run(scenarios: tuple[str, ...], repeats: int = 1, seed: int = 1,
+        realtime: bool = False) -> dict[str, object]:
     from planner import Planner
 
     cfg = CompanionConfig()
@@ -42,7 +51,8 @@ def run(scenarios: tuple[str, ...], repeats: int = 1, seed: int = 1) -> dict[str
             runs = []
             for r in range(repeats):
                 out = Path(tmp) / f"{name}-{r}"
-                s = fly(load_scenario(name), cfg, out_dir=out, seed=seed + r, planner=planner)
+                s = fly(load_scenario(name), cfg, out_dir=out, seed=seed + r, planner=planner,
+                        realtime=realtime)
                 runs.append(s)
             ov = [v for s in runs for v in _overheads(Path(str(s["log"])).parent)]
             all_overhead += ov
@@ -57,8 +67,9 @@ def run(scenarios: tuple[str, ...], repeats: int = 1, seed: int = 1) -> dict[str
                     if x["id"] == o["id"]) for o in runs[0]["obstacles"]},
                 "r_obs_m": {str(o["id"]): o["r_obs_m"] for o in runs[0]["obstacles"]},
             }
-    return {"planner_build_s": round(build_s, 2), "scenarios": results,
-            "loop_overhead_ms_all": _pct(all_overhead), "target_overhead_p99_ms": 2.0}
+    return {"planner_build_s": round(build_s, 2), "clock": "wall" if realtime else "lockstep",
+            "scenarios": results, "loop_overhead_ms_all": _pct(all_overhead),
+            "target_overhead_p99_ms": TARGET_OVERHEAD_P99_MS}
 
 
 def _overheads(_out_dir: Path) -> list[float]:
@@ -81,9 +92,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", action="append", choices=SCENARIOS,
                    help="only these scenarios (repeatable)")
     p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--realtime", action="store_true",
+                   help="fly on the wall clock (as companion run does), not in lockstep")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    out = run(tuple(args.scenario or SCENARIOS), repeats=max(1, args.repeats))
+    load_before = os.getloadavg()
+    out = run(tuple(args.scenario or SCENARIOS), repeats=max(1, args.repeats),
+              realtime=args.realtime)
+    out["loadavg_1_5_15"] = {"before": [round(x, 2) for x in load_before],
+                             "after": [round(x, 2) for x in os.getloadavg()]}
     sys.stdout.write(json.dumps(out) + "\n")
     return 0
 
