@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from planner.backends import BACKEND_CLASSES, DEFAULT_BACKEND, Backend, BackendResult
+from planner.cache import default_cache
 from planner.config import PlannerConfig
 from planner.model import NU, NX, ModelParams, euler_np
 from planner.problem import NW, NZ, Problem, all_finite
@@ -35,6 +36,9 @@ logger = logging.getLogger(__name__)
 
 PROJECTION_TOL = 1e-7
 FALLBACK_SHARE = 0.5  # share of the deadline a fallback back-end needs and may use
+# a start on an empty disk cache, by primary back-end (s; `python -m planner.bench`, "build"
+# cold, on a 2-core machine with the C compiler): said once, as nothing else shows meanwhile
+COLD_BUILD_S = {"sqp_rti_hpipm": 20.0}
 ESCAPE_SHARE = 0.5  # share of the deadline the first solve and its escape starts may use
 # the escape starts, in order: the warm start moved up (+1), down (-1), and hover at the
 # state (0); their count sets the first solve's part of the escape share
@@ -92,6 +96,12 @@ class Planner:
             # fallbacks the disk cache holds are loaded in the background (deserialising
             # leaves the interpreter free); building one anew would hold it, so it is done now
             half = replace(cfg, deadline_ms=FALLBACK_SHARE * cfg.deadline_ms)
+            if primary in COLD_BUILD_S and not BACKEND_CLASSES[primary].is_cached(cfg):
+                # the one slow start a user sees without a word otherwise
+                logger.warning("planner: %s is not in the disk cache for this configuration; "
+                               "building it (about %.0f s on 2 cores, once; later starts "
+                               "load it from %s)", primary, COLD_BUILD_S[primary],
+                               default_cache().directory)
             pending = [b for b in names[1:] if BACKEND_CLASSES[b].is_cached(half)]
             backends = [BACKEND_CLASSES[b](cfg if i == 0 else half, self.problem)
                         for i, b in enumerate(names) if i == 0 or b not in pending]

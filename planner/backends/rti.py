@@ -66,6 +66,10 @@ ACTIVE_GAP = 1e-6  # ... when its bound is met to this
 ACTIVE_UPDATES = 2  # corrections of a guessed active set before HPIPM takes over
 
 
+def _variant_key(cfg: PlannerConfig, slots: int) -> str:
+    return default_cache().key("rti_variant", cfg.build_material() | {"slots": slots})
+
+
 def slot_variants(max_obstacles: int) -> tuple[int, ...]:
     """Slot counts a QP is built for: powers of two below max_obstacles, and max itself."""
     out, k = [], 1
@@ -182,8 +186,7 @@ class _Variant:
         self.cfg = cfg
         self.problem = problem
         self._cache = default_cache()
-        slots = problem.layout.m
-        self._key = self._cache.key("rti_variant", cfg.build_material() | {"slots": slots})
+        self._key = _variant_key(cfg, problem.layout.m)
         self.ready = False
 
     def is_cached(self) -> bool:
@@ -371,6 +374,12 @@ class SqpRtiHpipm(Backend):
         self._fast_credit = FAST_RETRY
         self._fast_wait = FAST_RETRY
         self._last_variant: _Variant | None = None
+
+    @classmethod
+    def is_cached(cls, cfg: PlannerConfig) -> bool:
+        cache = default_cache()
+        return all(cache.path(_variant_key(cfg, k)).exists()
+                   for k in slot_variants(cfg.max_obstacles))
 
     def reset(self) -> None:
         """Back to the state after construction: no active set, the fast path's credit full

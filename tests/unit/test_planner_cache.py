@@ -225,3 +225,20 @@ def test_build_key_ignores_runtime_fields_only():
     assert replace(base, max_obstacles=2).build_material() != base.build_material()
     assert "deadline_ms" in base.build_material("deadline_ms")
     assert not RUNTIME_FIELDS & set(base.build_material())
+
+
+def test_a_cold_start_says_so_once(tmp_path, monkeypatch, caplog):
+    from planner import Planner, PlannerConfig
+    from planner.backends.rti import SqpRtiHpipm
+    monkeypatch.setenv("PLANNER_CACHE_DIR", str(tmp_path))
+    cfg = PlannerConfig(horizon_steps=10, max_obstacles=2, fallback_backends=())
+    assert not SqpRtiHpipm.is_cached(cfg)
+    with caplog.at_level("WARNING", logger="planner.planner"):
+        Planner(cfg).wait_ready()
+    assert [r for r in caplog.records if "not in the disk cache" in r.getMessage()]
+    assert SqpRtiHpipm.is_cached(cfg)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="planner.planner"):
+        Planner(cfg).wait_ready()
+    assert not [r for r in caplog.records if "not in the disk cache" in r.getMessage()]
+    assert not SqpRtiHpipm.is_cached(PlannerConfig(horizon_steps=11, max_obstacles=2))
