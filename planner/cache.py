@@ -90,9 +90,12 @@ class Bundle:
         """The Function ``name``, deserialised now if it was deferred (KeyError if absent)."""
         f = self.functions.get(name)
         if f is None:
-            with BUILD_LOCK:
-                f = self.functions[name] = ca.Function.deserialize(
-                    self.deferred.pop(name).decode())
+            with BUILD_LOCK:  # checked again: another thread may have deserialised it
+                f = self.functions.get(name)
+                if f is None:
+                    f = self.functions[name] = ca.Function.deserialize(
+                        self.deferred[name].decode())
+                    del self.deferred[name]
         return f
 
 

@@ -119,7 +119,9 @@ class Backend(ABC):
         """The whole problem's plan evaluation, loaded on first use (back-ends that
         evaluate on their own Functions may never need it; complete() loads it ahead)."""
         if self._eval_buf is None:
-            self._eval_buf = Buffered(self.problem.evaluate_function())
+            with BUILD_LOCK:  # checked again: a loader thread may be making it
+                if self._eval_buf is None:
+                    self._eval_buf = Buffered(self.problem.evaluate_function())
         return self._eval_buf
 
     @classmethod
@@ -142,9 +144,10 @@ class Backend(ABC):
     def evaluate(self, v: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float,
                                                               float, float]:
         """(u_traj, x_traj, clearance violation, rate violation, cost) of a primal vector."""
-        self._eval.ins[0][:] = v
-        self._eval.ins[1][:] = p
-        u, x, viol, rate, cost = self._eval()
+        ev = self._eval
+        ev.ins[0][:] = v
+        ev.ins[1][:] = p
+        u, x, viol, rate, cost = ev()
         n = self.layout.n
         return (u.reshape(n, NU).copy(), x.reshape(n + 1, NX).copy(), float(viol[0]),
                 float(max(rate[0], 0.0)), float(cost[0]))
