@@ -98,7 +98,7 @@ class Planner:
             half = replace(cfg, deadline_ms=FALLBACK_SHARE * cfg.deadline_ms)
             if primary in COLD_BUILD_S and not BACKEND_CLASSES[primary].is_cached(cfg):
                 # the one slow start a user sees without a word otherwise
-                logger.warning("planner: %s is not in the disk cache for this configuration; "
+                logger.warning("%s is not in the disk cache for this configuration; "
                                "building it (about %.0f s on 2 cores, once; later starts "
                                "load it from %s)", primary, COLD_BUILD_S[primary],
                                default_cache().directory)
