@@ -54,11 +54,13 @@ FAST_RETRY = 3  # after this many misses the fast path rests for as many iterati
 EAGER_VARIANTS = 2  # slot variants loaded in the constructor (the others: see complete());
 # two: one obstacle near the floor (the floor takes a slot) plans from the first cycle
 VARIANT_FUNCTIONS = {"lin", "eq", "act", "feedback", "h"}
-# The parts compiled to C (rti_codegen_slots), with gcc's optimisation level for each
-# (ms per call, interpreted -> -O0 / -O1 / -O2, 1-slot variant; compile s at -O2):
-# lin 0.133 -> 0.067 / 0.067 / 0.059 (26 s, so -O0: 4 s); eval 0.032 -> 0.017 / 0.008 /
-# 0.007 (2 s); eq 0.247 -> 0.877 / 0.468 / 0.139 (9 s). The active-set solve is slower
-# compiled (0.225 -> 0.286 ms at -O2) and stays interpreted.
+# The parts compiled to C (rti_codegen_slots), with gcc's optimisation level for each.
+# Median ms per call after 50 warm-up calls, interpreted -> compiled, 1-slot variant, with
+# the compile time: lin 0.10-0.14 -> 0.07-0.10 at -O0 (4 s), 0.034 at -O2 (25 s); eval
+# 0.023 -> 0.003 at -O2 (2 s); eq 0.16-0.19 -> 0.13 at -O2 (6-9 s), 0.43 at -O1, 0.68 at
+# -O0; the active-set solve 0.21-0.24 -> 0.15 at -O2 (39 s), 0.43 at -O1. The constructor
+# waits for the compilers on a cold cache, so the slow compiles (lin and the active set at
+# -O2) are left out: the cold start would double again (docs/speed.md).
 COMPILED_OPT = {"lin": "-O0", "eval": "-O2", "eq": "-O2"}
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 ACTIVE_LAM_TOL = 1e-6  # a multiplier above this (in size) marks its constraint active
