@@ -202,8 +202,10 @@ class _Variant:
         self._compiling: dict[str, codegen.Compilation] = {}
         self._store: Bundle | None = None
         cg = m <= cfg.rti_codegen_slots and codegen.compiler() is not None
-        # beside compiled twins in the cache the interpreted ones are not deserialised
-        bundle = self._cache.load(self._key, defer=COMPILED_OPT.keys() if cg else ())
+        # beside compiled twins in the cache the interpreted ones are not deserialised (the
+        # evaluation is the problem's, not in the bundle)
+        defer = COMPILED_OPT.keys() & VARIANT_FUNCTIONS if cg else set()
+        bundle = self._cache.load(self._key, defer=defer)
         if bundle is None or bundle.names() != VARIANT_FUNCTIONS:
             bundle = self._store = Bundle(_variant_functions(cfg, problem))
         compiled: dict[str, ca.Function] = {}
