@@ -81,6 +81,7 @@ class CycleRecord:
     model: ModelParams | None = None  # the model the planner used
     tracking_error_m: float = 0.0  # RMS of the model's lead-step position error
     tracking_margin_m: float = 0.0  # the largest clearance added for it
+    observer_gain: tuple[float, float] = (math.nan, math.nan)  # position, velocity (mean)
 
 
 def _tracker_config(cfg: CompanionConfig, pcfg: PlannerConfig) -> TrackerConfig:
@@ -167,6 +168,7 @@ class Controller:
             if dc.echo else None
         self._tracking = TrackingError(cfg.margins, self.pcfg)
         self._observer = StateObserver(cfg.estimator, self.pcfg)
+        self._near = False  # an obstacle was near at the last cycle
         self._warn = RateLimitedLog(logger)
         self._deadline_ms = None if cfg.link.cycle_clock == "wall" else LOCKSTEP_DEADLINE_MS
         # the config's model (an identified vehicle) even when the planner object is shared:
@@ -303,6 +305,12 @@ class Controller:
                                roll_ned_rad=roll, pitch_ned_rad=pitch, yaw_ned_rad=yaw,
                                hover=hover)
 
+    def _observer_gain(self) -> tuple[float, float]:
+        if not self.cfg.estimator.enabled:
+            return (1.0, 1.0)
+        g = self._observer.gain
+        return (float(np.mean(g[:3])), float(np.mean(g[3:6])))
+
     def step(self, state: VehicleState, measurements: Iterable[ObstacleMeasurement] = (), *,
              in_control: bool = True, cycle_time_s: float | None = None) -> CycleRecord:
         """Run one cycle on a fresh vehicle state; never raises for numerical trouble.
@@ -329,7 +337,8 @@ class Controller:
         echo = self.echo_delay_s()
         span = time_s - state_time_s + delay
         if _finite(x_meas):
-            x_meas = self._observer.update(state_time_s, x_meas, self._history, delay, model)
+            x_meas = self._observer.update(state_time_s, x_meas, self._history, delay, model,
+                                           near=self._near)
         x = x_meas
         if span > 0.0 and _finite(x_meas):
             x = predict_over_delay(x_meas, self._history.pending(state_time_s, delay), span,
@@ -358,6 +367,7 @@ class Controller:
         near = any(float(np.min(np.linalg.norm(p.pos_m - pos, axis=1) - p.clearance_m))
                    < NEAR_OBSTACLE_M
                    for p in preds)
+        self._near = near
         self._integrate(pos, dt, near)
         x_ref = self._reference(pos)
         notes: list[str] = []
@@ -392,4 +402,5 @@ class Controller:
                            notes=tuple(notes), delay_s=delay, prediction_span_s=span,
                            echo_delay_s=math.nan if echo is None else echo,
                            model=model, tracking_error_m=track_err,
-                           tracking_margin_m=float(margin[-1]))
+                           tracking_margin_m=float(margin[-1]),
+                           observer_gain=self._observer_gain())

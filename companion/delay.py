@@ -96,10 +96,23 @@ class MarginConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Fixed-gain observer on the measured state: x = x_model + gain (x_meas - x_model),
-    x_model the previous estimate predicted over the cycle under the inputs sent. A gain of
-    1 uses the measurement as it is; smaller gains trade noise for lag. A jump beyond
-    ``reset_m`` / ``reset_m_s`` (or a gap in time) takes the measurement as it is."""
+    """Observer on the measured state: x = x_model + gain (x_meas - x_model), x_model the
+    previous estimate predicted over the cycle under the inputs sent. A gain of 1 uses the
+    measurement as it is; smaller gains trade noise for lag. A jump beyond ``reset_m`` /
+    ``reset_m_s`` (or a gap in time) takes the measurement as it is.
+
+    ``adaptive``: the configured position and velocity gains are right for measurements
+    with ``reference_pos_noise_m`` / ``reference_vel_noise_m_s`` of white noise; each axis
+    measures its own noise and, when it is noisier, lowers its gains as a scalar Kalman
+    filter's steady-state gain falls with the measurement variance (the process noise kept
+    at the one that makes the configured gain optimal at the reference). The noise is
+    measured without the model, from the median over ``noise_window`` samples of two
+    residuals: position against the trapezoid of the measured velocities, velocity against
+    the quadratic through three neighbours. Near an obstacle (the controller says when) the
+    configured gains apply: there lag costs clearance. The gains never exceed the
+    configured ones nor fall below ``min_gain_scale`` of them. Noise correlated in time
+    (an estimator's output) measures as small and keeps the configured gains.
+    """
 
     enabled: bool = True
     position_gain: float = 0.6
@@ -108,6 +121,11 @@ class EstimatorConfig:
     reset_m: float = 0.5
     reset_m_s: float = 2.0
     max_gap_s: float = 0.3
+    adaptive: bool = True
+    reference_pos_noise_m: float = 0.01
+    reference_vel_noise_m_s: float = 0.05
+    noise_window: int = 60
+    min_gain_scale: float = 0.2
 
     def __post_init__(self) -> None:
         for name in ("position_gain", "velocity_gain", "attitude_gain"):
@@ -119,40 +137,152 @@ class EstimatorConfig:
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
                     or v <= 0.0:
                 raise ValueError(f"estimator.{name}: must be a finite number > 0, got {v!r}")
+        if not isinstance(self.adaptive, bool):
+            raise ValueError(f"estimator.adaptive: must be true or false, got {self.adaptive!r}")
+        if isinstance(self.noise_window, bool) or not isinstance(self.noise_window, int) \
+                or not 10 <= self.noise_window <= 10000:
+            raise ValueError(f"estimator.noise_window: must be an integer in [10, 10000], "
+                             f"got {self.noise_window!r}")
+        for name, lo, hi in (("reference_pos_noise_m", 1e-4, 1.0),
+                             ("reference_vel_noise_m_s", 1e-4, 10.0),
+                             ("min_gain_scale", 0.01, 1.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                    or not lo <= v <= hi:
+                raise ValueError(f"estimator.{name}: must be a number in [{lo}, {hi}], "
+                                 f"got {v!r}")
+
+
+GAUSS_MEDIAN_SQ = 0.4549364  # median of the square of a standard normal variable
+NOISE_MIN_RESIDUALS = 10  # residuals before a measured noise changes any gain
+NOISE_EVERY = 10  # samples between two evaluations of the noise (it changes slowly)
+
+
+def kalman_gain(lam: np.ndarray | float) -> np.ndarray:
+    """Steady-state gain of a scalar random walk measured in white noise, lam = q / r."""
+    lam = np.asarray(lam, dtype=float)
+    return 0.5 * (np.sqrt(lam * lam + 4.0 * lam) - lam)
+
+
+class NoiseMeter:
+    """White measurement noise of position and velocity per axis, without a model: the
+    median over a window of the squared residuals of position against the trapezoid of the
+    measured velocities, and of velocity against the quadratic through three neighbours
+    (exact to the jerk, so a manoeuvre does not read as noise). Residuals go into ring
+    buffers; the medians are computed when asked."""
+
+    def __init__(self, window: int) -> None:
+        self._samples: deque[tuple[float, np.ndarray]] = deque(maxlen=4)
+        # per row: three axes' residuals and the variance factor (or the step) they carry
+        self._res_p = np.zeros((window, 4))
+        self._res_v = np.zeros((window, 4))
+        self._n_p = self._n_v = 0  # residuals written so far
+
+    def clear(self) -> None:
+        self._samples.clear()
+
+    def add(self, t_s: float, pv: np.ndarray) -> None:
+        """One measurement (position xyz, velocity xyz) at t_s, after the last one."""
+        s = self._samples
+        if s and t_s <= s[-1][0]:
+            return
+        s.append((t_s, np.array(pv[:6], dtype=float)))
+        if len(s) >= 2:
+            (t0, a), (t1, b) = s[-2], s[-1]
+            h = t1 - t0
+            # var = 2 var_p + h^2 / 2 var_v: the velocity's part is taken out in variances()
+            row = self._res_p[self._n_p % len(self._res_p)]
+            row[:3] = b[:3] - a[:3] - 0.5 * h * (a[3:] + b[3:])
+            row[3] = h
+            self._n_p += 1
+        if len(s) == 4:
+            (t0, a), (t1, b), (t2, c), (t3, d) = s
+            # v(t2) against the quadratic through t0, t1 and t3 (Lagrange weights, sum 1):
+            # var = (1 + sum w^2) var_v
+            w0 = (t2 - t1) * (t2 - t3) / ((t0 - t1) * (t0 - t3))
+            w1 = (t2 - t0) * (t2 - t3) / ((t1 - t0) * (t1 - t3))
+            w3 = (t2 - t0) * (t2 - t1) / ((t3 - t0) * (t3 - t1))
+            row = self._res_v[self._n_v % len(self._res_v)]
+            row[:3] = c[3:] - w0 * a[3:] - w1 * b[3:] - w3 * d[3:]
+            row[3] = 1.0 + w0 * w0 + w1 * w1 + w3 * w3
+            self._n_v += 1
+
+    def variances(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(position, velocity) noise variance per axis, or None before enough samples."""
+        if min(self._n_p, self._n_v) < NOISE_MIN_RESIDUALS:
+            return None
+        rv = self._res_v[: self._n_v]
+        var_v = np.median(rv[:, :3] ** 2 / rv[:, 3:], axis=0) / GAUSS_MEDIAN_SQ
+        rp = self._res_p[: self._n_p]
+        var_p = np.median(rp[:, :3] ** 2, axis=0) / GAUSS_MEDIAN_SQ
+        var_p = np.maximum(0.5 * (var_p - 0.5 * np.median(rp[:, 3] ** 2) * var_v), 0.0)
+        return var_p, var_v
 
 
 class StateObserver:
-    """The fixed-gain observer of EstimatorConfig (planner state, NWU)."""
+    """The observer of EstimatorConfig (planner state, NWU); ``gain`` is the gain of the
+    last update (position xyz, velocity xyz, attitude)."""
 
     def __init__(self, cfg: EstimatorConfig, pcfg: PlannerConfig) -> None:
         self.cfg = cfg
         self.pcfg = pcfg
-        self._gain = np.array([cfg.position_gain] * 3 + [cfg.velocity_gain] * 3
+        self._base = np.array([cfg.position_gain] * 3 + [cfg.velocity_gain] * 3
                               + [cfg.attitude_gain] * 2)
+        self.gain = self._base.copy()
+        g = self._base[:6]
+        # q / r of the scalar filter whose optimal gain is the configured one, at the
+        # reference noise: at another noise it is that times r_ref / r
+        self._lam_ref = g * g / (1.0 - np.minimum(g, 0.999))
+        self._var_ref = np.array([cfg.reference_pos_noise_m ** 2] * 3
+                                 + [cfg.reference_vel_noise_m_s ** 2] * 3)
+        self._noise = NoiseMeter(cfg.noise_window)
+        self._since_noise = NOISE_EVERY  # samples since the noise was last evaluated
+        self._scale: np.ndarray | None = None  # of the configured gains, for that noise
+        self.noise_m: np.ndarray | None = None  # measured noise std (position, velocity)
         self._t: float | None = None
         self._x: np.ndarray | None = None
         self.resets = 0
 
     def update(self, t_s: float, x_meas: np.ndarray, history: CommandHistory, delay_s: float,
-               model: ModelParams | None) -> np.ndarray:
-        """The estimate at t_s from the measurement taken then."""
+               model: ModelParams | None, *, near: bool = False) -> np.ndarray:
+        """The estimate at t_s from the measurement taken then; ``near``: an obstacle is
+        near, the configured gains apply."""
         cfg = self.cfg
         if not cfg.enabled:
             return x_meas
+        if self._t is not None and t_s == self._t and self._x is not None:
+            return self._x
         x = x_meas
+        if cfg.adaptive:
+            self._adapt(t_s, x_meas, near)
         if self._x is not None and self._t is not None and 0.0 < t_s - self._t <= cfg.max_gap_s:
             prior = predict_over_delay(self._x, history.pending(self._t, delay_s), t_s - self._t,
                                        cfg=self.pcfg, model=model, max_step_s=self.pcfg.ts_s)
             innov = x_meas - prior
             if float(np.linalg.norm(innov[:3])) <= cfg.reset_m and \
                     float(np.linalg.norm(innov[3:6])) <= cfg.reset_m_s and _finite(prior):
-                x = prior + self._gain * innov
+                x = prior + self.gain * innov
             else:
                 self.resets += 1
-        elif self._t is not None and t_s == self._t and self._x is not None:
-            return self._x
         self._t, self._x = t_s, x
         return x
+
+    def _adapt(self, t_s: float, x_meas: np.ndarray, near: bool) -> None:
+        """The gains for the noise measured so far (the configured ones when near)."""
+        cfg = self.cfg
+        if self._t is not None and not 0.0 < t_s - self._t <= cfg.max_gap_s:
+            self._noise.clear()  # a gap or the clock back: residuals across it mean nothing
+        self._noise.add(t_s, x_meas)
+        self._since_noise += 1
+        var = self._noise.variances() if self._since_noise >= NOISE_EVERY else None
+        if var is not None:
+            self._since_noise = 0
+            r = np.maximum(np.concatenate(var), 1e-12)
+            self.noise_m = np.sqrt(r)
+            scale = kalman_gain(self._lam_ref * self._var_ref / r) / kalman_gain(self._lam_ref)
+            self._scale = np.clip(scale, cfg.min_gain_scale, 1.0)
+        use = 1.0 if near or self._scale is None else self._scale
+        self.gain[:6] = self._base[:6] * use
 
 
 def _finite(a: np.ndarray) -> bool:

@@ -46,7 +46,9 @@ _BASE = ("time_s", "safety_state", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s",
          "delay_ms", "prediction_span_ms", "x0_n_m", "x0_e_m", "x0_d_m", "x0_phi_rad",
          "x0_theta_rad", "tau_phi_s", "tau_theta_s", "k_phi", "k_theta", "drag_x_1_s",
          "drag_y_1_s", "drag_z_1_s", "tracking_error_m", "tracking_margin_m",
-         "echo_delay_ms")  # the ATTITUDE_TARGET echo's delay (companion/echo.py), NaN before
+         "echo_delay_ms",  # the ATTITUDE_TARGET echo's delay (companion/echo.py), NaN before
+         # the state observer's position and velocity gains (mean of the axes)
+         "observer_gain_pos", "observer_gain_vel")
 
 
 def _slot_columns(k: int, pred_steps: Sequence[int]) -> list[str]:
@@ -105,6 +107,7 @@ class FlightLog:
             float(rec.x_planner[6]), float(rec.x_planner[7]),
             *(rec.model.as_vector().tolist() if rec.model is not None else [math.nan] * 7),
             rec.tracking_error_m, rec.tracking_margin_m, 1000.0 * rec.echo_delay_s,
+            *rec.observer_gain,
         ]
         preds = sorted(rec.predictions, key=lambda p: p.obstacle_id)[: self.slots]
         for k in range(self.slots):
