@@ -34,7 +34,7 @@ from mavlink_io.records import AttitudeTargetEcho, ObstacleMeasurement, VehicleS
 from perception import Measurement, ObstaclePrediction, Tracker, TrackerConfig
 from planner import Plan, Planner, PlannerConfig
 from planner.baselines import PlannerLike, build_planner
-from planner.model import ModelParams, predict_over_delay
+from planner.model import ModelParams, predict_over_delay, reach_m
 
 logger = logging.getLogger(__name__)
 
@@ -169,6 +169,9 @@ class Controller:
         self._tracking = TrackingError(cfg.margins, self.pcfg)
         self._observer = StateObserver(cfg.estimator, self.pcfg)
         self._near = False  # an obstacle was near at the last cycle
+        self._horizon_s = self.pcfg.horizon_steps * self.pcfg.ts_s
+        # what the companion adds to a track's clearance: tracking margin and floor
+        self._added_clearance_m = cfg.margins.max_m + cfg.margins.floor_m
         self._warn = RateLimitedLog(logger)
         self._deadline_ms = None if cfg.link.cycle_clock == "wall" else LOCKSTEP_DEADLINE_MS
         # the config's model (an identified vehicle) even when the planner object is shared:
@@ -265,6 +268,24 @@ class Controller:
                 logger.debug("obstacle %d sample refused: %s", m.obstacle_id, res.reason)
         return rejected
 
+    def _predict_tracks(self, t_plan: float, pos_nwu_m: np.ndarray, vel_nwu_m_s: np.ndarray
+                        ) -> tuple[ObstaclePrediction, ...]:
+        """Predictions of the tracks the plan could meet within the horizon: a track whose
+        bound (Track.horizon_bound) stays farther than the vehicle's reach over the horizon
+        (planner.model.reach_m) plus the clearance the companion adds cannot constrain
+        the plan, and is not predicted (a flood of far tracks costs no prediction)."""
+        tracks = [self.tracker.track(k) for k in self.tracker.track_ids]
+        if not (_finite(pos_nwu_m) and _finite(vel_nwu_m_s)):  # nothing to bound from
+            return tuple(t.predict(t_plan) for t in tracks)
+        speed = float(np.linalg.norm(vel_nwu_m_s))
+        reach = reach_m(self.pcfg, speed, self._horizon_s) + self._added_clearance_m
+        out = []
+        for track in tracks:
+            centre, bound = track.horizon_bound(t_plan)
+            if float(np.linalg.norm(centre - pos_nwu_m)) - bound < reach:
+                out.append(track.predict(t_plan))
+        return tuple(out)
+
     def _obstacle_arrays(self, preds: Sequence[ObstaclePrediction], pos_nwu_m: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, float]]:
         """Slots for the planner: the floor first when near it, then the nearest tracks."""
@@ -359,7 +380,7 @@ class Controller:
         t_plan = state_time_s + span  # the time the plan (and the obstacles' horizon) starts
         with self._tracker_lock:
             self.tracker.expire(time_s)
-            preds = tuple(self.tracker.track(k).predict(t_plan) for k in self.tracker.track_ids)
+            preds = self._predict_tracks(t_plan, pos, x[3:6])
         perception_ms = (time.perf_counter() - t0) * 1000.0
         obs, clr, active, dist = self._obstacle_arrays(preds, pos)
         margin = self._tracking.margin_profile_m(clr.shape[1])

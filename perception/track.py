@@ -413,6 +413,29 @@ class Track:
             return self.radius_latched_m
         return cfg.radius_by_class.get(self.motion_class.value, cfg.default_radius_m)
 
+    def horizon_bound(self, t_s: float) -> tuple[np.ndarray, float]:
+        """A ball holding every sphere ``predict(t_s)`` would give: its centre, the filter's
+        position now, and its radius, the path the class's motion can cover by the
+        horizon's end (|v| t, plus g t^2 / 2 in flight; drag and bounces only shorten it)
+        plus the largest clearance; infinite for a time before the last sample. No
+        prediction is made; for a projectile it is loose (gravity alone: 20 m in 2 s)."""
+        c = self.cache
+        cls = self.motion_class
+        k = 3 * (PROJ if cls is MotionClass.PROJECTILE else CV)
+        kf = self.kf
+        centre = np.array(kf.p[k:k + 3])
+        clearance = self.radius_m() + float(c.r_s[-1]) + c.cfg.cov_margin_max_m
+        if cls is MotionClass.STATIC:
+            return centre, clearance
+        if t_s < self.t_last_s:  # a clock error: predict() handles it, bound nothing
+            return centre, math.inf
+        t_end = t_s - self.t_last_s + float(c.tau_h[-1])
+        vx, vy, vz = kf.v[k:k + 3]
+        path = math.sqrt(vx * vx + vy * vy + vz * vz) * t_end
+        if cls is MotionClass.PROJECTILE:
+            path += 0.5 * c.cfg.gravity_m_s2 * t_end * t_end
+        return centre, path + clearance
+
     def predict(self, t_s: float) -> ObstaclePrediction:
         """Horizon prediction at t_s + j * Ts with the current class."""
         c = self.cache

@@ -29,6 +29,22 @@ GAIN_BOUNDS = (0.3, 1.5)
 DRAG_BOUNDS_1_S = (0.0, 1.5)
 
 
+def reach_m(cfg: PlannerConfig, speed_m_s: float, horizon_s: float) -> float:
+    """How far the model can take the vehicle within ``horizon_s`` from speed ``speed_m_s``
+    under the input box (any attitude gain of the stable box): |v| t + a t^2 / 2, a the
+    largest |R e3 T - g| over the thrust bounds and the tilt the gain allows. Drag only
+    slows the vehicle (d|v|/dt <= a), so it is left out."""
+    tilt_ref = max(abs(v) for v in (*cfg.u_min[1:], *cfg.u_max[1:]))
+    tilt = min(0.5 * math.pi, GAIN_BOUNDS[1] * tilt_ref)
+    cos_t = math.cos(tilt) ** 2  # both axes at the bound: the cosine of the total tilt
+    g = cfg.gravity_m_s2
+    # |a|^2 = T^2 - 2 T g cos + g^2 is convex in T and falls with cos: its largest value is
+    # at a thrust bound and the largest tilt
+    a = max(math.sqrt(max(t * t - 2.0 * t * g * cos_t + g * g, 0.0))
+            for t in (cfg.u_min[0], cfg.u_max[0]))
+    return speed_m_s * horizon_s + 0.5 * a * horizon_s * horizon_s
+
+
 @dataclass(frozen=True)
 class ModelParams:
     """The identifiable part of eq. 1: attitude time constants and gains, linear drag."""

@@ -29,3 +29,22 @@ def test_junk_ids_far_away_give_way_to_a_near_obstacle(shared_planner):
     assert 100 in {p.obstacle_id for p in rec.predictions}
     assert rec.distances_m[100] < 1.5
     ctl.close()
+
+
+def test_tracks_beyond_reach_over_the_horizon_are_not_predicted(shared_planner):
+    """A ring of still tracks 30 m away cannot constrain a 2 s plan: they are tracked but
+    neither predicted nor given planner slots; a near one and a fast throw from 25 m are."""
+    ctl = Controller(CompanionConfig(), planner=shared_planner)
+    ring = [(30.0 * np.cos(a), 30.0 * np.sin(a), 1.0)
+            for a in np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)]
+    for k in range(6):  # 50 ms of samples at 100 Hz, a cycle every 50 ms
+        t = 0.01 * k
+        meas = [sample(120 + i, t, p) for i, p in enumerate(ring)]
+        meas.append(sample(100, t, (2.0, 0.5, 1.0)))  # near and still
+        meas.append(sample(101, t, (25.0 - 12.0 * t, 0.0, 1.0 + 6.0 * t - 4.9 * t * t)))
+        rec = ctl.step(state(10 * k), meas)
+    assert len(ctl.tracker.track_ids) == 14
+    predicted = {p.obstacle_id for p in rec.predictions}
+    assert predicted == {100, 101}, predicted
+    assert rec.plan is not None and rec.plan.ok
+    ctl.close()

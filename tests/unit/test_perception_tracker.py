@@ -280,3 +280,39 @@ def test_eviction_follows_the_focus_as_it_moves():
     # 161 (3 m) is the farthest now, so an id 5 m away stays out
     assert not tr.update(Measurement(obstacle_id=162, t_s=0.03,
                                      pos_m=np.array([12.0, -5.0, 1.0]))).accepted
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_horizon_bound_holds_every_predicted_sphere(seed):
+    """After every sample of every kind of track (at rest, walking, thrown and bouncing,
+    jumping, first seen in flight), each predicted sphere lies in Track.horizon_bound."""
+    tracks = [*syn.all_tracks(seed), syn.inflight_ball(seed, phase="descending")]
+    for tr in tracks:
+        trk = Tracker()
+        for i, res, track in feed(trk, tr):
+            if not res.accepted or track is None:
+                continue
+            t = float(tr.t_s[i]) + 0.03
+            pred = track.predict(t)
+            centre, bound = track.horizon_bound(t)
+            reach = np.linalg.norm(pred.pos_m - centre, axis=1) + pred.clearance_m
+            assert reach.max() <= bound + 1e-9, (tr.name, i, pred.motion_class, reach.max(),
+                                                 bound)
+
+
+def test_the_horizon_bound_holds_a_fall_with_no_floor_in_reach():
+    """A ball falling from 40 m (no bounce within the horizon): gravity's part of the
+    bound is what holds its predicted path."""
+    trk = Tracker()
+    rng = np.random.default_rng(2)
+    t = np.arange(0.0, 0.4, 0.01)
+    pos = np.stack([3.0 * t, 0.0 * t, 40.0 + 1.0 * t - 0.5 * syn.G * t * t], axis=1)
+    for tk, p in zip(t, pos + rng.normal(0.0, 0.002, pos.shape), strict=True):
+        trk.update(Measurement(7, float(tk), p))
+    track = trk.track(7)
+    assert track.motion_class is MotionClass.PROJECTILE
+    pred = track.predict(float(t[-1]) + 0.02)
+    centre, bound = track.horizon_bound(float(t[-1]) + 0.02)
+    reach = np.linalg.norm(pred.pos_m - centre, axis=1) + pred.clearance_m
+    assert pred.pos_m[-1, 2] < centre[2] - 15.0  # it falls most of the way
+    assert reach.max() <= bound

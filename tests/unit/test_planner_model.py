@@ -5,7 +5,19 @@ import numpy as np
 import pytest
 
 from planner.config import PlannerConfig
-from planner.model import NX, euler_function, euler_np, rk4_np, rollout_np, xdot_ca, xdot_np
+from planner.model import (
+    GAIN_BOUNDS,
+    NX,
+    TAU_BOUNDS_S,
+    ModelParams,
+    euler_function,
+    euler_np,
+    reach_m,
+    rk4_np,
+    rollout_np,
+    xdot_ca,
+    xdot_np,
+)
 
 CFG = PlannerConfig()
 
@@ -73,3 +85,29 @@ def test_rollout_matches_repeated_euler():
     for k in range(5):
         x = euler_np(x, u[k], cfg=CFG)
         np.testing.assert_allclose(xs[k + 1], x)
+
+
+def test_reach_bounds_every_path_the_input_box_allows():
+    """Bang-bang and random inputs in the box, on the fastest and strongest model of the
+    stable box, from random velocities: the displacement over 2 s stays within reach_m,
+    and the bound is not loose by more than a factor of two on the hardest of them."""
+    rng = np.random.default_rng(5)
+    fast = ModelParams(TAU_BOUNDS_S[0], TAU_BOUNDS_S[0], GAIN_BOUNDS[1], GAIN_BOUNDS[1],
+                       (0.0, 0.0, 0.0))
+    lo, hi = np.array(CFG.u_min), np.array(CFG.u_max)
+    worst = 0.0
+    for trial in range(60):
+        x = np.zeros(NX)
+        x[3:6] = rng.normal(0.0, 1.5, 3)
+        speed = float(np.linalg.norm(x[3:6]))
+        x0 = x.copy()
+        u = np.where(rng.random(3) < 0.5, lo, hi) if trial % 2 else rng.uniform(lo, hi)
+        for k in range(40):
+            if trial % 2 == 0 and k % 5 == 0:
+                u = rng.uniform(lo, hi)
+            x = rk4_np(x, u, CFG.ts_s, cfg=CFG, model=fast)
+        moved = float(np.linalg.norm(x[:3] - x0[:3]))
+        bound = reach_m(CFG, speed, 40 * CFG.ts_s)
+        assert moved <= bound, (trial, moved, bound)
+        worst = max(worst, moved / bound)
+    assert worst > 0.5
