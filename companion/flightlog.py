@@ -6,8 +6,9 @@ Positions are in PX4's local NED frame (metres), angles in radians.
 Codes: ``safety_state`` is FlightState (0 waiting for link, 1 streaming,
 2 offboard, 3 failsafe, 4 preempted, 5 stopped); ``plan_status`` is 0 ok,
 1 a flagged (fallback) plan, 2 no plan; ``obsK_class`` is 0 static, 1 linear,
-2 projectile, -1 empty slot. Slot K holds the K-th track by id order; its
-predicted positions ``obsK_pJ_{n,e,d}`` are horizon steps J (decimated).
+2 projectile, -1 empty slot. Slot K holds the K-th predicted track by id order
+(a track beyond the vehicle's reach over the horizon is tracked but not predicted);
+its predicted positions ``obsK_pJ_{n,e,d}`` are horizon steps J (decimated).
 The sidecar ``<log>.json`` holds the run's config, the safety transitions and
 the code tables. ``obsK_margin_m`` is the largest uncertainty margin the track added to
 its clearance over the horizon; ``tracking_margin_m`` the one added for the vehicle's own
