@@ -186,14 +186,14 @@ class NoiseMeter:
         s = self._samples
         if s and t_s <= s[-1][0]:
             return
-        s.append((t_s, np.array(pv[:6], dtype=float)))
+        s.append((t_s, [float(v) for v in pv[:6]]))  # plain floats: a cycle's budget
         if len(s) >= 2:
             (t0, a), (t1, b) = s[-2], s[-1]
             h = t1 - t0
             # var = 2 var_p + h^2 / 2 var_v: the velocity's part is taken out in variances()
-            row = self._res_p[self._n_p % len(self._res_p)]
-            row[:3] = b[:3] - a[:3] - 0.5 * h * (a[3:] + b[3:])
-            row[3] = h
+            self._res_p[self._n_p % len(self._res_p)] = (
+                b[0] - a[0] - 0.5 * h * (a[3] + b[3]), b[1] - a[1] - 0.5 * h * (a[4] + b[4]),
+                b[2] - a[2] - 0.5 * h * (a[5] + b[5]), h)
             self._n_p += 1
         if len(s) == 4:
             (t0, a), (t1, b), (t2, c), (t3, d) = s
@@ -202,9 +202,9 @@ class NoiseMeter:
             w0 = (t2 - t1) * (t2 - t3) / ((t0 - t1) * (t0 - t3))
             w1 = (t2 - t0) * (t2 - t3) / ((t1 - t0) * (t1 - t3))
             w3 = (t2 - t0) * (t2 - t1) / ((t3 - t0) * (t3 - t1))
-            row = self._res_v[self._n_v % len(self._res_v)]
-            row[:3] = c[3:] - w0 * a[3:] - w1 * b[3:] - w3 * d[3:]
-            row[3] = 1.0 + w0 * w0 + w1 * w1 + w3 * w3
+            self._res_v[self._n_v % len(self._res_v)] = (
+                *(c[i] - w0 * a[i] - w1 * b[i] - w3 * d[i] for i in (3, 4, 5)),
+                1.0 + w0 * w0 + w1 * w1 + w3 * w3)
             self._n_v += 1
 
     def variances(self) -> tuple[np.ndarray, np.ndarray] | None:
