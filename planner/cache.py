@@ -10,13 +10,16 @@ per-user secret (``.key`` in the cache directory, mode 0600): a corrupt, truncat
 foreign file is refused and rebuilt, never loaded.
 
 The directory is PLANNER_CACHE_DIR if set, else planner-cache-<uid> in the temp directory.
-Limits: no eviction (files of an old config or version stay until deleted); anyone who can
-read the key file can forge entries, so the directory must stay private (it is created
-0700 and refused when another user owns it).
+It holds at most PLANNER_CACHE_MAX_MB (default 1024) of bundles: after a store, the least
+recently used ones (a load touches its file) are deleted until the rest fit, never the one
+just written; a process that then misses one rebuilds it. Limits: anyone who can read the
+key file can forge entries, so the directory must stay private (it is created 0700 and
+refused when another user owns it).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import json
@@ -37,6 +40,8 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 CACHE_ENV = "PLANNER_CACHE_DIR"
+MAX_MB_ENV = "PLANNER_CACHE_MAX_MB"
+DEFAULT_MAX_MB = 1024.0  # one configuration's bundles are about 60 MB
 MAGIC = b"planner-cache-v2\n"
 KEY_FILE = ".key"
 KEY_BYTES = 32
@@ -53,6 +58,20 @@ def cache_dir() -> Path:
     if env:
         return Path(env)
     return Path(tempfile.gettempdir()) / f"planner-cache-{os.getuid()}"
+
+
+def cache_max_bytes() -> int:
+    """The cache's size limit (PLANNER_CACHE_MAX_MB overrides; ValueError names it)."""
+    raw = os.environ.get(MAX_MB_ENV)
+    if raw is None or raw == "":
+        return int(DEFAULT_MAX_MB * 1e6)
+    try:
+        mb = float(raw)
+    except ValueError:
+        mb = float("nan")
+    if not mb > 0.0 or mb == float("inf"):
+        raise ValueError(f"{MAX_MB_ENV}: must be a number of MB > 0, got {raw!r}")
+    return int(mb * 1e6)
 
 
 def source_hash() -> str:
@@ -103,9 +122,12 @@ class DiskCache:
     """Load-or-build of bundles. ``versions`` None: library_versions() (tests inject)."""
 
     def __init__(self, directory: Path | None = None,
-                 versions: Mapping[str, str] | None = None) -> None:
+                 versions: Mapping[str, str] | None = None,
+                 max_bytes: int | None = None) -> None:
         self.directory = Path(directory) if directory is not None else cache_dir()
         self._versions = dict(versions) if versions is not None else None
+        self.max_bytes = cache_max_bytes() if max_bytes is None else int(max_bytes)
+        self.evicted = 0
         self._secret: bytes | None = None
         self.hits = 0
         self.misses = 0
@@ -173,11 +195,14 @@ class DiskCache:
             logger.warning("cache file %s is corrupt or was not written here: rebuilding", path)
             return None
         try:
-            return _unpack(payload, defer)
+            bundle = _unpack(payload, defer)
         except (ValueError, KeyError, TypeError, RuntimeError, UnicodeDecodeError) as exc:
             self.refused += 1
             logger.warning("cache file %s does not load (%s): rebuilding", path, exc)
             return None
+        with contextlib.suppress(OSError):  # deleted meanwhile: nothing to mark
+            os.utime(path)  # recently used: the last to be evicted
+        return bundle
 
     def store(self, key: str, bundle: Bundle) -> bool:
         """Write atomically (temp file + rename); False (logged) when the cache is unusable."""
@@ -198,7 +223,32 @@ class DiskCache:
             logger.warning("cache file %s not written: %s", self.path(key), exc)
             Path(tmp).unlink(missing_ok=True)
             return False
+        self._evict(keep=self.path(key))
         return True
+
+    def _evict(self, keep: Path) -> None:
+        """Delete the least recently used bundles until the rest fit in max_bytes."""
+        entries = []
+        for path in self.directory.glob(f"*{SUFFIX}"):
+            try:
+                st = path.stat()
+            except OSError:  # deleted meanwhile by another process
+                continue
+            entries.append((st.st_mtime, st.st_size, path))
+        total = sum(size for _, size, _ in entries)
+        for _, size, path in sorted(entries):
+            if total <= self.max_bytes:
+                break
+            if path == keep:
+                continue
+            try:
+                path.unlink()
+            except OSError:
+                continue
+            total -= size
+            self.evicted += 1
+            logger.info("cache file %s evicted (least recently used; %.0f MB kept)", path,
+                        total / 1e6)
 
     def private_dir(self) -> Path | None:
         """The cache directory when it exists and is ours (created 0700), else None."""

@@ -242,3 +242,45 @@ def test_a_cold_start_says_so_once(tmp_path, monkeypatch, caplog):
         Planner(cfg).wait_ready()
     assert not [r for r in caplog.records if "not in the disk cache" in r.getMessage()]
     assert not SqpRtiHpipm.is_cached(PlannerConfig(horizon_steps=11, max_obstacles=2))
+
+
+def _aged(path: Path, seconds_ago: float) -> None:
+    t = path.stat().st_mtime - seconds_ago
+    os.utime(path, (t, t))
+
+
+def test_the_least_recently_used_bundles_are_evicted_past_the_limit(tmp_path):
+    """Three bundles fit; a fourth pushes out the one used longest ago, not one just loaded
+    and never the one just written; the evicted one is rebuilt on its next use."""
+    big = Bundle({"f": _function(1.0)}, {"blob": bytes(100_000)})
+    writer = DiskCache(tmp_path, VERSIONS, max_bytes=350_000)
+    keys = [writer.key("probe", {"n": n}) for n in range(4)]
+    for age, key in zip((300.0, 200.0, 100.0), keys[:3], strict=True):
+        assert writer.store(key, big)
+        _aged(writer.path(key), age)
+    assert writer.evicted == 0
+    assert writer.load(keys[0]) is not None  # the oldest, used now: it stays
+    assert writer.store(keys[3], big)
+    left = {k for k in keys if writer.path(k).exists()}
+    assert left == {keys[0], keys[2], keys[3]}
+    assert writer.evicted == 1
+    build = Builder()
+    writer.get_or_build("probe", {"n": 1}, build)
+    assert build.calls == 1
+
+
+def test_a_bundle_larger_than_the_limit_is_still_kept(tmp_path):
+    cache = DiskCache(tmp_path, VERSIONS, max_bytes=1_000)
+    key = cache.key("probe", {"n": 9})
+    assert cache.store(key, Bundle({"f": _function(1.0)}, {"blob": bytes(50_000)}))
+    assert cache.path(key).exists() and cache.load(key) is not None
+
+
+def test_a_bad_size_limit_names_the_variable(monkeypatch):
+    from planner.cache import MAX_MB_ENV, cache_max_bytes
+
+    monkeypatch.setenv(MAX_MB_ENV, "lots")
+    with pytest.raises(ValueError, match=MAX_MB_ENV):
+        cache_max_bytes()
+    monkeypatch.setenv(MAX_MB_ENV, "64")
+    assert cache_max_bytes() == 64_000_000
