@@ -213,9 +213,9 @@ class NoiseMeter:
             return None
         rv = self._res_v[: self._n_v]
         var_v = np.median(rv[:, :3] ** 2 / rv[:, 3:], axis=0) / GAUSS_MEDIAN_SQ
-        rp = self._res_p[: self._n_p]
-        var_p = np.median(rp[:, :3] ** 2, axis=0) / GAUSS_MEDIAN_SQ
-        var_p = np.maximum(0.5 * (var_p - 0.5 * np.median(rp[:, 3] ** 2) * var_v), 0.0)
+        # the three residuals and the step together: one median call (~20 us a call)
+        med_p = np.median(np.square(self._res_p[: self._n_p]), axis=0)
+        var_p = np.maximum(0.5 * (med_p[:3] / GAUSS_MEDIAN_SQ - 0.5 * med_p[3] * var_v), 0.0)
         return var_p, var_v
 
 
