@@ -83,6 +83,10 @@ class ObstacleConfig:
     max_tracks: int = 32
     # per obstacle id: samples closer together than 1 / this are coalesced at intake (0: all)
     max_sample_rate_hz: float = MAX_SAMPLE_RATE_HZ
+    # the tracking system's position noise (m, standard deviation): the least the tracker
+    # assumes; with tracking_noise_adaptive it measures the noise and uses it when larger
+    tracking_noise_m: float = 0.01
+    tracking_noise_adaptive: bool = True
 
 
 @dataclass(frozen=True)
@@ -226,6 +230,10 @@ def validate(cfg: CompanionConfig) -> None:
             or not 1 <= ob.max_tracks <= 256:
         raise ConfigError("obstacles.max_tracks", "must be an integer in 1..256")
     _finite("obstacles.max_sample_rate_hz", ob.max_sample_rate_hz, minimum=0.0, maximum=10_000.0)
+    _finite("obstacles.tracking_noise_m", ob.tracking_noise_m, minimum=0.0, maximum=1.0,
+            strict_min=True)
+    if not isinstance(ob.tracking_noise_adaptive, bool):
+        raise ConfigError("obstacles.tracking_noise_adaptive", "must be true or false")
 
     th = cfg.thrust
     if th.curve not in THRUST_CURVES:

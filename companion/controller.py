@@ -96,6 +96,8 @@ def _tracker_config(cfg: CompanionConfig, pcfg: PlannerConfig) -> TrackerConfig:
         track_timeout_s=ob.track_timeout_s,
         cov_margin_max_m=ob.uncertainty_margin_max_m,
         max_tracks=ob.max_tracks,
+        meas_noise_m=ob.tracking_noise_m,
+        adaptive_noise=ob.tracking_noise_adaptive,
         **({} if ob.uncertainty_margins else
            {"cov_inflation_k_sigma_by_class": dict.fromkeys(MOTION_CLASSES, 0.0)}),
     )

@@ -56,8 +56,10 @@ class TrackerConfig:
     horizon_steps: int = 40
     window_m: int = 5
     track_timeout_s: float = 0.5
-    # measurement and process noise
+    # measurement and process noise; adaptive_noise: the tracks' own measured noise when it
+    # is larger (perception.noise), meas_noise_m staying the floor
     meas_noise_m: float = 0.01
+    adaptive_noise: bool = True
     cv_accel_noise_m_s2: float = 2.0
     projectile_accel_noise_m_s2: float = 4.0
     init_vel_std_m_s: float = 1.0
@@ -132,6 +134,8 @@ class TrackerConfig:
                 math.isfinite(v) and v >= 0
             ):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not isinstance(self.adaptive_noise, bool):
+            raise ValueError(f"adaptive_noise must be true or false, got {self.adaptive_noise!r}")
         if not isinstance(self.floor_z_m, int | float) or not math.isfinite(self.floor_z_m):
             raise ValueError(f"floor_z_m must be finite, got {self.floor_z_m!r}")
         for name, lo in (("horizon_steps", 1), ("window_m", 2), ("reinit_after", 1),

@@ -172,7 +172,7 @@ class Track:
                 # a persistent jump is a run of gated samples consistent with each other
                 dtg = t_s - self._gated_t[-1]
                 step = float(np.linalg.norm(z - self._gated_z[-1]))
-                if step > cfg.gate_speed_m_s * dtg + cfg.gate_sigma * cfg.meas_noise_m * 1.5:
+                if step > cfg.gate_speed_m_s * dtg + cfg.gate_sigma * self.cache.meas_noise_m * 1.5:
                     self.gated_run = 0
                     self._gated_t.clear()
                     self._gated_z.clear()
@@ -278,7 +278,7 @@ class Track:
         """
         cfg = self.cache.cfg
         fresh = self._fresh
-        fit = fit_fresh([r[0] for r in fresh], [r[1] for r in fresh], cfg.meas_noise_m,
+        fit = fit_fresh([r[0] for r in fresh], [r[1] for r in fresh], self.cache.meas_noise_m,
                         cfg.gravity_m_s2)
         if fit is None or fit.speed_d2() <= cfg.maneuver_d2:
             return False
@@ -369,7 +369,8 @@ class Track:
             # linear contains static: static wins unless linear explains the window better
             # than an object moving at static_speed_m_s would, beyond the noise (2 sigma
             # per past position)
-            allowance = cfg.static_speed_m_s * span + 2.0 * cfg.meas_noise_m * (len(h) - 1)
+            allowance = (cfg.static_speed_m_s * span
+                         + 2.0 * self.cache.meas_noise_m * (len(h) - 1))
             scores = (errs["static"] - allowance, errs["linear"], errs["projectile"])
             best = 0
             if scores[1] < scores[best]:

@@ -11,6 +11,7 @@ import numpy as np
 
 from perception.config import TrackerConfig
 from perception.kfmath import ModelCache
+from perception.noise import TrackingNoise
 from perception.records import Measurement, ObstaclePrediction, TrackerStats, UpdateResult
 from perception.track import Track
 
@@ -34,6 +35,8 @@ class Tracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config if config is not None else TrackerConfig()
         self._cache = ModelCache(self.config)
+        self._noise = TrackingNoise(self.config.meas_noise_m) if self.config.adaptive_noise \
+            else None
         self._tracks: dict[int, Track] = {}
         self._rejected: Counter[str] = Counter()
         self._accepted = 0
@@ -69,7 +72,7 @@ class Tracker:
         if _dist(pos, self._focus) >= dist[far]:
             return False
         logger.debug("track %d dropped for a nearer one (%.1f m away)", far, dist[far])
-        del self._tracks[far]
+        self._drop(far)
         del dist[far]
         self._evicted += 1
         return True
@@ -90,7 +93,7 @@ class Tracker:
                 return self._reject("duplicate_timestamp", meas)
             if t_s - track.t_last_s > self.config.track_timeout_s:
                 logger.info("track %d: stale for %.3f s, restarted", oid, t_s - track.t_last_s)
-                del self._tracks[oid]
+                self._drop(oid)
                 if self._focus_m is not None:
                     self._focus_m.pop(oid, None)
                 self._expired += 1
@@ -103,12 +106,14 @@ class Tracker:
                 self._focus_m[oid] = _dist(pos, self._focus)
             self._created += 1
             self._accepted += 1
+            if self._noise is not None:
+                self._noise.observe(oid, t_s, pos)
             return UpdateResult(True, None, "new_track")
         try:
             accepted, why, event = track.update(t_s, pos)
         except Exception:  # a track in an unknown state is dropped, the caller carries on
             logger.exception("track %d: update failed, track dropped", oid)
-            del self._tracks[oid]
+            self._drop(oid)
             if self._focus_m is not None:
                 self._focus_m.pop(oid, None)
             return self._reject("internal_error", meas)
@@ -117,6 +122,8 @@ class Tracker:
             self._rejected[why or "rejected"] += 1
             return UpdateResult(False, why, None)
         self._accepted += 1
+        if self._noise is not None and self._noise.observe(oid, t_s, pos):
+            self._cache.set_meas_noise(self._noise.noise_m)
         if event == "reinitialised":
             self._reinit += 1
         elif event == "motion_onset":
@@ -141,9 +148,14 @@ class Tracker:
             self._focus_m = None
         for k in stale:
             logger.info("track %d: expired at %.3f s", k, t_s)
-            del self._tracks[k]
+            self._drop(k)
         self._expired += len(stale)
         return len(stale)
+
+    @property
+    def meas_noise_m(self) -> float:
+        """The measurement noise the tracks use now (the measured one, or the floor)."""
+        return self._cache.meas_noise_m
 
     @property
     def track_ids(self) -> tuple[int, ...]:
@@ -162,6 +174,11 @@ class Tracker:
         )
 
     # ------------------------------------------------------------------ helpers
+
+    def _drop(self, oid: int) -> None:
+        del self._tracks[oid]
+        if self._noise is not None:
+            self._noise.forget(oid)
 
     def _reject(self, reason: str, meas: object) -> UpdateResult:
         self._rejected[reason] += 1

@@ -1,0 +1,90 @@
+"""The tracking system's measurement noise, measured from the tracks themselves.
+
+A tracking system noisier than the configured ``meas_noise_m`` makes every gate, every
+manoeuvre test and the static-versus-linear allowance fire on noise: a ball at rest is
+classified as thrown, predicted into the vehicle, and the vehicle dodges phantoms. The
+noise is measured without a motion model: each accepted sample of a track, three samples
+later, is compared with the quadratic through its neighbours (exact for any constant
+acceleration, gravity included), and the median of the squared residuals over the last
+``window`` of them, pooled over the tracks, gives the standard deviation. A bounce or a
+manoeuvre inside the four samples is one outlier the median ignores. The configured noise
+stays the floor, and is left only for a measured noise ``RAISE_FACTOR`` times larger (a
+median over a few hundred residuals still scatters by 5-15 %): a tracker as clean as
+configured, or cleaner, keeps the configured gates exactly.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+GAUSS_MEDIAN_SQ = 0.4549364  # median of the square of a standard normal variable
+MAX_SPAN_S = 0.25  # four samples further apart than this tell nothing about the noise
+RAISE_FACTOR = 1.3  # measured over floor before the floor is left
+
+
+class TrackingNoise:
+    """Pooled measurement noise of the tracks (m), never below ``floor_m``."""
+
+    def __init__(self, floor_m: float, window: int = 300, min_residuals: int = 60,
+                 every: int = 10) -> None:
+        self.floor_m = floor_m
+        self.noise_m = floor_m
+        self._min = min_residuals
+        self._every = every
+        self._res = np.zeros(window)  # squared residuals over their variance factor
+        self._n = 0
+        self._since = 0
+        self._recent: dict[int, deque[tuple[float, float, float, float]]] = {}
+
+    @property
+    def measured_m(self) -> float | None:
+        """The noise the residuals give (may be under the floor); None before enough."""
+        if self._n < self._min:
+            return None
+        k = min(self._n, len(self._res))
+        return math.sqrt(float(np.median(self._res[:k])) / GAUSS_MEDIAN_SQ)
+
+    def forget(self, track_id: int) -> None:
+        self._recent.pop(track_id, None)
+
+    def observe(self, track_id: int, t_s: float, pos_m: np.ndarray) -> bool:
+        """One accepted sample of a track; True when ``noise_m`` changed."""
+        q = self._recent.get(track_id)
+        if q is None:
+            q = self._recent[track_id] = deque(maxlen=4)
+        if q and t_s <= q[-1][0]:
+            q.clear()  # a restarted track or a clock step: start over
+        x, y, z = (float(v) for v in pos_m[:3])
+        q.append((t_s, x, y, z))
+        if len(q) < 4 or q[-1][0] - q[0][0] > MAX_SPAN_S:
+            return False
+        (t0, *a), (t1, *b), (t2, *c), (t3, *d) = q
+        # sample 2 against the quadratic through samples 0, 1 and 3 (Lagrange weights)
+        w0 = (t2 - t1) * (t2 - t3) / ((t0 - t1) * (t0 - t3))
+        w1 = (t2 - t0) * (t2 - t3) / ((t1 - t0) * (t1 - t3))
+        w3 = (t2 - t0) * (t2 - t1) / ((t3 - t0) * (t3 - t1))
+        factor = 1.0 + w0 * w0 + w1 * w1 + w3 * w3
+        for i in range(3):
+            r = c[i] - w0 * a[i] - w1 * b[i] - w3 * d[i]
+            self._res[self._n % len(self._res)] = r * r / factor
+            self._n += 1
+        self._since += 1
+        if self._since < self._every:
+            return False
+        self._since = 0
+        measured = self.measured_m
+        if measured is None:
+            return False
+        new = measured if measured > RAISE_FACTOR * self.floor_m else self.floor_m
+        if abs(new - self.noise_m) <= 0.05 * self.noise_m:
+            return False  # within 5 %: not worth retuning every track's gates
+        logger.info("tracking noise %.1f mm (measured %.1f mm, floor %.1f mm)",
+                    1e3 * new, 1e3 * measured, 1e3 * self.floor_m)
+        self.noise_m = new
+        return True
