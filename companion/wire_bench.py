@@ -41,6 +41,8 @@ from companion.wire_flight import (
     start_sender,
 )
 from companion.wire_fuzz import (
+    KINDS,
+    MALFORMED_COUNTERS,
     Phase,
     counter_delta,
     refusal_table,
@@ -138,6 +140,26 @@ def part_fuzz(planner: Any, tmp: Path, n_frames: int, quiet_s: float,
     return retried(lambda i: _fuzz_flight(planner, tmp / f"fuzz-{i}", spec, n_frames, quiet_s))
 
 
+REFUSAL_COUNTERS = frozenset({c for k in KINDS for c in k.counters} | set(MALFORMED_COUNTERS))
+SETTLE_MAX_S = 3.0
+
+
+def _settled_at(flight: Flight) -> float:
+    """When the refusal counters stopped moving after the fuzz: the companion's reader has
+    parsed what its socket held (on a loaded machine it lags the sender by up to seconds,
+    and a frame still queued is neither counted nor a kernel drop). At most SETTLE_MAX_S."""
+    end = time.monotonic() + SETTLE_MAX_S
+    last: dict[str, int] | None = None
+    while time.monotonic() < end:
+        time.sleep(2.0 * STATS_PERIOD_S)
+        now = flight.stats_at(time.monotonic())
+        cur = {k: now.get(k, 0) for k in REFUSAL_COUNTERS}
+        if cur == last:
+            break
+        last = cur
+    return time.monotonic()
+
+
 def _fuzz_flight(planner: Any, out_dir: Path, spec: FlightSpec, n_frames: int,
                  quiet_s: float) -> dict[str, Any]:
     flight = Flight(spec, planner, out_dir)
@@ -151,14 +173,14 @@ def _fuzz_flight(planner: Any, out_dir: Path, spec: FlightSpec, n_frames: int,
         go.set()
         sent = conn.recv() if conn.poll(600.0) else []
         proc.join(timeout=10.0)
-        t_end = time.monotonic()
         state_end = (flight.runner.safety.state.name, flight.client.mode)
+        t_end = _settled_at(flight)
     finally:
         out = flight.finish()
     by_phase = {p["name"]: p for p in sent}
     fz = by_phase["fuzz"]
     before = flight.stats_at(fz["t0"])
-    after = flight.stats_at(by_phase["after"]["t0"] + quiet_s - STATS_PERIOD_S)
+    after = flight.stats_at(t_end)
     delta = counter_delta(after, before)
     table = refusal_table(fz["sent_by_kind"], delta)
     hold = np.asarray(flight.hold_ned_m)
