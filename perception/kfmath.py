@@ -39,7 +39,6 @@ class ModelCache:
     def __init__(self, cfg: TrackerConfig) -> None:
         n = cfg.horizon_steps
         self.cfg = cfg
-        self.meas_noise_m = cfg.meas_noise_m  # the tracker raises it to the measured noise
         self.meas_var_m2 = cfg.meas_noise_m**2
         self.drag = np.asarray(cfg.drag_per_s, dtype=float)
         self.drag_t = tuple(float(v) for v in self.drag)
@@ -57,11 +56,6 @@ class ModelCache:
             drag_transition(cfg.ts_s, self.drag, cfg.gravity_m_s2)[0],
             white_noise_q(cfg.ts_s, self.var_bal), n)
         self._steps: dict[float, StepCoefs] = {}
-
-    def set_meas_noise(self, noise_m: float) -> None:
-        """The measurement noise every track uses from its next sample on."""
-        self.meas_noise_m = noise_m
-        self.meas_var_m2 = noise_m * noise_m
 
     def step_coefs(self, dt: float) -> StepCoefs:
         """(a, d, up, uv, qpp, qpv, qvv) of both hypotheses over ``dt`` (cached)."""

@@ -6,11 +6,13 @@ classified as thrown, predicted into the vehicle, and the vehicle dodges phantom
 noise is measured without a motion model: each accepted sample of a track, three samples
 later, is compared with the quadratic through its neighbours (exact for any constant
 acceleration, gravity included), and the median of the squared residuals over the last
-``window`` of them, pooled over the tracks, gives the standard deviation. A bounce or a
-manoeuvre inside the four samples is one outlier the median ignores. The configured noise
-stays the floor, and is left only for a measured noise ``RAISE_FACTOR`` times larger (a
-median over a few hundred residuals still scatters by 5-15 %): a tracker as clean as
-configured, or cleaner, keeps the configured gates exactly.
+``window`` of them gives the standard deviation. A bounce or a manoeuvre inside the four
+samples is one outlier the median ignores. Each track measures its own: noise that grows
+with distance (a camera) is measured where it is, and a flood of jittery tracks cannot
+loosen the gates of the real one. The configured noise stays the floor, left only for a
+measured noise clearly above it (``RAISE``: the factor falls as the median's scatter does,
+from 1.8 after 8 samples to 1.3 after 50): a tracker as clean as configured, or cleaner,
+keeps the configured gates.
 """
 
 from __future__ import annotations
@@ -25,39 +27,36 @@ logger = logging.getLogger(__name__)
 
 GAUSS_MEDIAN_SQ = 0.4549364  # median of the square of a standard normal variable
 MAX_SPAN_S = 0.25  # four samples further apart than this tell nothing about the noise
-RAISE_FACTOR = 1.3  # measured over floor before the floor is left
+# (residuals, factor): the floor is left for a measured noise this many times larger once
+# this many residuals (three per sample) are in; the median of n squared residuals scatters
+# by about 1.1 / sqrt(n) in standard deviation, so each factor is 3-4 such scatters
+RAISE = ((24, 1.8), (60, 1.5), (150, 1.3))
+RAISE_FACTOR = RAISE[-1][1]
 
 
 class TrackingNoise:
-    """Pooled measurement noise of the tracks (m), never below ``floor_m``."""
+    """Measurement noise of one track (m), never below ``floor_m``."""
 
-    def __init__(self, floor_m: float, window: int = 300, min_residuals: int = 60,
-                 every: int = 10) -> None:
+    def __init__(self, floor_m: float, window: int = 300, every: int = 3) -> None:
         self.floor_m = floor_m
         self.noise_m = floor_m
-        self._min = min_residuals
         self._every = every
         self._res = np.zeros(window)  # squared residuals over their variance factor
         self._n = 0
         self._since = 0
-        self._recent: dict[int, deque[tuple[float, float, float, float]]] = {}
+        self._recent: deque[tuple[float, float, float, float]] = deque(maxlen=4)
 
     @property
     def measured_m(self) -> float | None:
         """The noise the residuals give (may be under the floor); None before enough."""
-        if self._n < self._min:
+        if self._n < RAISE[0][0]:
             return None
         k = min(self._n, len(self._res))
         return math.sqrt(float(np.median(self._res[:k])) / GAUSS_MEDIAN_SQ)
 
-    def forget(self, track_id: int) -> None:
-        self._recent.pop(track_id, None)
-
-    def observe(self, track_id: int, t_s: float, pos_m: np.ndarray) -> bool:
-        """One accepted sample of a track; True when ``noise_m`` changed."""
-        q = self._recent.get(track_id)
-        if q is None:
-            q = self._recent[track_id] = deque(maxlen=4)
+    def observe(self, t_s: float, pos_m: np.ndarray) -> bool:
+        """One accepted sample; True when ``noise_m`` changed."""
+        q = self._recent
         if q and t_s <= q[-1][0]:
             q.clear()  # a restarted track or a clock step: start over
         x, y, z = (float(v) for v in pos_m[:3])
@@ -81,7 +80,8 @@ class TrackingNoise:
         measured = self.measured_m
         if measured is None:
             return False
-        new = measured if measured > RAISE_FACTOR * self.floor_m else self.floor_m
+        factor = next(f for n, f in reversed(RAISE) if self._n >= n)
+        new = measured if measured > factor * self.floor_m else self.floor_m
         if abs(new - self.noise_m) <= 0.05 * self.noise_m:
             return False  # within 5 %: not worth retuning every track's gates
         logger.info("tracking noise %.1f mm (measured %.1f mm, floor %.1f mm)",

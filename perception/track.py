@@ -44,6 +44,7 @@ from perception.classes import (
 from perception.fresh import FreshFit, fit_fresh
 from perception.kfmath import ModelCache, horizon_pos_cov
 from perception.margins import uncertainty_margin_m
+from perception.noise import TrackingNoise
 from perception.records import MotionClass, ObstaclePrediction
 
 logger = logging.getLogger(__name__)
@@ -71,6 +72,12 @@ class Track:
         )
         et = cfg.restitution_tangential
         self._bounce_gain = ((1.0, 1.0, -1.0), (et, et, -cfg.restitution))  # J on (p, v)
+        # the noise its filters, gates and tests use: configured, or measured (perception.noise)
+        self.meas_noise_m = cfg.meas_noise_m
+        self.meas_var_m2 = cfg.meas_noise_m**2
+        self._noise = TrackingNoise(cfg.meas_noise_m) if cfg.adaptive_noise else None
+        if self._noise is not None:
+            self._noise.observe(t_s, pos_m)
         self.kf = AxisFilters()
         self._save = AxisFilters()
         self._set_state(pos_m.tolist(), [0.0, 0.0, 0.0], cfg.init_vel_std_m_s)
@@ -117,7 +124,7 @@ class Track:
         return self.kf.cov_array(PROJ)
 
     def _set_state(self, pos: list[float], vel: list[float], vel_std: float) -> None:
-        r = self.cache.meas_var_m2
+        r = self.meas_var_m2
         self.kf.set(pos * 2, vel * 2, [r] * 6, [0.0] * 6, [vel_std**2] * 6)
 
     # ------------------------------------------------------------------ filtering
@@ -144,7 +151,7 @@ class Track:
         """
         cfg = self.cache.cfg
         kf = self.kf
-        r = self.cache.meas_var_m2
+        r = self.meas_var_m2
         allow0 = min(cfg.gate_speed_m_s * dt, cfg.gate_max_m)
         out = []
         for k in (CV, PROJ):
@@ -158,6 +165,13 @@ class Track:
 
     def update(self, t_s: float, z: np.ndarray) -> tuple[bool, str | None, str | None]:
         """Fuse one sample (t_s > t_last_s). Returns (accepted, reason, event)."""
+        out = self._fuse(t_s, z)
+        if out[0] and self._noise is not None and self._noise.observe(t_s, z):
+            self.meas_noise_m = self._noise.noise_m  # from the next sample on
+            self.meas_var_m2 = self.meas_noise_m**2
+        return out
+
+    def _fuse(self, t_s: float, z: np.ndarray) -> tuple[bool, str | None, str | None]:
         cfg = self.cache.cfg
         kf = self.kf
         dt = t_s - self.t_last_s
@@ -172,7 +186,7 @@ class Track:
                 # a persistent jump is a run of gated samples consistent with each other
                 dtg = t_s - self._gated_t[-1]
                 step = float(np.linalg.norm(z - self._gated_z[-1]))
-                if step > cfg.gate_speed_m_s * dtg + cfg.gate_sigma * self.cache.meas_noise_m * 1.5:
+                if step > cfg.gate_speed_m_s * dtg + cfg.gate_sigma * self.meas_noise_m * 1.5:
                     self.gated_run = 0
                     self._gated_t.clear()
                     self._gated_z.clear()
@@ -217,7 +231,7 @@ class Track:
             if infl_b:
                 kf.inflate_velocity(PROJ, vinf)
             self._predict(dt, save)
-        kf.update(zt, self.cache.meas_var_m2)
+        kf.update(zt, self.meas_var_m2)
         self.t_last_s = t_s
         self.samples += 1
         event = None
@@ -278,7 +292,7 @@ class Track:
         """
         cfg = self.cache.cfg
         fresh = self._fresh
-        fit = fit_fresh([r[0] for r in fresh], [r[1] for r in fresh], self.cache.meas_noise_m,
+        fit = fit_fresh([r[0] for r in fresh], [r[1] for r in fresh], self.meas_noise_m,
                         cfg.gravity_m_s2)
         if fit is None or fit.speed_d2() <= cfg.maneuver_d2:
             return False
@@ -370,7 +384,7 @@ class Track:
             # than an object moving at static_speed_m_s would, beyond the noise (2 sigma
             # per past position)
             allowance = (cfg.static_speed_m_s * span
-                         + 2.0 * self.cache.meas_noise_m * (len(h) - 1))
+                         + 2.0 * self.meas_noise_m * (len(h) - 1))
             scores = (errs["static"] - allowance, errs["linear"], errs["projectile"])
             best = 0
             if scores[1] < scores[best]:
@@ -415,11 +429,9 @@ class Track:
         return cfg.radius_by_class.get(self.motion_class.value, cfg.default_radius_m)
 
     def horizon_bound(self, t_s: float) -> tuple[np.ndarray, float]:
-        """A ball holding every sphere ``predict(t_s)`` would give: its centre, the filter's
-        position now, and its radius, the path the class's motion can cover by the
-        horizon's end (|v| t, plus g t^2 / 2 in flight; drag and bounces only shorten it)
-        plus the largest clearance; infinite for a time before the last sample. No
-        prediction is made; for a projectile it is loose (gravity alone: 20 m in 2 s)."""
+        """Centre and radius of a ball holding every sphere ``predict(t_s)`` would give: the
+        position now; the path the class can cover by the horizon's end (|v| t, + g t^2 / 2
+        in flight: drag and bounces only shorten it) plus the largest clearance."""
         c = self.cache
         cls = self.motion_class
         k = 3 * (PROJ if cls is MotionClass.PROJECTILE else CV)

@@ -11,7 +11,6 @@ import numpy as np
 
 from perception.config import TrackerConfig
 from perception.kfmath import ModelCache
-from perception.noise import TrackingNoise
 from perception.records import Measurement, ObstaclePrediction, TrackerStats, UpdateResult
 from perception.track import Track
 
@@ -35,8 +34,6 @@ class Tracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config if config is not None else TrackerConfig()
         self._cache = ModelCache(self.config)
-        self._noise = TrackingNoise(self.config.meas_noise_m) if self.config.adaptive_noise \
-            else None
         self._tracks: dict[int, Track] = {}
         self._rejected: Counter[str] = Counter()
         self._accepted = 0
@@ -106,8 +103,6 @@ class Tracker:
                 self._focus_m[oid] = _dist(pos, self._focus)
             self._created += 1
             self._accepted += 1
-            if self._noise is not None:
-                self._noise.observe(oid, t_s, pos)
             return UpdateResult(True, None, "new_track")
         try:
             accepted, why, event = track.update(t_s, pos)
@@ -122,8 +117,6 @@ class Tracker:
             self._rejected[why or "rejected"] += 1
             return UpdateResult(False, why, None)
         self._accepted += 1
-        if self._noise is not None and self._noise.observe(oid, t_s, pos):
-            self._cache.set_meas_noise(self._noise.noise_m)
         if event == "reinitialised":
             self._reinit += 1
         elif event == "motion_onset":
@@ -153,11 +146,6 @@ class Tracker:
         return len(stale)
 
     @property
-    def meas_noise_m(self) -> float:
-        """The measurement noise the tracks use now (the measured one, or the floor)."""
-        return self._cache.meas_noise_m
-
-    @property
     def track_ids(self) -> tuple[int, ...]:
         return tuple(sorted(self._tracks))
 
@@ -177,8 +165,6 @@ class Tracker:
 
     def _drop(self, oid: int) -> None:
         del self._tracks[oid]
-        if self._noise is not None:
-            self._noise.forget(oid)
 
     def _reject(self, reason: str, meas: object) -> UpdateResult:
         self._rejected[reason] += 1

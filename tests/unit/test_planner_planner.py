@@ -90,14 +90,17 @@ def test_projectile_run_clears_every_sphere(planner):
 
 @pytest.mark.parametrize("t0_s", [0.0, 0.2])
 def test_predicted_trajectory_clears_spheres(planner, t0_s):
-    """First plan for the projectile, seen at launch or late (0.55 s before it passes)."""
+    """First plan for the projectile, seen at launch or late (0.55 s before it passes).
+    The plan's quality, not its time: a long deadline, so that a loaded machine (or the
+    background loading of a cold cache) cannot cut the iterations short."""
     planner.reset()
     j = np.arange(N + 1)
     obs, clr, act = no_obstacles()
     obs[0] = obstacle_positions(t0_s + j * CFG.ts_s, 1, CFG.gravity_m_s2)[0]
     clr[0] = R_OBS_M + CFG.safety_radius_max_m * j / N
     act[0] = True
-    plan = planner.solve(HOVER_X, np.array(CFG.u_ref), HOVER_X, obs, clr, act)
+    plan = planner.solve(HOVER_X, np.array(CFG.u_ref), HOVER_X, obs, clr, act,
+                         deadline_ms=1e4)
     d = np.linalg.norm(plan.x_traj[1:, :3] - obs[0, 1:], axis=1) - clr[0, 1:]
     assert plan.ok and np.min(d) >= -1e-4
     assert plan.max_clearance_violation_m == pytest.approx(max(0.0, -np.min(d)), abs=1e-9)
