@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception.noise import GAUSS_MEDIAN_SQ, quadratic_weights
 from planner import PlannerConfig
 from planner.identify import DELAY_BOUNDS_S
 from planner.model import ModelParams, predict_over_delay
@@ -153,7 +154,6 @@ class EstimatorConfig:
                                  f"got {v!r}")
 
 
-GAUSS_MEDIAN_SQ = 0.4549364  # median of the square of a standard normal variable
 NOISE_MIN_RESIDUALS = 10  # residuals before a measured noise changes any gain
 NOISE_EVERY = 10  # samples between two evaluations of the noise (it changes slowly)
 
@@ -197,14 +197,10 @@ class NoiseMeter:
             self._n_p += 1
         if len(s) == 4:
             (t0, a), (t1, b), (t2, c), (t3, d) = s
-            # v(t2) against the quadratic through t0, t1 and t3 (Lagrange weights, sum 1):
-            # var = (1 + sum w^2) var_v
-            w0 = (t2 - t1) * (t2 - t3) / ((t0 - t1) * (t0 - t3))
-            w1 = (t2 - t0) * (t2 - t3) / ((t1 - t0) * (t1 - t3))
-            w3 = (t2 - t0) * (t2 - t1) / ((t3 - t0) * (t3 - t1))
+            # v(t2) against the quadratic through t0, t1 and t3: var = factor var_v
+            w0, w1, w3, factor = quadratic_weights(t0, t1, t2, t3)
             self._res_v[self._n_v % len(self._res_v)] = (
-                *(c[i] - w0 * a[i] - w1 * b[i] - w3 * d[i] for i in (3, 4, 5)),
-                1.0 + w0 * w0 + w1 * w1 + w3 * w3)
+                *(c[i] - w0 * a[i] - w1 * b[i] - w3 * d[i] for i in (3, 4, 5)), factor)
             self._n_v += 1
 
     def variances(self) -> tuple[np.ndarray, np.ndarray] | None:

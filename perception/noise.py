@@ -34,6 +34,17 @@ RAISE = ((24, 1.8), (60, 1.5), (150, 1.3))
 RAISE_FACTOR = RAISE[-1][1]
 
 
+def quadratic_weights(t0: float, t1: float, t2: float, t3: float
+                      ) -> tuple[float, float, float, float]:
+    """Lagrange weights of samples at t0, t1 and t3 for the value at t2 of the quadratic
+    through them, and the variance factor 1 + sum w^2 of the residual x2 - sum w x of
+    white samples (the residual is exact, zero, for any quadratic)."""
+    w0 = (t2 - t1) * (t2 - t3) / ((t0 - t1) * (t0 - t3))
+    w1 = (t2 - t0) * (t2 - t3) / ((t1 - t0) * (t1 - t3))
+    w3 = (t2 - t0) * (t2 - t1) / ((t3 - t0) * (t3 - t1))
+    return w0, w1, w3, 1.0 + w0 * w0 + w1 * w1 + w3 * w3
+
+
 class TrackingNoise:
     """Measurement noise of one track (m), never below ``floor_m``."""
 
@@ -64,11 +75,7 @@ class TrackingNoise:
         if len(q) < 4 or q[-1][0] - q[0][0] > MAX_SPAN_S:
             return False
         (t0, *a), (t1, *b), (t2, *c), (t3, *d) = q
-        # sample 2 against the quadratic through samples 0, 1 and 3 (Lagrange weights)
-        w0 = (t2 - t1) * (t2 - t3) / ((t0 - t1) * (t0 - t3))
-        w1 = (t2 - t0) * (t2 - t3) / ((t1 - t0) * (t1 - t3))
-        w3 = (t2 - t0) * (t2 - t1) / ((t3 - t0) * (t3 - t1))
-        factor = 1.0 + w0 * w0 + w1 * w1 + w3 * w3
+        w0, w1, w3, factor = quadratic_weights(t0, t1, t2, t3)
         for i in range(3):
             r = c[i] - w0 * a[i] - w1 * b[i] - w3 * d[i]
             self._res[self._n % len(self._res)] = r * r / factor
@@ -83,8 +90,8 @@ class TrackingNoise:
         factor = next(f for n, f in reversed(RAISE) if self._n >= n)
         new = measured if measured > factor * self.floor_m else self.floor_m
         if abs(new - self.noise_m) <= 0.05 * self.noise_m:
-            return False  # within 5 %: not worth retuning every track's gates
-        logger.info("tracking noise %.1f mm (measured %.1f mm, floor %.1f mm)",
+            return False  # within 5 %: not worth retuning the track's gates
+        logger.debug("tracking noise %.1f mm (measured %.1f mm, floor %.1f mm)",
                     1e3 * new, 1e3 * measured, 1e3 * self.floor_m)
         self.noise_m = new
         return True
