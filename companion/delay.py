@@ -172,7 +172,7 @@ class NoiseMeter:
     buffers; the medians are computed when asked."""
 
     def __init__(self, window: int) -> None:
-        self._samples: deque[tuple[float, np.ndarray]] = deque(maxlen=4)
+        self._samples: deque[tuple[float, list[float]]] = deque(maxlen=4)
         # per row: three axes' residuals and the variance factor (or the step) they carry
         self._res_p = np.zeros((window, 4))
         self._res_v = np.zeros((window, 4))
