@@ -48,11 +48,15 @@ def quadratic_weights(t0: float, t1: float, t2: float, t3: float
 class TrackingNoise:
     """Measurement noise of one track (m), never below ``floor_m``."""
 
-    def __init__(self, floor_m: float, window: int = 300, every: int = 3) -> None:
+    def __init__(self, floor_m: float, window: int = 300, every: int = 3,
+                 every_full: int = 20) -> None:
         self.floor_m = floor_m
         self.noise_m = floor_m
+        # samples between two medians: often while the window fills, seldom once it is full
+        # (the median of 300 costs ~20 us; a settled noise changes slowly)
         self._every = every
-        self._res = np.zeros(window)  # squared residuals over their variance factor
+        self._every_full = every_full
+        self._res = np.zeros(3 * (window // 3))  # squared residuals over their variance factor
         self._n = 0
         self._since = 0
         self._recent: deque[tuple[float, float, float, float]] = deque(maxlen=4)
@@ -70,18 +74,18 @@ class TrackingNoise:
         q = self._recent
         if q and t_s <= q[-1][0]:
             q.clear()  # a restarted track or a clock step: start over
-        x, y, z = (float(v) for v in pos_m[:3])
-        q.append((t_s, x, y, z))
+        x, y, z = pos_m.tolist()[:3] if isinstance(pos_m, np.ndarray) else pos_m[:3]
+        q.append((t_s, float(x), float(y), float(z)))
         if len(q) < 4 or q[-1][0] - q[0][0] > MAX_SPAN_S:
             return False
         (t0, *a), (t1, *b), (t2, *c), (t3, *d) = q
         w0, w1, w3, factor = quadratic_weights(t0, t1, t2, t3)
-        for i in range(3):
-            r = c[i] - w0 * a[i] - w1 * b[i] - w3 * d[i]
-            self._res[self._n % len(self._res)] = r * r / factor
-            self._n += 1
+        k = self._n % len(self._res)  # the window holds whole samples (a multiple of 3)
+        r = [c[i] - w0 * a[i] - w1 * b[i] - w3 * d[i] for i in range(3)]
+        self._res[k:k + 3] = [r[0] * r[0] / factor, r[1] * r[1] / factor, r[2] * r[2] / factor]
+        self._n += 3
         self._since += 1
-        if self._since < self._every:
+        if self._since < (self._every if self._n < len(self._res) else self._every_full):
             return False
         self._since = 0
         measured = self.measured_m
