@@ -69,7 +69,7 @@ class Tracker:
         if _dist(pos, self._focus) >= dist[far]:
             return False
         logger.debug("track %d dropped for a nearer one (%.1f m away)", far, dist[far])
-        self._drop(far)
+        del self._tracks[far]
         del dist[far]
         self._evicted += 1
         return True
@@ -90,7 +90,7 @@ class Tracker:
                 return self._reject("duplicate_timestamp", meas)
             if t_s - track.t_last_s > self.config.track_timeout_s:
                 logger.info("track %d: stale for %.3f s, restarted", oid, t_s - track.t_last_s)
-                self._drop(oid)
+                del self._tracks[oid]
                 if self._focus_m is not None:
                     self._focus_m.pop(oid, None)
                 self._expired += 1
@@ -108,7 +108,7 @@ class Tracker:
             accepted, why, event = track.update(t_s, pos)
         except Exception:  # a track in an unknown state is dropped, the caller carries on
             logger.exception("track %d: update failed, track dropped", oid)
-            self._drop(oid)
+            del self._tracks[oid]
             if self._focus_m is not None:
                 self._focus_m.pop(oid, None)
             return self._reject("internal_error", meas)
@@ -141,7 +141,7 @@ class Tracker:
             self._focus_m = None
         for k in stale:
             logger.info("track %d: expired at %.3f s", k, t_s)
-            self._drop(k)
+            del self._tracks[k]
         self._expired += len(stale)
         return len(stale)
 
@@ -162,9 +162,6 @@ class Tracker:
         )
 
     # ------------------------------------------------------------------ helpers
-
-    def _drop(self, oid: int) -> None:
-        del self._tracks[oid]
 
     def _reject(self, reason: str, meas: object) -> UpdateResult:
         self._rejected[reason] += 1
