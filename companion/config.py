@@ -87,6 +87,8 @@ class ObstacleConfig:
     # assumes; with tracking_noise_adaptive it measures the noise and uses it when larger
     tracking_noise_m: float = 0.01
     tracking_noise_adaptive: bool = True
+    # with tracking_noise_adaptive, the noise a track assumes until it has measured its own
+    tracking_noise_unverified_m: float = 0.03
 
 
 @dataclass(frozen=True)
@@ -234,6 +236,8 @@ def validate(cfg: CompanionConfig) -> None:
             strict_min=True)
     if not isinstance(ob.tracking_noise_adaptive, bool):
         raise ConfigError("obstacles.tracking_noise_adaptive", "must be true or false")
+    _finite("obstacles.tracking_noise_unverified_m", ob.tracking_noise_unverified_m,
+            minimum=0.0, maximum=1.0)
 
     th = cfg.thrust
     if th.curve not in THRUST_CURVES:

@@ -98,6 +98,7 @@ def _tracker_config(cfg: CompanionConfig, pcfg: PlannerConfig) -> TrackerConfig:
         max_tracks=ob.max_tracks,
         meas_noise_m=ob.tracking_noise_m,
         adaptive_noise=ob.tracking_noise_adaptive,
+        unverified_noise_m=ob.tracking_noise_unverified_m,
         **({} if ob.uncertainty_margins else
            {"cov_inflation_k_sigma_by_class": dict.fromkeys(MOTION_CLASSES, 0.0)}),
     )

@@ -60,6 +60,9 @@ class TrackerConfig:
     # is larger (perception.noise), meas_noise_m staying the floor
     meas_noise_m: float = 0.01
     adaptive_noise: bool = True
+    # with adaptive_noise, what a track assumes until it has measured its own (a tracking
+    # system is not known to be as clean as the floor until its samples show it)
+    unverified_noise_m: float = 0.03
     cv_accel_noise_m_s2: float = 2.0
     projectile_accel_noise_m_s2: float = 4.0
     init_vel_std_m_s: float = 1.0
@@ -125,7 +128,8 @@ class TrackerConfig:
         nonneg = (
             "onset_follow_d2", "body_radius_m", "restitution_std", "rest_speed_m_s",
             "static_speed_m_s",
-            "switch_margin", "release_speed_m_s", "inflight_speed_sigma", "default_radius_m",
+            "switch_margin", "release_speed_m_s", "unverified_noise_m", "inflight_speed_sigma",
+            "default_radius_m",
             "safety_radius_max_m", "cov_margin_max_m",
         )
         for name in nonneg:

@@ -40,6 +40,9 @@ class FreshFit:
     cov_pv: float
     var_vel_m2_s2: float
     gravity_m_s2: float
+    # the residual standard deviation of the better of the two fits (nan below 3 samples):
+    # the tracking noise these samples show, before the track has measured its own
+    resid_noise_m: float = math.nan
 
     @property
     def speed_m_s(self) -> float:
@@ -93,8 +96,17 @@ def fit_fresh(times_s: list[float], pos_m: list[tuple[float, float, float]],
         else:
             pp.append(p)
             vp.append(v)
+    rss_cv = rss_proj = 0.0
+    for tau, z in zip(taus, pos_m, strict=True):
+        for a in range(3):
+            e_cv = z[a] - pc[a] - vc[a] * tau
+            e_pr = z[a] - pp[a] - vp[a] * tau + (half_g * tau * tau if a == 2 else 0.0)
+            rss_cv += e_cv * e_cv
+            rss_proj += e_pr * e_pr
+    dof = 3 * (n - 2)  # two parameters per axis
+    resid = math.sqrt(min(rss_cv, rss_proj) / dof) if dof > 0 else math.nan
     r = meas_noise_m**2
     return FreshFit(pos_cv=tuple(pc), vel_cv=tuple(vc), pos_proj=tuple(pp),
                     vel_proj=tuple(vp), var_pos_m2=r * s2 / det, cov_pv=-r * s1 / det,
                     var_vel_m2_s2=r * n / det,
-                    gravity_m_s2=gravity_m_s2)
+                    gravity_m_s2=gravity_m_s2, resid_noise_m=resid)

@@ -49,9 +49,11 @@ class TrackingNoise:
     """Measurement noise of one track (m), never below ``floor_m``."""
 
     def __init__(self, floor_m: float, window: int = 300, every: int = 3,
-                 every_full: int = 20) -> None:
+                 every_full: int = 20, unverified_m: float = 0.0) -> None:
         self.floor_m = floor_m
-        self.noise_m = floor_m
+        # until the first verdict (RAISE[0] residuals) the track assumes the larger noise
+        self.noise_m = max(floor_m, unverified_m)
+        self._verified = self.noise_m == floor_m
         # samples between two medians: often while the window fills, seldom once it is full
         # (the median of 300 costs ~20 us; a settled noise changes slowly)
         self._every = every
@@ -60,6 +62,11 @@ class TrackingNoise:
         self._n = 0
         self._since = 0
         self._recent: deque[tuple[float, float, float, float]] = deque(maxlen=4)
+
+    @property
+    def verified(self) -> bool:
+        """Whether ``noise_m`` is the measured one (or the floor), not the assumption."""
+        return self._verified
 
     @property
     def measured_m(self) -> float | None:
@@ -93,7 +100,8 @@ class TrackingNoise:
             return False
         factor = next(f for n, f in reversed(RAISE) if self._n >= n)
         new = measured if measured > factor * self.floor_m else self.floor_m
-        if abs(new - self.noise_m) <= 0.05 * self.noise_m:
+        first, self._verified = not self._verified, True
+        if not first and abs(new - self.noise_m) <= 0.05 * self.noise_m:
             return False  # within 5 %: not worth retuning the track's gates
         logger.debug("tracking noise %.1f mm (measured %.1f mm, floor %.1f mm)",
                     1e3 * new, 1e3 * measured, 1e3 * self.floor_m)

@@ -73,9 +73,10 @@ class Track:
         et = cfg.restitution_tangential
         self._bounce_gain = ((1.0, 1.0, -1.0), (et, et, -cfg.restitution))  # J on (p, v)
         # the noise its filters, gates and tests use: configured, or measured (perception.noise)
-        self.meas_noise_m = cfg.meas_noise_m
-        self.meas_var_m2 = cfg.meas_noise_m**2
-        self._noise = TrackingNoise(cfg.meas_noise_m) if cfg.adaptive_noise else None
+        self._noise = (TrackingNoise(cfg.meas_noise_m, unverified_m=cfg.unverified_noise_m)
+                       if cfg.adaptive_noise else None)
+        self.meas_noise_m = cfg.meas_noise_m if self._noise is None else self._noise.noise_m
+        self.meas_var_m2 = self.meas_noise_m**2
         if self._noise is not None:
             self._noise.observe(t_s, pos_m)
         self.kf = AxisFilters()
@@ -294,9 +295,16 @@ class Track:
         fresh = self._fresh
         fit = fit_fresh([r[0] for r in fresh], [r[1] for r in fresh], self.meas_noise_m,
                         cfg.gravity_m_s2)
-        if fit is None or fit.speed_d2() <= cfg.maneuver_d2:
+        if fit is None:
             return False
-        throw = (fit.speed_m_s - cfg.inflight_speed_sigma * fit.speed_std_m_s
+        # the motion's significance with the noise these samples show while the track has
+        # not measured its own (between the floor and the unverified noise it assumes)
+        scale = 1.0
+        if self._noise is not None and not self._noise.verified and fit.resid_noise_m > 0:
+            scale = min(1.0, max(cfg.meas_noise_m, fit.resid_noise_m) / self.meas_noise_m)
+        if fit.speed_d2() <= cfg.maneuver_d2 * scale * scale:
+            return False
+        throw = (fit.speed_m_s - cfg.inflight_speed_sigma * fit.speed_std_m_s * scale
                  > cfg.release_speed_m_s and fit.pos_proj[2] > self.model.plane_z_m)
         if throw and self.motion_class is not MotionClass.PROJECTILE:
             self._prior = MotionClass.PROJECTILE

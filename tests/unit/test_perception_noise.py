@@ -88,3 +88,93 @@ def test_a_noisy_tracker_no_longer_throws_a_ball_at_rest():
     assert MotionClass.PROJECTILE in fixed and err_fixed > 1.0  # the 1 cm assumption
     assert set(adaptive) == {MotionClass.STATIC}
     assert err_adaptive < 0.1
+
+
+@pytest.mark.parametrize("sigma_m", [0.003, 0.025])
+def test_a_track_assumes_the_unverified_noise_until_it_has_measured_its_own(sigma_m):
+    rng = np.random.default_rng(5)
+    t = _irregular_times(rng, 60, 60.0)
+    noise = TrackingNoise(floor_m=0.01, unverified_m=0.03)
+    assert noise.noise_m == 0.03 and not noise.verified
+    verdict = None
+    for k in range(t.size):
+        noise.observe(float(t[k]), np.array([1.0, 2.0, 1.0]) + rng.normal(0.0, sigma_m, 3))
+        if noise.verified and verdict is None:
+            verdict = k + 1
+    assert verdict is not None and verdict <= 12
+    if sigma_m < 0.01:
+        assert noise.noise_m == 0.01  # cleaner than the floor: the floor, not the assumption
+    else:
+        assert noise.noise_m == pytest.approx(sigma_m, rel=0.25)
+
+
+def _inflight_errors(unverified_m: float, noise_m: float, rate_hz: float
+                     ) -> tuple[list[int], float, float]:
+    """Balls first seen in flight (ascending and descending, both throws, 12 seeds):
+    samples to the first projectile class, the share of samples after the sixth not
+    projectile, and the 90th percentile of the error of the position predicted 0.5 s
+    ahead after the sixth sample."""
+    cfg = TrackerConfig(unverified_noise_m=unverified_m)
+    first, other, after, errors = [], 0, 0, []
+    for seed in range(12):
+        for phase in ("ascending", "descending"):
+            for v0 in syn.THROWS_V0:
+                tr = syn.inflight_ball(seed, phase=phase, v0=v0, noise_m=noise_m,
+                                       rate_hz=rate_hz, duration_s=0.6)
+                trk = Tracker(cfg)
+                classes = []
+                for k, (t, p) in enumerate(zip(tr.t_s, tr.pos_m, strict=True)):
+                    trk.update(Measurement(tr.obstacle_id, float(t), p))
+                    track = trk.track(tr.obstacle_id)
+                    classes.append(track.motion_class)
+                    ahead = float(t) + 10 * cfg.ts_s
+                    if k >= 6 and ahead <= tr.truth_t_s[-1]:
+                        pred = track.predict(float(t)).pos_m[10]
+                        errors.append(float(np.linalg.norm(pred - tr.truth_at(ahead))))
+                first.append(classes.index(MotionClass.PROJECTILE) + 1
+                             if MotionClass.PROJECTILE in classes else len(classes) + 1)
+                other += sum(c is not MotionClass.PROJECTILE for c in classes[6:])
+                after += len(classes[6:])
+    return first, other / after, float(np.percentile(errors, 90))
+
+
+def test_a_noisy_tracker_predicts_a_ball_first_seen_in_flight():
+    """At 2.5 cm and 30 Hz, a track assuming the 1 cm floor from its first sample reads its
+    noise as motion onsets (each restarts the window and re-opens the velocity) and
+    predicts metres off; assuming the unverified noise until measured it does not."""
+    _, _, err_floor = _inflight_errors(0.0, 0.025, 30.0)
+    first, other, err = _inflight_errors(0.03, 0.025, 30.0)
+    assert err_floor > 0.6
+    assert err < 0.3 and other < 0.03 and max(first) <= 4
+
+
+def test_a_clean_tracker_still_classifies_a_ball_in_flight_at_once():
+    """The unverified noise does not slow a clean tracker (3 mm at 100 Hz): the samples'
+    own scatter decides how significant the motion is until the track has measured it."""
+    first, other, err = _inflight_errors(0.03, 0.003, 100.0)
+    first_floor, other_floor, err_floor = _inflight_errors(0.0, 0.003, 100.0)
+    assert max(first) <= 4 and first == first_floor
+    assert other <= other_floor and err < 1.01 * err_floor
+
+
+def _walker_projectile_share(unverified_m: float) -> float:
+    cfg = TrackerConfig(unverified_noise_m=unverified_m)
+    proj = total = 0
+    for seed in range(20):
+        tr = syn.pedestrian_midwalk(seed, noise_m=0.025, rate_hz=100.0, duration_s=1.5)
+        trk = Tracker(cfg)
+        for t, p in zip(tr.t_s, tr.pos_m, strict=True):
+            trk.update(Measurement(tr.obstacle_id, float(t), p))
+            proj += trk.track(tr.obstacle_id).motion_class is MotionClass.PROJECTILE
+            total += 1
+    return proj / total
+
+
+def test_a_noisy_tracker_throws_fewer_walkers_first_seen_mid_walk():
+    """The in-flight prior needs a speed significant against the noise: at the 1 cm floor
+    a 2.5 cm tracker's walkers read as throws over their first half second (15 % of the
+    samples); assuming the unverified noise, fewer than half as many (the window of 5
+    samples at 100 Hz still cannot tell gravity from 2.5 cm of noise)."""
+    floor, now = _walker_projectile_share(0.0), _walker_projectile_share(0.03)
+    assert floor > 0.1
+    assert now < 0.5 * floor
