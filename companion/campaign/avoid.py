@@ -1,7 +1,9 @@
 """Avoidability: could the vehicle of the run, at the planner's input limits, get clear?
 
-Two tests, both optimistic about the vehicle (it knows every throw at once, and its thrust
-map is exact); a run is avoidable when it passes both.
+Two tests, both optimistic about what the vehicle knows (every throw at once, its thrust
+map exact); a run is avoidable when it passes both. The per-obstacle test is not a bound on
+what the vehicle can do (one axis at a time, a pessimistic reaction time): a flight may
+keep more than its closest approach plus reach (docs/campaign.md).
 
 Per obstacle with a time to arrival (static obstacles count as avoidable):
 
