@@ -54,7 +54,8 @@ _BASE = ("time_s", "safety_state", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s",
 
 def _slot_columns(k: int, pred_steps: Sequence[int]) -> list[str]:
     cols = [f"obs{k}_id", f"obs{k}_class", f"obs{k}_n_m", f"obs{k}_e_m", f"obs{k}_d_m",
-            f"obs{k}_distance_m", f"obs{k}_radius_m", f"obs{k}_margin_m"]
+            f"obs{k}_distance_m", f"obs{k}_radius_m", f"obs{k}_margin_m",
+            f"obs{k}_noise_m"]  # the tracking noise the track assumes
     cols += [f"obs{k}_e_{c}" for c in CLASS_NAMES]
     for j in pred_steps:
         cols += [f"obs{k}_p{j}_n_m", f"obs{k}_p{j}_e_m", f"obs{k}_p{j}_d_m"]
@@ -118,12 +119,13 @@ class FlightLog:
                 margin = getattr(p, "uncertainty_margin_m", None)
                 row += [p.obstacle_id, CLASS_CODES.get(str(p.motion_class.value), -1), *cur,
                         rec.distances_m.get(p.obstacle_id, math.nan), p.radius_m,
-                        math.nan if margin is None else float(np.max(margin))]
+                        math.nan if margin is None else float(np.max(margin)),
+                        float(getattr(p, "meas_noise_m", math.nan))]
                 row += [float(p.class_errors.get(c, math.nan)) for c in CLASS_NAMES]
                 for j in self.pred_steps:
                     row += list(frames.nwu_to_ned(np.asarray(p.pos_m[j], dtype=float)))
             else:
-                row += [-1, -1] + [math.nan] * (6 + len(CLASS_NAMES) + 3 * len(self.pred_steps))
+                row += [-1, -1] + [math.nan] * (7 + len(CLASS_NAMES) + 3 * len(self.pred_steps))
         self._csv.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in row])
         self._file.flush()
         self.rows += 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import Enum
@@ -74,6 +75,9 @@ class ObstaclePrediction:
     class_errors: Mapping[str, float] = field(default_factory=dict)
     # (N+1,) the part of the clearance from the covariance: min(k_class sigma_j, cap)
     uncertainty_margin_m: np.ndarray | None = None
+    # the tracking noise the track assumes (m): the configured floor, its own measured noise,
+    # or before its first measurement the unverified assumption (perception.noise)
+    meas_noise_m: float = math.nan
 
     def __post_init__(self) -> None:
         if self.uncertainty_margin_m is None:

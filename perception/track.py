@@ -505,5 +505,5 @@ class Track:
             obstacle_id=self.obstacle_id, t_s=t_s, motion_class=cls,
             pos_m=np.ascontiguousarray(pos), vel_m_s=vel, radius_m=radius,
             clearance_m=clearance, pos_cov_m2=cov, class_errors=self.class_errors,
-            uncertainty_margin_m=margin,
+            uncertainty_margin_m=margin, meas_noise_m=self.meas_noise_m,
         )

@@ -207,3 +207,17 @@ def test_the_plot_worker_draws_a_log_and_falls_back_to_this_process(tmp_path, mo
     monkeypatch.setattr(subprocess, "Popen", no_child)
     written = pw.PlotWorker().plot(log, tmp_path / "here")
     assert {p.name for p in written} == names
+
+
+def test_the_log_shows_the_tracking_noise_each_track_measured(tmp_path, shared_planner):
+    """A 2 cm tracking system (twice the configured floor): the log's per-track noise
+    starts at the unverified assumption or above the floor, and settles at the
+    simulator's noise."""
+    s = _fly("projectile", tmp_path, shared_planner, sim_args=("--mocap-noise-m", "0.02"))
+    log = flightlog.load(s["log"])
+    noise = log["obs0_noise_m"][log["obs0_id"] >= 0]
+    ob = CompanionConfig().obstacles
+    assert noise.size > 40 and np.all(np.isfinite(noise))
+    assert noise[0] == pytest.approx(ob.tracking_noise_unverified_m)
+    assert np.all(noise >= ob.tracking_noise_m)
+    assert np.abs(noise[-20:] - 0.02).max() < 0.006
