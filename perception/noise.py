@@ -11,8 +11,10 @@ samples is one outlier the median ignores. Each track measures its own: noise th
 with distance (a camera) is measured where it is, and a flood of jittery tracks cannot
 loosen the gates of the real one. The configured noise stays the floor, left only for a
 measured noise clearly above it (``RAISE``: the factor falls as the median's scatter does,
-from 1.8 after 8 samples to 1.3 after 50): a tracker as clean as configured, or cleaner,
-keeps the configured gates.
+from 1.8 after 8 samples to 1.3 after 50) and taken again only under the settled 1.3 (the
+first medians scatter: a 2.5 cm tracker's can read under 1.8 cm): a tracker as clean as
+configured, or cleaner, keeps the configured gates. Until its first verdict a track may
+assume a larger, unverified noise (``unverified_m``).
 """
 
 from __future__ import annotations
@@ -98,7 +100,10 @@ class TrackingNoise:
         measured = self.measured_m
         if measured is None:
             return False
-        factor = next(f for n, f in reversed(RAISE) if self._n >= n)
+        # hysteresis: the floor is left for a measured noise clearly above it (the factor
+        # falling as the median settles), and taken again only under the settled factor
+        factor = RAISE_FACTOR if self.noise_m > self.floor_m else next(
+            f for n, f in reversed(RAISE) if self._n >= n)
         new = measured if measured > factor * self.floor_m else self.floor_m
         first, self._verified = not self._verified, True
         if not first and abs(new - self.noise_m) <= 0.05 * self.noise_m:

@@ -178,3 +178,18 @@ def test_a_noisy_tracker_throws_fewer_walkers_first_seen_mid_walk():
     floor, now = _walker_projectile_share(0.0), _walker_projectile_share(0.03)
     assert floor > 0.1
     assert now < 0.5 * floor
+
+
+def test_an_early_median_does_not_drop_a_noisy_tracker_to_the_floor():
+    """The floor is taken again only under the settled factor: the first medians of a
+    2.5 cm tracker scatter enough to read under 1.8 cm, and used to send it to the floor."""
+    dipped = 0
+    for seed in range(20):
+        rng = np.random.default_rng(100 + seed)
+        t = _irregular_times(rng, 60, 100.0)
+        noise = TrackingNoise(floor_m=0.01, unverified_m=0.03)
+        for k in range(t.size):
+            noise.observe(float(t[k]), np.array([1.0 * t[k], 0.0, 1.0])
+                          + rng.normal(0.0, 0.025, 3))
+            dipped += noise.verified and noise.noise_m == noise.floor_m
+    assert dipped == 0
