@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 
@@ -30,16 +31,18 @@ from perception.tracker import Tracker
 
 logger = logging.getLogger(__name__)
 
-BANDS_S = ((0.3, 0.6), (0.6, 0.9), (0.9, 1.2), (0.3, 1.2))
+BANDS_S = ((0.1, 0.3), (0.3, 0.6), (0.6, 0.9), (0.9, 1.2), (0.3, 1.2))
 
 
-def calibration_tracks(seed: int) -> list[syn.SyntheticTrack]:
-    """The bench's set plus in-flight-first balls (each phase) and a mid-walk walker."""
-    out = syn.all_tracks(seed)[:4]
+def calibration_tracks(seed: int, noise_m: float | None = None) -> list[syn.SyntheticTrack]:
+    """The bench's set plus in-flight-first balls (each phase) and a mid-walk walker
+    (``noise_m``: every track's measurement noise; None: the generators' defaults)."""
+    kw = {} if noise_m is None else {"noise_m": noise_m}
+    out = syn.all_tracks(seed, noise_m)[:4]
     for i, phase in enumerate(syn.INFLIGHT_PHASES):
         out.append(syn.inflight_ball(seed + 5 + i, phase=phase,
-                                     v0=syn.THROWS_V0[(seed + i) % 2]))
-    out.append(syn.pedestrian_midwalk(seed + 11))
+                                     v0=syn.THROWS_V0[(seed + i) % 2], **kw))
+    out.append(syn.pedestrian_midwalk(seed + 11, **kw))
     return out
 
 
@@ -95,14 +98,15 @@ def summarise(rows: list, cfg: TrackerConfig, settled_only: bool) -> dict:
     return out
 
 
-def run(seeds: int = 40, seed: int = 0, cfg: TrackerConfig | None = None) -> dict:
+def run(seeds: int = 40, seed: int = 0, cfg: TrackerConfig | None = None,
+        noise_m: float | None = None) -> dict:
     cfg = cfg or TrackerConfig()
     rows: dict = {}
     for s in range(seeds):
-        for tr in calibration_tracks(seed + 100 * s):
+        for tr in calibration_tracks(seed + 100 * s, noise_m):
             collect(tr, cfg, rows)
     return {
-        "seeds": seeds, "seed": seed,
+        "seeds": seeds, "seed": seed, "noise_m": noise_m,
         "k_sigma_by_class": dict(cfg.cov_inflation_k_sigma_by_class),
         "cov_margin_max_m": cfg.cov_margin_max_m,
         "all": {c: summarise(r, cfg, False) for c, r in sorted(rows.items())},
@@ -118,9 +122,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--config", help="tracker TOML (default: built-in defaults)")
+    ap.add_argument("--noise-m", type=float, default=None,
+                    help="every track's measurement noise, m (default: the synthetic "
+                         "generators' own, 5 mm to 1 cm): calibrate at your tracker's")
     args = ap.parse_args(argv)
+    if args.noise_m is not None and not (math.isfinite(args.noise_m) and args.noise_m > 0):
+        ap.error(f"--noise-m must be a finite number > 0, got {args.noise_m}")
     cfg = TrackerConfig.from_toml(args.config) if args.config else TrackerConfig()
-    sys.stdout.write(json.dumps(run(args.seeds, args.seed, cfg),
+    sys.stdout.write(json.dumps(run(args.seeds, args.seed, cfg, args.noise_m),
                                 indent=None if args.json else 2) + "\n")
     return 0
 

@@ -166,11 +166,14 @@ def jump_track(seed: int = 0, oid: int = 104, duration_s: float = 4.0, noise_m: 
     return SyntheticTrack(tr.name, oid, t, meas, tr.labels, ts, pos, t_end_s=duration_s)
 
 
-def all_tracks(seed: int = 0) -> list[SyntheticTrack]:
-    """The benchmark set: static, pedestrian, thrown ball, bouncing ball, 1 m jump."""
-    return [static_object(seed), pedestrian(seed + 1), thrown_ball(seed + 2),
-            thrown_ball(seed + 3, oid=103, v0=(3.0, 0.3, 2.0), hold_s=0.5, bounce_once=True),
-            jump_track(seed + 4)]
+def all_tracks(seed: int = 0, noise_m: float | None = None) -> list[SyntheticTrack]:
+    """The benchmark set: static, pedestrian, thrown ball, bouncing ball, 1 m jump
+    (``noise_m``: every track's measurement noise; None: each generator's default)."""
+    kw = {} if noise_m is None else {"noise_m": noise_m}
+    return [static_object(seed, **kw), pedestrian(seed + 1, **kw), thrown_ball(seed + 2, **kw),
+            thrown_ball(seed + 3, oid=103, v0=(3.0, 0.3, 2.0), hold_s=0.5, bounce_once=True,
+                        **kw),
+            jump_track(seed + 4, **kw)]
 
 
 # phases of a throw at which a ball is first detected (in-flight-first tracks)
