@@ -49,7 +49,11 @@ class TrackerConfig:
     full-window classification), which wins over ``default_radius_m``. The clearance at
     horizon step j is radius + r_s(j) + min(k_class * sigma_j, ``cov_margin_max_m``),
     sigma_j the predicted position standard deviation (``perception.margins``), k_class
-    from ``cov_inflation_k_sigma_by_class`` (all three classes; 0 = no margin).
+    from ``cov_inflation_k_sigma_by_class`` (all three classes; 0 = no margin). The k's
+    hold for tracking noise up to the floor ``meas_noise_m``; for the classes in
+    ``cov_margin_noise_scaled`` a track's k is multiplied by the noise it measured over the
+    floor (``Track.observed_noise_m``), since its covariance is then no longer held up by the
+    floor's conservatism (``docs/vehicle.md``, Margins).
     """
 
     ts_s: float = 0.05
@@ -110,6 +114,7 @@ class TrackerConfig:
     cov_inflation_k_sigma_by_class: Mapping[str, float] = field(
         default_factory=lambda: dict(_K_SIGMA_DEFAULT))
     cov_margin_max_m: float = 0.4
+    cov_margin_noise_scaled: tuple[str, ...] = ("projectile",)
     max_tracks: int = 64
 
     def __post_init__(self) -> None:
@@ -174,6 +179,15 @@ class TrackerConfig:
             raise ValueError(f"cov_inflation_k_sigma_by_class must give exactly {_CLASS_NAMES}, "
                              f"got {sorted(k_by_class)}")
         object.__setattr__(self, "cov_inflation_k_sigma_by_class", k_by_class)
+        scaled = self.cov_margin_noise_scaled
+        if isinstance(scaled, str) or not all(isinstance(c, str) for c in scaled):
+            raise ValueError(f"cov_margin_noise_scaled must be a list of class names, "
+                             f"got {scaled!r}")
+        bad = sorted(set(scaled) - set(_CLASS_NAMES))
+        if bad:
+            raise ValueError(f"cov_margin_noise_scaled: unknown class(es) {bad}; "
+                             f"use {_CLASS_NAMES}")
+        object.__setattr__(self, "cov_margin_noise_scaled", tuple(scaled))
 
     @classmethod
     def from_toml(cls, path: str | Path) -> TrackerConfig:
@@ -193,8 +207,9 @@ class TrackerConfig:
         if unknown:
             raise ValueError(f"unknown tracker config key(s): {unknown}")
         kwargs = dict(data)
-        if "drag_per_s" in kwargs:
-            kwargs["drag_per_s"] = tuple(kwargs["drag_per_s"])
+        for key in ("drag_per_s", "cov_margin_noise_scaled"):
+            if key in kwargs and isinstance(kwargs[key], list):
+                kwargs[key] = tuple(kwargs[key])
         return cls(**kwargs)
 
     def bounce_plane_z_m(self, obstacle_id: int) -> float:

@@ -47,6 +47,7 @@ class ModelCache:
         self.tau_h = np.arange(n + 1) * cfg.ts_s
         self.r_s = cfg.safety_radius_max_m * np.arange(n + 1) / n
         self.k_sigma = {c: cfg.cov_inflation_k_sigma_by_class[c.value] for c in MotionClass}
+        self.k_noise_scaled = {c: c.value in cfg.cov_margin_noise_scaled for c in MotionClass}
         self.zero_margin = np.zeros(n + 1)
         self.zero_margin.setflags(write=False)
         self.coef_h = phi_psi(self.tau_h, self.drag)

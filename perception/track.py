@@ -97,6 +97,7 @@ class Track:
         self._fresh: list[tuple[float, tuple[float, float, float]]] | None = [
             (t_s, tuple(pos_m.tolist()))]
         self._prior: MotionClass | None = None  # class decided by a prior at this sample
+        self._fit_noise_m = 0.0  # the last fresh fit's residual scatter (0: none yet)
         self.gated_run = 0
         self._gated_t: list[float] = []
         self._gated_z: list[np.ndarray] = []
@@ -299,9 +300,8 @@ class Track:
             return False
         # the motion's significance with the noise these samples show while the track has
         # not measured its own (between the floor and the unverified noise it assumes)
-        scale = 1.0
-        if self._noise is not None and not self._noise.verified and fit.resid_noise_m > 0:
-            scale = min(1.0, max(cfg.meas_noise_m, fit.resid_noise_m) / self.meas_noise_m)
+        self._fit_noise_m = fit.resid_noise_m
+        scale = self.observed_noise_m() / self.meas_noise_m
         if fit.speed_d2() <= cfg.maneuver_d2 * scale * scale:
             return False
         throw = (fit.speed_m_s - cfg.inflight_speed_sigma * fit.speed_std_m_s * scale
@@ -457,6 +457,16 @@ class Track:
             path += 0.5 * c.cfg.gravity_m_s2 * t_end * t_end
         return centre, path + clearance
 
+    def observed_noise_m(self) -> float:
+        """The tracking noise this track's samples show (never under the floor): its
+        own, or while it has not measured it, its fresh fit's residual scatter clamped to
+        the floor and the unverified noise it assumes (a fit of a handful of samples knows
+        it only roughly). Scales the fresh fit's motion tests and the margin's k."""
+        noise = self.meas_noise_m
+        if self._noise is not None and not self._noise.verified and self._fit_noise_m > 0.0:
+            noise = min(noise, max(self.cache.cfg.meas_noise_m, self._fit_noise_m))
+        return noise
+
     def predict(self, t_s: float) -> ObstaclePrediction:
         """Horizon prediction at t_s + j * Ts with the current class."""
         c = self.cache
@@ -492,6 +502,8 @@ class Track:
             cov.reshape(-1, 9)[:, ::4] = self.kf.ppp[0:3]
         radius = self.radius_m()
         k_sigma = c.k_sigma[cls]
+        if c.k_noise_scaled[cls]:
+            k_sigma *= self.observed_noise_m() / cfg.meas_noise_m
         if k_sigma <= 0.0:
             margin = c.zero_margin
         elif cls is MotionClass.STATIC:  # the same covariance at every step

@@ -1,9 +1,12 @@
 """The margin calibration tool: its tracks at a chosen tracking noise, and its bands."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from perception import calibration
+from perception.config import TrackerConfig
 
 
 def _static_scatter_m(noise_m):
@@ -32,3 +35,30 @@ def test_a_bad_noise_is_refused(bad, capsys):
         calibration.main(["--noise-m", bad])
     assert exc.value.code == 2
     assert "--noise-m" in capsys.readouterr().err
+
+
+def _projectile_band(cfg, noise_m, band="0.1-0.3s"):
+    return calibration.run(seeds=2, cfg=cfg, noise_m=noise_m)["all"]["projectile"][band]
+
+
+def test_a_noisy_trackers_projectile_margin_covers_its_errors():
+    """k was calibrated at noise under the floor: a track showing 2.5 cm scales it up, so
+    the margin covers most near-term errors again; unscaled it covers well under 70 %."""
+    scaled = TrackerConfig()
+    unscaled = dataclasses.replace(scaled, cov_margin_noise_scaled=())
+    assert _projectile_band(scaled, 0.025)["covered_by_margin"] >= 0.9
+    assert _projectile_band(unscaled, 0.025)["covered_by_margin"] < 0.7
+
+
+def test_a_clean_trackers_margin_barely_moves():
+    scaled = _projectile_band(TrackerConfig(), None)
+    unscaled = _projectile_band(
+        dataclasses.replace(TrackerConfig(), cov_margin_noise_scaled=()), None)
+    assert scaled["margin_median_m"] == pytest.approx(unscaled["margin_median_m"], rel=0.05)
+    assert scaled["covered_by_margin"] >= unscaled["covered_by_margin"]
+
+
+@pytest.mark.parametrize("bad", ["projectile", ["ballistic"], [1]])
+def test_a_bad_noise_scaled_class_list_is_refused(bad):
+    with pytest.raises(ValueError, match="cov_margin_noise_scaled"):
+        TrackerConfig(cov_margin_noise_scaled=bad)

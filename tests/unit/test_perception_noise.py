@@ -193,3 +193,31 @@ def test_an_early_median_does_not_drop_a_noisy_tracker_to_the_floor():
                           + rng.normal(0.0, 0.025, 3))
             dipped += noise.verified and noise.noise_m == noise.floor_m
     assert dipped == 0
+
+
+@pytest.mark.parametrize("noise_m, scaled", [(0.003, False), (0.025, True)])
+def test_a_fresh_throws_margin_follows_the_noise_its_samples_show(noise_m, scaled):
+    """While a track still assumes the unverified 3 cm, its projectile margin scales with
+    its fresh fit's scatter: a clean tracker's ball first seen in flight keeps the floor's
+    margin, a noisy one's grows by about its noise over the floor."""
+    cfg = TrackerConfig()
+    plain = TrackerConfig(cov_margin_noise_scaled=())
+    ratios = []
+    for seed in range(6):
+        tr = syn.inflight_ball(seed, phase="ascending", noise_m=noise_m, rate_hz=100.0,
+                               duration_s=0.12)
+        a, b = Tracker(cfg), Tracker(plain)
+        for t, p in zip(tr.t_s, tr.pos_m, strict=True):
+            a.update(Measurement(tr.obstacle_id, float(t), p))
+            b.update(Measurement(tr.obstacle_id, float(t), p))
+            ta, tb = a.track(tr.obstacle_id), b.track(tr.obstacle_id)
+            pa = ta.predict(float(t))
+            if pa.motion_class is not MotionClass.PROJECTILE \
+                    or pa.meas_noise_m != cfg.unverified_noise_m:  # measured by now
+                continue
+            ratios.append(pa.uncertainty_margin_m[4] / tb.predict(float(t)).uncertainty_margin_m[4])
+    assert len(ratios) >= 12
+    if scaled:
+        assert 1.8 <= np.median(ratios) <= 3.0  # 2.5 cm over the 1 cm floor
+    else:
+        assert max(ratios) == pytest.approx(1.0)
