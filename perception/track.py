@@ -304,8 +304,12 @@ class Track:
         scale = self.observed_noise_m() / self.meas_noise_m
         if fit.speed_d2() <= cfg.maneuver_d2 * scale * scale:
             return False
+        # in flight: fast, and not known to be under the bounce plane (a ball sampled as it
+        # reaches the floor sits on the plane within its noise)
+        pos_std_m = math.sqrt(fit.var_pos_m2) * scale
         throw = (fit.speed_m_s - cfg.inflight_speed_sigma * fit.speed_std_m_s * scale
-                 > cfg.release_speed_m_s and fit.pos_proj[2] > self.model.plane_z_m)
+                 > cfg.release_speed_m_s and fit.pos_proj[2]
+                 > self.model.plane_z_m - cfg.inflight_speed_sigma * pos_std_m)
         if throw and self.motion_class is not MotionClass.PROJECTILE:
             self._prior = MotionClass.PROJECTILE
         if self._moving_start:
