@@ -102,7 +102,8 @@ class TrackerConfig:
     switch_margin: float = 0.2
     release_speed_m_s: float = 2.0
     # a fresh track whose fitted speed minus inflight_speed_sigma standard deviations
-    # exceeds release_speed_m_s is taken as a throw first seen in flight
+    # exceeds release_speed_m_s, and whose fitted height is not that many standard
+    # deviations under the bounce plane, is taken as a throw first seen in flight
     inflight_speed_sigma: float = 2.0
     # samples of a new track fitted by least squares to start it moving (perception.fresh)
     fresh_samples: int = 12

@@ -10,7 +10,9 @@ a window of tens of milliseconds). When the fitted velocity is significant (squa
 speed over its variance above ``maneuver_d2``) the track starts moving from the fit;
 when even the speed minus ``inflight_speed_sigma`` standard deviations exceeds
 ``release_speed_m_s`` it is taken as a throw in flight (the in-flight twin of the release
-prior of an onset from rest).
+prior of an onset from rest), unless its fitted position is under the bounce plane by more
+than as many standard deviations (a ball sampled as it reaches the floor sits on the plane
+within its noise).
 """
 
 from __future__ import annotations

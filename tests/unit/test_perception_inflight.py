@@ -102,3 +102,19 @@ def test_walkers_never_become_projectile_while_fresh(rate_hz, noise_m):
 
 def _head(tr: syn.SyntheticTrack, n: int) -> syn.SyntheticTrack:
     return dataclasses.replace(tr, t_s=tr.t_s[:n], pos_m=tr.pos_m[:n], labels=tr.labels[:n])
+
+
+@pytest.mark.parametrize("noise_m", [0.005, 0.01])
+def test_a_ball_first_seen_as_it_reaches_the_floor_is_projectile_within_four_samples(noise_m):
+    """Its fitted position sits on the bounce plane within the noise (often just under it):
+    the throw is refused under the plane only beyond that noise."""
+    checked = 0
+    for seed in range(12):
+        for v0 in syn.THROWS_V0:
+            tr = syn.inflight_ball(seed, phase="pre_bounce", v0=v0, noise_m=noise_m)
+            if not all(t < tr.bounce_s[0] for t in tr.t_s[:3]):
+                continue  # fewer than three samples before the contact
+            checked += 1
+            cls = classes(tr)
+            assert MotionClass.PROJECTILE in cls[:4], (seed, v0, [c.value for c in cls[:8]])
+    assert checked >= 6
