@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.delay import DelayConfig, EstimatorConfig, MarginConfig
+from companion.disturbance import DisturbanceConfig
 from companion.identification import IdentificationConfig
 from mavlink_io.link import LinkUrl
 from mavlink_io.plausible import MAX_ACCEL_M_S2
@@ -136,6 +137,7 @@ class CompanionConfig:
     delay: DelayConfig = field(default_factory=DelayConfig)
     margins: MarginConfig = field(default_factory=MarginConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     identification: IdentificationConfig = field(default_factory=IdentificationConfig)
     planner: Mapping[str, Any] = field(default_factory=dict)
     log_path: str | None = None
@@ -286,6 +288,7 @@ _SECTIONS: dict[str, type] = {
     "delay": DelayConfig,
     "margins": MarginConfig,
     "estimator": EstimatorConfig,
+    "disturbance": DisturbanceConfig,
     "identification": IdentificationConfig,
 }
 

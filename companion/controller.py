@@ -25,6 +25,7 @@ from companion.attitude import (
 )
 from companion.config import MOTION_CLASSES, THRUST_CURVES, CompanionConfig
 from companion.delay import MAX_LATENCY_MS, CommandHistory, StateObserver, TrackingError
+from companion.disturbance import DisturbanceEstimator
 from companion.echo import EchoDelay
 from companion.floor import floor_slot
 from companion.identification import OnlineIdentifier
@@ -171,6 +172,7 @@ class Controller:
             if dc.echo else None
         self._tracking = TrackingError(cfg.margins, self.pcfg)
         self._observer = StateObserver(cfg.estimator, self.pcfg)
+        self._disturbance = DisturbanceEstimator(cfg.disturbance, self.pcfg)
         self._near = False  # an obstacle was near at the last cycle
         self._horizon_s = self.pcfg.horizon_steps * self.pcfg.ts_s
         # what the companion adds to a track's clearance: tracking margin and floor
@@ -222,10 +224,12 @@ class Controller:
             self.echo.observe(e.time_boot_ms / 1000.0, e.q_wxyz, e.thrust_norm)
 
     def model(self) -> ModelParams:
-        """The model the planner uses now (the config's until identification says more)."""
-        if self.identifier is not None:
-            return self.identifier.estimate().model
-        return self._prior_model
+        """The model the planner uses now (the config's until identification says more),
+        with the disturbance estimated so far."""
+        m = self.identifier.estimate().model if self.identifier is not None \
+            else self._prior_model
+        d = self._disturbance.estimate_m_s2
+        return dataclasses.replace(m, dist_m_s2=(float(d[0]), float(d[1])))
 
     # -- references ------------------------------------------------------------------------
 
@@ -244,9 +248,11 @@ class Controller:
         return x_ref
 
     def _integrate(self, pos_nwu_m: np.ndarray, dt_s: float, obstacle_near: bool) -> None:
-        """Bounded integral action on the position error (offset-free hold)."""
+        """Bounded integral action on the position error (offset-free hold), only without
+        the disturbance estimate: two integrators of one offset wind each other up (a hold
+        in the wind overshot by 6-8 cm with both, docs/vehicle.md)."""
         sf = self.cfg.safety
-        if sf.position_integrator_gain <= 0.0 or obstacle_near \
+        if sf.position_integrator_gain <= 0.0 or obstacle_near or self.cfg.disturbance.enabled \
                 or not 0.0 < dt_s < INTEGRATOR_MAX_DT_S:
             return
         err = self.target_nwu_m - pos_nwu_m
@@ -356,8 +362,14 @@ class Controller:
         vel = np.asarray(state.vel_nwu_m_s, dtype=float)
         phi_w, theta_w = world_tilt_from_attitude(state.roll_rad, state.pitch_rad, state.yaw_rad)
         x_meas = np.concatenate([pos_meas, vel, [phi_w, theta_w]])
-        model = self.model()
         delay = self.delay_s()
+        if in_control and not state.landed:
+            acting = self._history.pending(state_time_s, delay)
+            self._disturbance.update(state_time_s, x_meas, float(acting[0][1][0]) if acting
+                                     else float(self.u_prev[0]), self.model(), near=self._near)
+        else:
+            self._disturbance.reset()
+        model = self.model()
         echo = self.echo_delay_s()
         span = time_s - state_time_s + delay
         if _finite(x_meas):

@@ -46,7 +46,9 @@ _BASE = ("time_s", "safety_state", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s",
          # from x0 (position NED, world-frame tilt of the planner), with this model
          "delay_ms", "prediction_span_ms", "x0_n_m", "x0_e_m", "x0_d_m", "x0_phi_rad",
          "x0_theta_rad", "tau_phi_s", "tau_theta_s", "k_phi", "k_theta", "drag_x_1_s",
-         "drag_y_1_s", "drag_z_1_s", "tracking_error_m", "tracking_margin_m",
+         "drag_y_1_s", "drag_z_1_s",
+         "dist_n_m_s2", "dist_e_m_s2",  # the model's steady disturbance (companion/disturbance.py)
+         "tracking_error_m", "tracking_margin_m",
          "echo_delay_ms",  # the ATTITUDE_TARGET echo's delay (companion/echo.py), NaN before
          # the state observer's position and velocity gains (mean of the axes)
          "observer_gain_pos", "observer_gain_vel")
@@ -107,7 +109,9 @@ class FlightLog:
             1000.0 * rec.delay_s, 1000.0 * rec.prediction_span_s,
             *frames.nwu_to_ned(np.asarray(rec.x_planner[:3], dtype=float)),
             float(rec.x_planner[6]), float(rec.x_planner[7]),
-            *(rec.model.as_vector().tolist() if rec.model is not None else [math.nan] * 7),
+            *(rec.model.as_vector()[:7].tolist() if rec.model is not None else [math.nan] * 7),
+            *((rec.model.dist_m_s2[0], -rec.model.dist_m_s2[1]) if rec.model is not None
+              else (math.nan, math.nan)),
             rec.tracking_error_m, rec.tracking_margin_m, 1000.0 * rec.echo_delay_s,
             *rec.observer_gain,
         ]

@@ -254,6 +254,7 @@ class ApfPlanner:
         cfg = self.cfg
         th = model.as_vector()
         f = a + th[4:7] * x[3:6]  # specific force: drag compensated
+        f[:2] -= th[7:9]  # and the model's steady disturbance
         f[2] = max(f[2] + cfg.gravity_m_s2, _EPS)  # thrust only pushes up the body z axis
         phi_des = math.asin(min(max(-f[1] / math.sqrt(float(f @ f)), -1.0), 1.0))
         theta_des = math.atan2(f[0], f[2])

@@ -19,7 +19,7 @@ logger = logging.getLogger(__name__)
 
 NX = 8
 NU = 3
-NTHETA = 7  # model parameters: tau_phi, tau_theta, k_phi, k_theta, drag x, y, z
+NTHETA = 9  # model parameters: tau_phi, tau_theta, k_phi, k_theta, drag x, y, z, dist x, y
 
 # Bounds of identified parameters. tau >= 2 Ts keeps forward Euler of the attitude stable
 # (|1 - Ts/tau| < 1) and K, drag >= 0 keep every mode of the model damped, so no estimate
@@ -27,6 +27,9 @@ NTHETA = 7  # model parameters: tau_phi, tau_theta, k_phi, k_theta, drag x, y, z
 TAU_BOUNDS_S = (0.1, 1.5)
 GAIN_BOUNDS = (0.3, 1.5)
 DRAG_BOUNDS_1_S = (0.0, 1.5)
+# A steady horizontal acceleration the vehicle feels besides its thrust and drag (wind, a
+# thrust axis off the reported attitude), m/s^2 per axis: 2 m/s^2 asks for 12 deg of tilt.
+DIST_MAX_M_S2 = 2.0
 
 
 def reach_m(cfg: PlannerConfig, speed_m_s: float, horizon_s: float) -> float:
@@ -47,13 +50,15 @@ def reach_m(cfg: PlannerConfig, speed_m_s: float, horizon_s: float) -> float:
 
 @dataclass(frozen=True)
 class ModelParams:
-    """The identifiable part of eq. 1: attitude time constants and gains, linear drag."""
+    """The identifiable part of eq. 1: attitude time constants and gains, linear drag, and a
+    steady horizontal disturbance acceleration (x, y of the planner's world frame)."""
 
     tau_phi_s: float
     tau_theta_s: float
     k_phi: float
     k_theta: float
     drag_1_s: tuple[float, float, float]
+    dist_m_s2: tuple[float, float] = (0.0, 0.0)
 
     @classmethod
     def from_config(cls, cfg: PlannerConfig) -> ModelParams:
@@ -61,9 +66,10 @@ class ModelParams:
                    tuple(float(d) for d in cfg.drag_1_s))  # type: ignore[arg-type]
 
     def as_vector(self) -> np.ndarray:
-        """[tau_phi, tau_theta, k_phi, k_theta, drag x, y, z] (the planner's parameter order)."""
+        """[tau_phi, tau_theta, k_phi, k_theta, drag x, y, z, dist x, y] (the planner's
+        parameter order)."""
         return np.array([self.tau_phi_s, self.tau_theta_s, self.k_phi, self.k_theta,
-                         *self.drag_1_s], dtype=float)
+                         *self.drag_1_s, *self.dist_m_s2], dtype=float)
 
     def bounded(self) -> ModelParams:
         """The same parameters clipped into the stable box (NaN takes the box's middle)."""
@@ -71,32 +77,45 @@ class ModelParams:
             lo, hi = lo_hi
             return 0.5 * (lo + hi) if not math.isfinite(v) else min(max(v, lo), hi)
 
+        dist = (-DIST_MAX_M_S2, DIST_MAX_M_S2)
         return ModelParams(clip(self.tau_phi_s, TAU_BOUNDS_S), clip(self.tau_theta_s, TAU_BOUNDS_S),
                            clip(self.k_phi, GAIN_BOUNDS), clip(self.k_theta, GAIN_BOUNDS),
-                           tuple(clip(d, DRAG_BOUNDS_1_S) for d in self.drag_1_s))  # type: ignore[arg-type]
+                           tuple(clip(d, DRAG_BOUNDS_1_S) for d in self.drag_1_s),  # type: ignore[arg-type]
+                           tuple(clip(d, dist) for d in self.dist_m_s2))  # type: ignore[arg-type]
 
     def is_bounded(self) -> bool:
         return self.bounded() == self
 
 
-def _xdot_floats(x: list[float], u: list[float], th: list[float], g: float) -> list[float]:
+def xdot_floats(x: list[float], u: list[float], th: list[float], g: float) -> list[float]:
     """Eq. 1 on Python floats (the one copy behind xdot_np and the delay prediction)."""
     vx, vy, vz, phi, theta = x[3], x[4], x[5], x[6], x[7]
     thrust = u[0]
     c_phi = math.cos(phi)
     return [vx, vy, vz,
-            thrust * c_phi * math.sin(theta) - th[4] * vx,
-            -thrust * math.sin(phi) - th[5] * vy,
+            thrust * c_phi * math.sin(theta) - th[4] * vx + th[7],
+            -thrust * math.sin(phi) - th[5] * vy + th[8],
             thrust * c_phi * math.cos(theta) - g - th[6] * vz,
             (th[2] * u[1] - phi) / th[0],
             (th[3] * u[2] - theta) / th[1]]
+
+
+def equilibrium(theta_model, gravity_m_s2: float, *, sqrt=math.sqrt, atan2=math.atan2,
+                asin=math.asin) -> tuple:
+    """Hover against the model's disturbance: (thrust, phi, theta, phi_ref, theta_ref) at
+    rest, T R e3 = g e3 - d. On floats by default; pass casadi's functions for symbols."""
+    dx, dy = theta_model[7], theta_model[8]
+    thrust = sqrt(gravity_m_s2 * gravity_m_s2 + dx * dx + dy * dy)
+    phi = asin(dy / thrust)
+    theta = atan2(-dx, gravity_m_s2)
+    return thrust, phi, theta, phi / theta_model[2], theta / theta_model[3]
 
 
 def xdot_np(x: np.ndarray, u: np.ndarray, *, cfg: PlannerConfig,
             model: ModelParams | None = None) -> np.ndarray:
     """Continuous-time dynamics (numpy twin); ``model`` overrides the config's parameters."""
     th = (model or ModelParams.from_config(cfg)).as_vector().tolist()
-    return np.array(_xdot_floats(np.asarray(x, dtype=float).tolist(),
+    return np.array(xdot_floats(np.asarray(x, dtype=float).tolist(),
                                  np.asarray(u, dtype=float).tolist(), th, cfg.gravity_m_s2))
 
 
@@ -109,8 +128,8 @@ def xdot_ca(x: ca.SX | ca.MX, u: ca.SX | ca.MX, *, cfg: PlannerConfig,
     v = x[3:6]
     phi, theta = x[6], x[7]
     thrust = u[0]
-    ax = thrust * ca.cos(phi) * ca.sin(theta) - th[4] * v[0]
-    ay = -thrust * ca.sin(phi) - th[5] * v[1]
+    ax = thrust * ca.cos(phi) * ca.sin(theta) - th[4] * v[0] + th[7]
+    ay = -thrust * ca.sin(phi) - th[5] * v[1] + th[8]
     az = thrust * ca.cos(phi) * ca.cos(theta) - cfg.gravity_m_s2 - th[6] * v[2]
     dphi = (th[2] * u[1] - phi) / th[0]
     dtheta = (th[3] * u[2] - theta) / th[1]
@@ -177,7 +196,7 @@ def predict_over_delay(x: np.ndarray, pending: list[tuple[float, np.ndarray]],
         h = (b - a) / n
         us = np.asarray(u, dtype=float).tolist()
         for _ in range(n):
-            xs = [xi + h * di for xi, di in zip(xs, _xdot_floats(xs, us, th, g), strict=True)]
+            xs = [xi + h * di for xi, di in zip(xs, xdot_floats(xs, us, th, g), strict=True)]
         t = b
     return np.array(xs)
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from planner.cache import BUILD_LOCK, Bundle, default_cache
 from planner.config import PlannerConfig
-from planner.model import NTHETA, NU, NX, ModelParams, euler_ca
+from planner.model import NTHETA, NU, NX, ModelParams, equilibrium, euler_ca
 
 logger = logging.getLogger(__name__)
 
@@ -168,7 +168,7 @@ class Problem:
     """Symbolic NMPC: cost, constraints and their bounds as functions of runtime parameters.
 
     Parameters (all numeric at solve time): x0[8], u_prev[3], x_ref[8], the model
-    parameters theta[7] (ModelParams.as_vector order, so identified values need no rebuild),
+    parameters theta[9] (ModelParams.as_vector order, so identified values need no rebuild),
     centres c[N, 3M] and clearances r[N, M] for prediction steps j = 1..N, active[M] in {0, 1}.
     ``offsets`` names where each block starts. The symbolic expressions (v, p, cost, g, ...)
     are built on first access; evaluate_function() and bounds_function() come from the
@@ -300,16 +300,31 @@ class Problem:
                 row += 1
         return ca.vertcat(*parts)
 
+    def references(self) -> tuple[ca.SX, ca.SX]:
+        """(x_ref, u_ref) of eq. 2 against the model's disturbance: the hover that holds
+        against it (``planner.model.equilibrium``) replaces eq. 2's level hover [g, 0, 0] in
+        u_ref and adds its tilt to x_ref's attitude, so a steady wind costs no offset. With
+        no disturbance both are eq. 2's."""
+        refs = self.__dict__.get("_refs")
+        if refs is not None:
+            return refs
+        thrust, phi, theta, phi_ref, theta_ref = equilibrium(
+            self.theta, self.cfg.gravity_m_s2, sqrt=ca.sqrt, atan2=ca.atan2, asin=ca.asin)
+        x_ref = self.x_ref + ca.vertcat(ca.DM.zeros(NX - 2), phi, theta)
+        refs = self.__dict__["_refs"] = (x_ref, ca.vertcat(thrust, phi_ref, theta_ref))
+        return refs
+
     def stage_cost(self, x: ca.SX, u: ca.SX, u_prev: ca.SX) -> ca.SX:
         """The paper's eq. 2 stage cost (tracking, input and input-change terms; no slack)."""
         cfg = self.cfg
-        ex, eu, du = x - self.x_ref, u - ca.DM(cfg.u_ref), u - u_prev
+        x_ref, u_ref = self.references()
+        ex, eu, du = x - x_ref, u - u_ref, u - u_prev
         q_x, q_u, q_du = (ca.diag(ca.DM(q)) for q in (cfg.q_x, cfg.q_u, cfg.q_du))
         return ca.bilin(q_x, ex, ex) + ca.bilin(q_u, eu, eu) + ca.bilin(q_du, du, du)
 
     def terminal_cost(self, x: ca.SX) -> ca.SX:
         """The terminal term of eq. 2."""
-        ex = x - self.x_ref
+        ex = x - self.references()[0]
         return ca.bilin(ca.diag(ca.DM(self.cfg.q_x)), ex, ex)
 
     def _cached(self, name: str, build: Callable[[], ca.Function]) -> ca.Function:

@@ -19,6 +19,8 @@ logger = logging.getLogger(__name__)
 
 ATTITUDE_MODELS = ("first_order", "cascaded")
 PRESETS_DIR = "presets"  # packaged vehicle presets, sim_bridge/presets/<name>.toml
+WIND_MAX_M_S = 30.0  # bounds of the disturbance knobs (a typo, not a storm, beyond them)
+TRIM_MAX_RAD = 0.3
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,11 @@ class VehicleParams:
     tau_yaw_s: float = 0.3
     tau_thrust_s: float = 0.0
     drag_per_s: tuple[float, float, float] = (0.1, 0.1, 0.2)
+    # steady wind (NED, m/s): drag acts on the velocity through the air
+    wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # thrust axis against the reported attitude (roll, pitch; rad): an IMU mounted off level
+    # or a centre of mass off the middle. The vehicle drifts at a zero tilt command.
+    thrust_trim_rad: tuple[float, float] = (0.0, 0.0)
     hover_throttle: float = 0.5
     thrust_exponent: float = 2.0
     max_thrust_m_s2: float = 30.0
@@ -74,6 +81,14 @@ class VehicleParams:
             raise ValueError(f"hover_throttle must be in (0, 1), got {self.hover_throttle!r}")
         if len(self.drag_per_s) != 3 or any(d < 0 for d in self.drag_per_s):
             raise ValueError(f"drag_per_s must be 3 values >= 0, got {self.drag_per_s!r}")
+        if len(self.wind_ned_m_s) != 3 or not all(
+                math.isfinite(w) and abs(w) <= WIND_MAX_M_S for w in self.wind_ned_m_s):
+            raise ValueError(f"wind_ned_m_s must be 3 finite values within +-{WIND_MAX_M_S} "
+                             f"m/s, got {self.wind_ned_m_s!r}")
+        if len(self.thrust_trim_rad) != 2 or not all(
+                math.isfinite(a) and abs(a) <= TRIM_MAX_RAD for a in self.thrust_trim_rad):
+            raise ValueError(f"thrust_trim_rad must be 2 finite values within +-{TRIM_MAX_RAD} "
+                             f"rad, got {self.thrust_trim_rad!r}")
         for name in ("tau_thrust_s", "pos_noise_m", "vel_noise_m_s", "att_noise_rad",
                      "command_latency_ms"):
             if getattr(self, name) < 0:
@@ -153,8 +168,9 @@ class VehicleParams:
         unknown = set(flat) - known
         if unknown:
             raise ValueError(f"unknown vehicle parameter(s): {sorted(unknown)}")
-        if "drag_per_s" in flat:
-            flat["drag_per_s"] = tuple(float(v) for v in flat["drag_per_s"])  # type: ignore[union-attr]
+        for name in ("drag_per_s", "wind_ned_m_s", "thrust_trim_rad"):
+            if name in flat:
+                flat[name] = tuple(float(v) for v in flat[name])  # type: ignore[union-attr]
         return cls(**flat)  # type: ignore[arg-type]
 
 
@@ -274,14 +290,17 @@ def step_vehicle(
     yaw = wrap_pi(state.yaw_rad + dt_s * yaw_rate)
 
     # Thrust acceleration along -body z, in NED (scalar math: this is the hot loop).
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
+    trim_r, trim_p = params.thrust_trim_rad
+    roll_t, pitch_t = roll + trim_r, pitch + trim_p  # the thrust axis's tilt
+    ctr, strr = math.cos(roll_t), math.sin(roll_t)
+    ctp, stp = math.cos(pitch_t), math.sin(pitch_t)
     cy, sy = math.cos(yaw), math.sin(yaw)
     dx, dy, dz = params.drag_per_s
+    wx, wy, wz = params.wind_ned_m_s
     vx, vy, vz = state.vel_ned_m_s.tolist()
-    ax = -thrust * (cy * sp * cr + sy * sr) - dx * vx
-    ay = -thrust * (sy * sp * cr - cy * sr) - dy * vy
-    az = -thrust * (cp * cr) - dz * vz + g
+    ax = -thrust * (cy * stp * ctr + sy * strr) - dx * (vx - wx)
+    ay = -thrust * (sy * stp * ctr - cy * strr) - dy * (vy - wy)
+    az = -thrust * (ctp * ctr) - dz * (vz - wz) + g
     vx, vy, vz = vx + dt_s * ax, vy + dt_s * ay, vz + dt_s * az
     px, py, pz = state.pos_ned_m.tolist()
     px, py, pz = px + dt_s * vx, py + dt_s * vy, pz + dt_s * vz
@@ -298,6 +317,8 @@ def step_vehicle(
     vel = np.array((vx, vy, vz))
     acc = np.array((ax, ay, az))
     # Body rates (FRD) from the Euler angle rates.
+    cr, sr = math.cos(roll), math.sin(roll)
+    sp, cp = math.sin(pitch), math.cos(pitch)
     body_rates = np.array((
         roll_rate - yaw_rate * sp,
         pitch_rate * cr + yaw_rate * sr * cp,

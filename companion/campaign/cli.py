@@ -20,7 +20,7 @@ EXIT_INTERRUPTED = 130
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", metavar="SPEC",
                    help="campaign spec TOML, a packaged spec (paper, mismatched, px4like, "
-                        "faulty_link), or 'replay' to re-fly one run of RESULTS")
+                        "faulty_link, windy), or 'replay' to re-fly one run of RESULTS")
     p.add_argument("results", metavar="RESULTS", nargs="?",
                    help="(replay) the results folder of a campaign")
     p.add_argument("--out", metavar="DIR",

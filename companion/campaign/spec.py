@@ -25,6 +25,14 @@ FAMILIES = ("throw", "pedestrian", "bounce", "multiple", "static")
 DETECTIONS = ("at_rest", "in_flight")
 MULTI_KINDS = ("throw", "linear")
 DRAG_AXES = ("drag_x_per_s", "drag_y_per_s", "drag_z_per_s")
+# drawn one component at a time: key -> (VehicleParams tuple field, index)
+VECTOR_KEYS = {
+    **{axis: ("drag_per_s", i) for i, axis in enumerate(DRAG_AXES)},
+    "wind_n_m_s": ("wind_ned_m_s", 0), "wind_e_m_s": ("wind_ned_m_s", 1),
+    "wind_d_m_s": ("wind_ned_m_s", 2),
+    "thrust_trim_roll_rad": ("thrust_trim_rad", 0),
+    "thrust_trim_pitch_rad": ("thrust_trim_rad", 1),
+}
 PRESET_DEFAULT = "default"  # the simulator's packaged vehicle.toml
 HASHED = ("duration_s", "scenario", "vehicle", "link", "tracking", "companion")
 
@@ -239,9 +247,8 @@ def _vehicle(raw: Any) -> VehicleSpec:
         raise SpecError("vehicle", "expected a table")
     presets = (PRESET_DEFAULT, *preset_names())
     preset = parse("vehicle.preset", raw.get("preset", PRESET_DEFAULT), str, options=presets)
-    scalar = {f.name for f in dataclasses.fields(VehicleParams)
-              if f.type in ("float", float) and f.name != "drag_per_s"}
-    known = sorted(scalar | set(DRAG_AXES))
+    scalar = {f.name for f in dataclasses.fields(VehicleParams) if f.type in ("float", float)}
+    known = sorted(scalar | set(VECTOR_KEYS))
     overrides = []
     for key, value in raw.items():
         if key == "preset":
@@ -270,11 +277,14 @@ def vehicle_params(preset: str, values: tuple[tuple[str, float], ...]) -> Any:
 
 
 def vehicle_params_from(base: Any, values: tuple[tuple[str, float], ...]) -> Any:
-    changes = {k: v for k, v in values if k not in DRAG_AXES}
-    drag = list(base.drag_per_s)
-    for i, axis in enumerate(DRAG_AXES):
-        drag[i] = dict(values).get(axis, drag[i])
-    return dataclasses.replace(base, **changes, drag_per_s=tuple(drag))
+    changes: dict[str, Any] = {k: v for k, v in values if k not in VECTOR_KEYS}
+    for key, v in values:
+        if key in VECTOR_KEYS:
+            name, i = VECTOR_KEYS[key]
+            vec = list(changes.get(name, getattr(base, name)))
+            vec[i] = v
+            changes[name] = tuple(vec)
+    return dataclasses.replace(base, **changes)
 
 
 def from_mapping(raw: dict[str, Any]) -> CampaignSpec:
@@ -363,7 +373,8 @@ def _check_timing(spec: CampaignSpec) -> None:
 
 
 def load(path: str | Path) -> tuple[CampaignSpec, str]:
-    """A spec file (or a packaged spec: paper, mismatched, px4like, faulty_link) and its text."""
+    """A spec file (or a packaged spec: paper, mismatched, px4like, faulty_link, windy) and
+    its text."""
     p = Path(path)
     if not p.suffix and not p.exists():
         packaged = resources.files("companion.campaign") / "specs" / f"{path}.toml"

@@ -164,8 +164,9 @@ DIVE = Path(__file__).parent.parent / "data"
 
 @pytest.mark.parametrize("floor", [None, 0.4])
 def test_escaping_throws_never_dives_into_the_floor(floor, tmp_path, shared_planner):
-    """Without a floor the escape of this campaign case is a dive into the ground and a
-    radius violation; with safety.min_altitude_m the vehicle stays above it and clear."""
+    """Without a floor the escape of this campaign case is a dive into the ground (a crash on
+    any real vehicle; whether the ball then passes inside r_obs turns on millimetres); with
+    safety.min_altitude_m the vehicle stays above it and clear."""
     from companion import config as cfgmod
 
     # under the paper's attitude prior, with which the case was drawn (with the companion's
@@ -179,7 +180,6 @@ def test_escaping_throws_never_dives_into_the_floor(floor, tmp_path, shared_plan
     lowest_m = float(-log["pos_d_m"].max())
     if floor is None:
         assert lowest_m < 0.05, "the case no longer dives: it does not test the floor"
-        assert s["radius_violations"] > 0
     else:
         assert lowest_m > floor - 0.1, lowest_m
         assert s["collisions"] == 0 and s["radius_violations"] == 0, s["obstacles"]

@@ -18,7 +18,7 @@ from companion.cli import main
 
 
 def test_packaged_specs_load_and_hash_only_what_defines_a_flight():
-    names = ("paper", "mismatched", "px4like", "faulty_link")
+    names = ("paper", "mismatched", "px4like", "faulty_link", "windy")
     assert set(packaged_specs()) >= set(names)
     specs = {n: load(n)[0] for n in names}
     assert len({s.hash for s in specs.values()}) == len(names)
@@ -38,6 +38,8 @@ def test_packaged_specs_load_and_hash_only_what_defines_a_flight():
      "scenario.throw.time_to_arrival_s"),
     ("[vehicle]\nhover_throttle = { uniform = [0.4, 1.2] }", "vehicle.hover_throttle"),
     ("[vehicle]\nwings = 2", "vehicle.wings"),
+    ("[vehicle]\nwind_n_m_s = { uniform = [-50.0, 5.0] }", "vehicle.wind_n_m_s"),
+    ("[vehicle]\nthrust_trim_pitch_rad = 0.5", "vehicle.thrust_trim_pitch_rad"),
     ("[vehicle]\npreset = \"jumbo\"", "vehicle.preset"),
     ("[link.to_vehicle]\nloss = 0.95", "link.to_vehicle.loss"),
     ("[tracking]\nfirst_detection = \"never\"", "tracking.first_detection"),
@@ -169,3 +171,16 @@ def test_results_rows_are_whole_files_keyed_by_variant_and_seed(tmp_path):
     with pytest.raises(ResultsError, match="spec changed"):
         res.prepare(text, "0" * 16, resume=True)
     res.prepare(text, spec.hash, resume=True)
+
+
+def test_a_vector_is_drawn_one_component_at_a_time():
+    """windy's wind and trim components land in the simulator's vectors, the rest of each
+    vector kept."""
+    from companion.campaign.draw import draw_run
+
+    spec, _ = load("windy")
+    d = draw_run(spec, 5)
+    wind, trim = d.vehicle["wind_ned_m_s"], d.vehicle["thrust_trim_rad"]
+    assert len(wind) == 3 and wind[2] == 0.0 and 0.0 < math.hypot(*wind[:2]) <= 5.0 * 2**0.5
+    assert len(trim) == 2 and all(0.0 < abs(a) <= 0.035 for a in trim)
+    assert len({tuple(draw_run(spec, s).vehicle["wind_ned_m_s"]) for s in range(1, 6)}) == 5

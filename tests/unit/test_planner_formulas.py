@@ -6,7 +6,7 @@ import pytest
 
 from planner import PlannerConfig
 from planner.backends.base import shift_duals
-from planner.model import NTHETA, NU, NX, ModelParams
+from planner.model import NTHETA, NU, NX, ModelParams, xdot_np
 from planner.problem import DIST_EPS_M2, Problem, all_finite, sphere_distance
 
 CFG = PlannerConfig(horizon_steps=6, max_obstacles=2)
@@ -84,15 +84,38 @@ def test_dual_shift_moves_one_stage_and_repeats_the_last():
 
 def test_the_eq2_cost_is_the_papers_quadratic_form(problem):
     """Problem's stage and terminal cost (every back-end builds on them) against eq. 2
-    written out: (x - x_ref)'Qx(x - x_ref) + (u - u_ref)'Qu(u - u_ref) + du'Qdu du."""
+    written out: (x - x_ref)'Qx(x - x_ref) + (u - u_ref)'Qu(u - u_ref) + du'Qdu du, for a
+    model without a disturbance (any attitude gains and drag)."""
     x, u, up = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("up", NU)
-    f = ca.Function("c", [x, u, up, problem.x_ref],
+    f = ca.Function("c", [x, u, up, problem.x_ref, problem.theta],
                     [problem.stage_cost(x, u, up), problem.terminal_cost(x)])
     qx, qu, qdu = (np.diag(q) for q in (CFG.q_x, CFG.q_u, CFG.q_du))
     for _ in range(10):
         xv, xr = RNG.normal(size=NX), RNG.normal(size=NX)
         uv, upv = RNG.normal(size=NU) + CFG.u_ref, RNG.normal(size=NU) + CFG.u_ref
-        stage, term = (float(v) for v in f(xv, uv, upv, xr))
+        model = ModelParams(*RNG.uniform(0.2, 1.2, 4), tuple(RNG.uniform(0.0, 1.0, 3)))
+        stage, term = (float(v) for v in f(xv, uv, upv, xr, model.as_vector()))
         ex, eu, du = xv - xr, uv - np.asarray(CFG.u_ref), uv - upv
         assert stage == pytest.approx(ex @ qx @ ex + eu @ qu @ eu + du @ qdu @ du, rel=1e-12)
         assert term == pytest.approx(ex @ qx @ ex, rel=1e-12)
+
+
+def test_the_cost_references_the_hover_that_holds_against_the_disturbance(problem):
+    """With a disturbance the cost's references are the model's rest: at x_ref's position
+    with the referenced tilt and input, eq. 1 (disturbance included) neither accelerates
+    nor turns, so a hold in a steady wind costs no offset."""
+    refs = ca.Function("refs", [problem.x_ref, problem.theta], list(problem.references()))
+    for _ in range(10):
+        dist = tuple(RNG.choice([-1.0, 1.0], 2) * RNG.uniform(0.5, 2.0, 2))
+        model = ModelParams(*RNG.uniform(0.2, 1.2, 4), tuple(RNG.uniform(0.0, 1.0, 3)), dist)
+        xr = np.concatenate([RNG.normal(size=3), np.zeros(5)])
+        x_ref, u_ref = (np.asarray(v, dtype=float).ravel()
+                        for v in refs(xr, model.as_vector()))
+        np.testing.assert_allclose(x_ref[:6], xr[:6])
+        assert np.hypot(x_ref[6], x_ref[7]) > 0.05  # tilted into the wind
+        np.testing.assert_allclose(xdot_np(x_ref, u_ref, cfg=CFG, model=model), 0.0, atol=1e-12)
+    still = ModelParams(0.5, 0.5, 1.0, 1.0, (0.1, 0.1, 0.2))
+    x_ref, u_ref = (np.asarray(v, dtype=float).ravel() for v in refs(np.zeros(NX),
+                                                                     still.as_vector()))
+    np.testing.assert_allclose(u_ref, CFG.u_ref, atol=1e-15)  # eq. 2's level hover
+    np.testing.assert_allclose(x_ref, 0.0, atol=1e-15)

@@ -297,3 +297,33 @@ def test_an_unstable_discretisation_is_refused():
     # ... and with a fast enough physics loop.
     VehicleParams(attitude_model="cascaded", rate_p_per_s=5000.0, tau_torque_s=0.01,
                   physics_rate_hz=2000.0)
+
+
+def test_a_steady_wind_carries_the_vehicle_at_its_speed():
+    """Drag acts on the velocity through the air: a level hover drifts until it moves with
+    the wind, at first accelerating by drag * wind."""
+    params = VehicleParams(wind_ned_m_s=(3.0, -2.0, 0.0))
+    s = run(hover_state(z=-100.0), AttitudeCommand(0.0, 0.0, 0.0, P.gravity_m_s2), 0.1, params)
+    np.testing.assert_allclose(s.vel_ned_m_s[:2] / 0.1, [0.3, -0.2], rtol=0.02)
+    s = run(s, AttitudeCommand(0.0, 0.0, 0.0, P.gravity_m_s2), 60.0, params)
+    np.testing.assert_allclose(s.vel_ned_m_s, [3.0, -2.0, 0.0], atol=0.01)
+
+
+def test_a_thrust_trim_pushes_the_vehicle_while_it_reports_level():
+    """An IMU off level: at a level command the attitude reads level, the thrust is tilted
+    (roll right pushes east, pitch up pushes south, as a commanded tilt would)."""
+    params = VehicleParams(thrust_trim_rad=(0.05, 0.03), drag_per_s=(0.0, 0.0, 0.0))
+    s = run(hover_state(z=-100.0), AttitudeCommand(0.0, 0.0, 0.0, P.gravity_m_s2), 1.0, params)
+    assert s.roll_rad == 0.0 and s.pitch_rad == 0.0
+    acc = s.vel_ned_m_s / 1.0
+    assert acc[1] == pytest.approx(P.gravity_m_s2 * math.sin(0.05), rel=0.02)
+    assert acc[0] == pytest.approx(-P.gravity_m_s2 * math.sin(0.03) * math.cos(0.05), rel=0.02)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("wind_ned_m_s", (1.0, float("nan"), 0.0)), ("wind_ned_m_s", (50.0, 0.0, 0.0)),
+    ("wind_ned_m_s", (1.0, 0.0)), ("thrust_trim_rad", (0.5, 0.0)),
+    ("thrust_trim_rad", (0.0, 0.0, 0.0))])
+def test_disturbance_params_are_validated(field, value):
+    with pytest.raises(ValueError, match=field):
+        VehicleParams(**{field: value})
