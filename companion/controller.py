@@ -248,16 +248,18 @@ class Controller:
         return x_ref
 
     def _integrate(self, pos_nwu_m: np.ndarray, dt_s: float, obstacle_near: bool) -> None:
-        """Bounded integral action on the position error (offset-free hold), only without
-        the disturbance estimate: two integrators of one offset wind each other up (a hold
-        in the wind overshot by 6-8 cm with both, docs/vehicle.md)."""
+        """Bounded integral action on the position error (offset-free hold); horizontally
+        only without the disturbance estimate: two integrators of one offset wind each
+        other up (a hold in the wind overshot by 6-8 cm with both, docs/vehicle.md)."""
         sf = self.cfg.safety
-        if sf.position_integrator_gain <= 0.0 or obstacle_near or self.cfg.disturbance.enabled \
+        if sf.position_integrator_gain <= 0.0 or obstacle_near \
                 or not 0.0 < dt_s < INTEGRATOR_MAX_DT_S:
             return
         err = self.target_nwu_m - pos_nwu_m
         if np.linalg.norm(err) > INTEGRATOR_WINDOW_M:
             return
+        if self.cfg.disturbance.enabled:
+            err[:2] = 0.0
         lim = sf.position_integrator_limit_m
         self._integ_nwu_m = np.clip(self._integ_nwu_m + sf.position_integrator_gain * err * dt_s,
                                     -lim, lim)

@@ -71,6 +71,32 @@ def test_hover_estimator_converges_to_the_true_hover_throttle():
     assert est.hover_throttle == pytest.approx(true_h, abs=0.02)
 
 
+def test_hover_estimator_is_unbiased_in_a_noisy_closed_loop():
+    """A vertical controller on a velocity measured with 5 cm/s of noise at 20 Hz (its
+    thrust then follows the noise the estimate reads its acceleration from): the estimate's
+    mean stays on the true hover throttle and the height on its reference. Reading the
+    acceleration between two states, the estimate settled 0.8 % high and the vehicle 8 cm
+    high, as on the PX4-like preset."""
+    g, true_h, dt = 9.81, 0.49, 0.05
+    est = HoverThrottleEstimator(true_h, time_constant_s=1.5, gravity_m_s2=g, drag_z_per_s=0.2,
+                                 minimum=0.15, maximum=0.9)
+    rng = np.random.default_rng(4)
+    vz = z = 0.0
+    thrust = g
+    trace = []
+    for k in range(6000):
+        meas = vz + rng.normal(0.0, 0.05)
+        est.update(dt * (k + 1), meas, 1.0, thrust)  # the thrust in force since the last
+        thrust = g - 2.0 * meas - 2.0 * z
+        produced = g * (ThrustMap(est.hover_throttle, g).throttle(thrust) / true_h) ** 2
+        vz += dt * (produced - g - 0.2 * vz)
+        z += dt * vz
+        trace.append((est.hover_throttle, z))
+    h, height = np.mean(trace[500:], axis=0)
+    assert h == pytest.approx(true_h, rel=0.002), h
+    assert abs(height) < 0.01, height
+
+
 def test_hover_estimator_learns_from_the_autopilots_own_hover_throttle():
     est = HoverThrottleEstimator(0.5, time_constant_s=1.0, gravity_m_s2=9.81, drag_z_per_s=0.2,
                                  minimum=0.15, maximum=0.9)
