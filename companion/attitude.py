@@ -11,7 +11,6 @@ All angles here are in the planner's NWU convention (ZYX Euler, z up).
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,7 +85,6 @@ MIN_THRUST_M_S2 = 1.0  # a commanded thrust below this says nothing about hover
 SAMPLE_DT_S = (1e-3, 0.5)  # the time between two samples, exclusive bounds
 AUTOPILOT_THROTTLE_TAU_S = 0.3  # low-pass of the autopilot's own throttle
 THRUST_RATIO_BOUNDS = (0.5, 2.0)  # produced / commanded thrust, clamped
-RATIO_BASELINE_S = 0.5  # the velocity change the hover estimate reads its acceleration from
 
 
 class HoverThrottleEstimator:
@@ -109,8 +107,6 @@ class HoverThrottleEstimator:
         self._az = drag_z_per_s
         self._min, self._max = minimum, maximum
         self._prev: tuple[float, float] | None = None  # (time_s, vz)
-        # (time_s, vz, thrust in force since the sample before, tilt cos) over the baseline
-        self._hist: deque[tuple[float, float, float, float]] = deque()
 
     def observe_autopilot(self, time_s: float, throttle: float, vz_m_s: float,
                           tilt_cos: float) -> float:
@@ -144,39 +140,22 @@ class HoverThrottleEstimator:
 
     def update(self, time_s: float, vz_m_s: float, tilt_cos: float,
                commanded_thrust_m_s2: float | None) -> float:
-        """Feed one vehicle state and the thrust in force since the previous one.
-
-        The acceleration is the velocity's change over the last ``RATIO_BASELINE_S`` (not
-        between two states, whose difference scatters by 15 % of g at 5 cm/s of velocity
-        noise and 20 Hz), against the mean thrust commanded over the same span.
-        """
+        """Feed one vehicle state and the thrust in force since the previous one."""
         prev, self._prev = self._prev, (time_s, vz_m_s)
-        hist = self._hist
         if prev is None or commanded_thrust_m_s2 is None \
                 or commanded_thrust_m_s2 < MIN_THRUST_M_S2:
-            hist.clear()
             return self.hover_throttle
         dt = time_s - prev[0]
         if not SAMPLE_DT_S[0] < dt < SAMPLE_DT_S[1] or tilt_cos < FLYING_TILT_COS_MIN:
-            hist.clear()
             return self.hover_throttle
-        if not hist:
-            hist.append((prev[0], prev[1], commanded_thrust_m_s2, tilt_cos))
-        hist.append((time_s, vz_m_s, commanded_thrust_m_s2, tilt_cos))
-        while len(hist) > 2 and time_s - hist[1][0] >= RATIO_BASELINE_S:
-            hist.popleft()
-        t0, vz0 = hist[0][0], hist[0][1]
-        span = time_s - t0
-        if span < 0.5 * RATIO_BASELINE_S:
-            return self.hover_throttle
-        n = len(hist) - 1  # the samples after the first: each carries the thrust since the last
-        commanded = sum(h[2] for h in list(hist)[1:]) / n
-        tilt = sum(h[3] for h in list(hist)[1:]) / n
-        vz_mean = sum(h[1] for h in hist) / len(hist)
-        produced = ((vz_m_s - vz0) / span + self._g + self._az * vz_mean) / tilt
-        ratio = min(THRUST_RATIO_BOUNDS[1], max(THRUST_RATIO_BOUNDS[0], produced / commanded))
+        accel_z = (vz_m_s - prev[1]) / dt
+        produced = (accel_z + self._g + self._az * vz_m_s) / tilt_cos
+        ratio = min(THRUST_RATIO_BOUNDS[1], max(THRUST_RATIO_BOUNDS[0],
+                                                produced / commanded_thrust_m_s2))
         # produced / commanded = (h_est / h_true)^p, so h_true = h_est / ratio^(1/p), taken to
-        # first order in (ratio - 1): a step linear in the ratio averages its noise out
+        # first order in (ratio - 1): the step is linear in the noisy ratio, so its noise
+        # averages out; the power's curvature, with the thrust following the same noise
+        # through the controller, settled 0.8 % high (a 7-12 cm high hold on px4_sih)
         target = self.hover_throttle * (1.0 - (ratio - 1.0) / self._exponent)
         alpha = dt / (self._tau + dt)
         return self._move(alpha * (target - self.hover_throttle), dt)

@@ -52,7 +52,8 @@ def test_a_hold_in_the_wind_has_no_offset_and_the_log_shows_the_disturbance(
         late = log["time_s"] > log["time_s"][-1] - 6.0
         ring[name] = max(ringing_std_rad(log["time_s"][late], log[f"cmd_{a}_rad"][late]).std_rad
                          for a in ("roll", "pitch"))
-        dist[name] = np.array([log["dist_n_m_s2"][-1], log["dist_e_m_s2"][-1]])
+        last = log["time_s"] > log["time_s"][-1] - 3.0  # the steady estimate, not one sample
+        dist[name] = np.array([log["dist_n_m_s2"][last].mean(), log["dist_e_m_s2"][last].mean()])
         truth = np.genfromtxt(out / "truth.csv", delimiter=",", names=True)
         tail = truth["t_s"] > truth["t_s"][-1] - 6.0
         # against the hold point asked for (0, 0), not the integrator's shifted reference

@@ -74,9 +74,9 @@ def test_hover_estimator_converges_to_the_true_hover_throttle():
 def test_hover_estimator_is_unbiased_in_a_noisy_closed_loop():
     """A vertical controller on a velocity measured with 5 cm/s of noise at 20 Hz (its
     thrust then follows the noise the estimate reads its acceleration from): the estimate's
-    mean stays on the true hover throttle and the height on its reference. Reading the
-    acceleration between two states, the estimate settled 0.8 % high and the vehicle 8 cm
-    high, as on the PX4-like preset."""
+    mean stays on the true hover throttle and the height on its reference. With a step
+    that was a power of the thrust ratio, the estimate settled 0.8 % high and the vehicle
+    8 cm high, as on the PX4-like preset."""
     g, true_h, dt = 9.81, 0.49, 0.05
     est = HoverThrottleEstimator(true_h, time_constant_s=1.5, gravity_m_s2=g, drag_z_per_s=0.2,
                                  minimum=0.15, maximum=0.9)
