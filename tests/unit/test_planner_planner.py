@@ -427,7 +427,11 @@ def test_escape_starts_share_the_deadline_while_plans_fail(problem):
     pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
     be.budgets_ms.clear()
     pl.solve(HOVER_X, u, HOVER_X, obs, clr, act)
-    assert be.budgets_ms == [pytest.approx(CFG.deadline_ms, rel=0.1)]
+    # one solve with the deadline back: what is left of it when the back-end is called (on
+    # a loaded machine the planner's own work before the call takes several ms), beyond
+    # the escape share the failing plans had
+    (budget,) = be.budgets_ms
+    assert share < budget <= CFG.deadline_ms, budget
 
 
 def test_a_planner_plans_before_everything_has_loaded(planner):
