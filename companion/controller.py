@@ -226,8 +226,13 @@ class Controller:
     def model(self) -> ModelParams:
         """The model the planner uses now (the config's until identification says more),
         with the disturbance estimated so far."""
-        m = self.identifier.estimate().model if self.identifier is not None \
+        return self._with_disturbance(self._identified_model())
+
+    def _identified_model(self) -> ModelParams:
+        return self.identifier.estimate().model if self.identifier is not None \
             else self._prior_model
+
+    def _with_disturbance(self, m: ModelParams) -> ModelParams:
         d = self._disturbance.estimate_m_s2
         return dataclasses.replace(m, dist_m_s2=(float(d[0]), float(d[1])))
 
@@ -365,13 +370,14 @@ class Controller:
         phi_w, theta_w = world_tilt_from_attitude(state.roll_rad, state.pitch_rad, state.yaw_rad)
         x_meas = np.concatenate([pos_meas, vel, [phi_w, theta_w]])
         delay = self.delay_s()
+        identified = self._identified_model()
         if in_control and not state.landed:
             acting = self._history.pending(state_time_s, delay)
             self._disturbance.update(state_time_s, x_meas, float(acting[0][1][0]) if acting
-                                     else float(self.u_prev[0]), self.model(), near=self._near)
+                                     else float(self.u_prev[0]), identified, near=self._near)
         else:
             self._disturbance.reset()
-        model = self.model()
+        model = self._with_disturbance(identified)
         echo = self.echo_delay_s()
         span = time_s - state_time_s + delay
         if _finite(x_meas):

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.validation import check_ranges
 from perception.noise import GAUSS_MEDIAN_SQ, quadratic_weights
 from planner import PlannerConfig
 from planner.identify import DELAY_BOUNDS_S
@@ -87,12 +88,8 @@ class MarginConfig:
         if not isinstance(self.lead_steps, int) or not 1 <= self.lead_steps <= 40:
             raise ValueError(f"margins.lead_steps: must be an integer in [1, 40], "
                              f"got {self.lead_steps!r}")
-        for name, lo, hi in (("window_s", 0.2, 60.0), ("k", 0.0, 10.0), ("max_m", 0.0, 1.0),
-                             ("floor_m", 0.0, 0.5)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                    or not lo <= v <= hi:
-                raise ValueError(f"margins.{name}: must be a number in [{lo}, {hi}], got {v!r}")
+        check_ranges("margins", self, (("window_s", 0.2, 60.0), ("k", 0.0, 10.0),
+                                       ("max_m", 0.0, 1.0), ("floor_m", 0.0, 0.5)))
 
 
 @dataclass(frozen=True)
@@ -144,14 +141,9 @@ class EstimatorConfig:
                 or not 10 <= self.noise_window <= 10000:
             raise ValueError(f"estimator.noise_window: must be an integer in [10, 10000], "
                              f"got {self.noise_window!r}")
-        for name, lo, hi in (("reference_pos_noise_m", 1e-4, 1.0),
-                             ("reference_vel_noise_m_s", 1e-4, 10.0),
-                             ("min_gain_scale", 0.01, 1.0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                    or not lo <= v <= hi:
-                raise ValueError(f"estimator.{name}: must be a number in [{lo}, {hi}], "
-                                 f"got {v!r}")
+        check_ranges("estimator", self, (("reference_pos_noise_m", 1e-4, 1.0),
+                                         ("reference_vel_noise_m_s", 1e-4, 10.0),
+                                         ("min_gain_scale", 0.01, 1.0)))
 
 
 NOISE_MIN_RESIDUALS = 10  # residuals before a measured noise changes any gain

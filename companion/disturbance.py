@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.validation import check_ranges
 from planner.config import PlannerConfig
 from planner.model import DIST_MAX_M_S2, ModelParams, xdot_floats
 
@@ -45,14 +46,9 @@ class DisturbanceConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
             raise ValueError(f"disturbance.enabled: must be true or false, got {self.enabled!r}")
-        for name, lo, hi in (("time_constant_s", 0.1, 60.0), ("max_m_s2", 0.0, DIST_MAX_M_S2),
-                             ("max_tilt_rad", 0.01, 1.0), ("max_thrust_dev", 0.01, 1.0),
-                             ("max_gap_s", 0.01, 1.0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                    or not lo <= v <= hi:
-                raise ValueError(f"disturbance.{name}: must be a number in [{lo}, {hi}], "
-                                 f"got {v!r}")
+        check_ranges("disturbance", self, (
+            ("time_constant_s", 0.1, 60.0), ("max_m_s2", 0.0, DIST_MAX_M_S2),
+            ("max_tilt_rad", 0.01, 1.0), ("max_thrust_dev", 0.01, 1.0), ("max_gap_s", 0.01, 1.0)))
 
 
 class DisturbanceEstimator:
@@ -63,7 +59,6 @@ class DisturbanceEstimator:
         self.pcfg = pcfg
         self.estimate_m_s2 = np.zeros(2)
         self._prev: tuple[float, list[float]] | None = None
-        self.updates = 0
 
     def reset(self) -> None:
         self._prev = None
@@ -99,5 +94,4 @@ class DisturbanceEstimator:
         alpha = min(1.0, dt / cfg.time_constant_s)
         est = self.estimate_m_s2 + alpha * (resid - self.estimate_m_s2)
         self.estimate_m_s2 = np.clip(est, -cfg.max_m_s2, cfg.max_m_s2)
-        self.updates += 1
         return self.estimate_m_s2

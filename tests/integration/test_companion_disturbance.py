@@ -7,15 +7,9 @@ from pathlib import Path
 import numpy as np
 
 from companion import config as cfgmod
-from companion import flightlog
 from companion.config import CompanionConfig
-from companion.demo import fly, load_scenario
-from companion.metrics import ringing_std_rad
-from companion.safety import FlightState
+from tests.integration.hold_flights import PRESET, fly_hold, late_hold_rms_m, late_ringing_rad
 
-ROOT = Path(__file__).resolve().parents[2]
-HOVER_LONG = ROOT / "tests" / "data" / "hover_long.toml"
-PRESET = ROOT / "sim_bridge" / "presets" / "px4_sih.toml"
 WIND_NED_M_S = (3.0, -2.0, 0.0)
 TRIM_RAD = (0.03, -0.02)  # roll, pitch of the thrust axis against the reported attitude
 
@@ -43,22 +37,12 @@ def test_a_hold_in_the_wind_has_no_offset_and_the_log_shows_the_disturbance(
     hold, ring, dist = {}, {}, {}
     for name, enabled in (("off", False), ("on", True)):
         cfg = cfgmod.replace(CompanionConfig(), disturbance={"enabled": enabled})
-        out = tmp_path / name
-        out.mkdir()
-        s = fly(load_scenario(str(HOVER_LONG)), cfg, out_dir=out, planner=shared_planner,
-                seed=1, sim_args=("--vehicle", str(vehicle), "--log", str(out / "truth.csv")))
-        log = flightlog.load(s["log"])
-        log = log[log["safety_state"] == int(FlightState.OFFBOARD)]
-        late = log["time_s"] > log["time_s"][-1] - 6.0
-        ring[name] = max(ringing_std_rad(log["time_s"][late], log[f"cmd_{a}_rad"][late]).std_rad
-                         for a in ("roll", "pitch"))
+        log, truth = fly_hold(tmp_path / name, cfg, vehicle, shared_planner)
+        ring[name] = late_ringing_rad(log)
         last = log["time_s"] > log["time_s"][-1] - 3.0  # the steady estimate, not one sample
         dist[name] = np.array([log["dist_n_m_s2"][last].mean(), log["dist_e_m_s2"][last].mean()])
-        truth = np.genfromtxt(out / "truth.csv", delimiter=",", names=True)
-        tail = truth["t_s"] > truth["t_s"][-1] - 6.0
-        # against the hold point asked for (0, 0), not the integrator's shifted reference
-        err = np.hypot(truth["x_ned_m"][tail], truth["y_ned_m"][tail])
-        hold[name] = float(np.sqrt(np.mean(err * err)))
+        # against the hold point asked for, not the integrator's shifted reference
+        hold[name] = late_hold_rms_m(truth, (0.0, 0.0))
     assert hold["off"] > 0.08, hold  # windy enough to matter (the integrator alone lags)
     assert hold["on"] < min(0.04, 0.4 * hold["off"]), hold
     np.testing.assert_allclose(dist["on"], acc, atol=0.05)
