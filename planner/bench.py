@@ -18,6 +18,11 @@ the first solves counts linearisations of the real-time iteration.
 directory, then warm (a second process on the same directory), wall and CPU time (the
 CPU time is what a loaded machine changes least): "build_s" until the planner can plan
 (its first slot variants), "ready_s" until everything has loaded (Planner.wait_ready).
+"paced" (the default back-end): the same runs with each solve a period (Ts) after the
+last, the rest of it asleep, as the loop flies on the wall clock. After the sleep the
+solve's code and data are out of the caches: on the development machine the paced
+median is 2.5-3.5x the back-to-back one, which is why the loop's solve times on the wall
+clock are higher than this bench's.
 "load" is os.getloadavg() before and after the run.
 "targets" checks the default back-end against the issue's targets.
 """
@@ -49,6 +54,7 @@ STEPS = 60
 PLANT_DT_S = 0.005
 HOLD_M = (0.0, 0.0, 1.0)
 OBSTACLE_COUNTS = (1, 2, 4, 8)
+PACED_REPEATS = 2  # paced runs per obstacle count (3 s of wall time each)
 
 # (initial position m, initial velocity m/s, ballistic?) in NWU, z up.
 OBSTACLES = (
@@ -98,8 +104,10 @@ def obstacle_positions(t_s: np.ndarray, count: int, gravity_m_s2: float) -> np.n
     return out
 
 
-def closed_loop(planner: Planner, count: int) -> dict:
-    """One 60-step run; per-solve timings and the closed-loop safety numbers."""
+def closed_loop(planner: Planner, count: int, period_s: float = 0.0) -> dict:
+    """One 60-step run; per-solve timings and the closed-loop safety numbers. With
+    ``period_s`` each solve starts a period after the last one (the loop sleeps the rest,
+    as on the wall clock); 0: back to back."""
     cfg = planner.cfg
     n, m = cfg.horizon_steps, cfg.max_obstacles
     x = np.array([*HOLD_M, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -118,9 +126,13 @@ def closed_loop(planner: Planner, count: int) -> dict:
     solve_ms, iters, viol, rate, statuses = [], [], [], [], []
     min_dist = np.inf
     sub = round(cfg.ts_s / PLANT_DT_S)
+    due = time.perf_counter()
     for k in range(STEPS):
         t_k = k * cfg.ts_s
         obs[:count] = obstacle_positions(t_k + j * cfg.ts_s, count, cfg.gravity_m_s2)
+        if period_s > 0.0:
+            time.sleep(max(0.0, due - time.perf_counter()))
+            due = time.perf_counter() + period_s
         plan = planner.solve(x, u_prev, x_ref, obs, clearance, active)
         solve_ms.append(plan.solve_ms)
         if k == 0:
@@ -182,7 +194,8 @@ def build_times() -> dict:
     return out
 
 
-def run(backends: list[str], counts: tuple[int, ...], repeats: int, build: bool = True) -> dict:
+def run(backends: list[str], counts: tuple[int, ...], repeats: int, build: bool = True,
+        paced: bool = True) -> dict:
     base = PlannerConfig()
     out: dict = {"default_backend": DEFAULT_BACKEND, "repeats": repeats, "steps": STEPS,
                  "r_obs_m": R_OBS_M, "deadline_ms": base.deadline_ms,
@@ -201,6 +214,10 @@ def run(backends: list[str], counts: tuple[int, ...], repeats: int, build: bool 
         for count in counts:
             runs = [closed_loop(planner, count) for _ in range(repeats)]
             res[str(count)] = summarise(runs, base.deadline_ms)
+            if paced and name == DEFAULT_BACKEND:
+                ms = np.concatenate([closed_loop(planner, count, base.ts_s)["solve_ms"]
+                                     for _ in range(PACED_REPEATS)])
+                res[str(count)]["paced"] = _distribution(ms)
         out["backends"][name] = res
     out["load"]["after"] = [round(v, 2) for v in os.getloadavg()]
     default = out["backends"].get(DEFAULT_BACKEND)
@@ -233,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=10, help="closed-loop runs per case")
     ap.add_argument("--quick", action="store_true", help="2 repeats, 1 and 4 obstacles")
     ap.add_argument("--no-build", action="store_true", help="skip the cold/warm build timing")
+    ap.add_argument("--no-paced", action="store_true",
+                    help="skip the paced runs (a solve each period, asleep between)")
     ap.add_argument("--backends", default=",".join(available_backends()),
                     help="comma-separated back-ends (default: every installed one)")
     args = ap.parse_args(argv)
@@ -245,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--repeats must be >= 1")
     counts = (1, 4) if args.quick else OBSTACLE_COUNTS
     repeats = 2 if args.quick else args.repeats
-    result = run(names, counts, repeats, build=not args.no_build)
+    result = run(names, counts, repeats, build=not args.no_build, paced=not args.no_paced)
     sys.stdout.write(json.dumps(result, indent=None if args.json else 2) + "\n")
     return 0
 

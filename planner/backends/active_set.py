@@ -1,16 +1,17 @@
-"""Fast paths of the real-time iteration: the QP solved as one sparse LDL solve of a KKT
-system, exact when the guessed active set is the QP's.
+"""Fast path of the real-time iteration on a guessed active set: the QP solved as one
+sparse LDL solve of a KKT system, exact when the guess is the QP's active set (the empty
+active set has its own path: backends/riccati.py).
 
-Both eliminate the fixed variables (z_0, and the slacks at zero) and the copies u_{k-1} in
-z_k with their dynamics rows (constant +-1 coefficients, so the elimination is exact):
+It eliminates the fixed variables (z_0, and the slacks at zero) and the copies u_{k-1}
+in z_k with their dynamics rows (constant +-1 coefficients, so the elimination is exact):
 the KKT system has 8 of 11 states per stage.
 
-equality_qp: every inequality dropped (the active set is empty). active_set_qp: the rows
-and input bounds of a guessed active set held as equalities (the others dropped), with
-the multipliers' signs and the slacks' bound multipliers checked, so that a solution
-that passes is the convex QP's solution (KKT conditions hold). The guess comes from the
-last QP's multipliers (HPIPM or this path), shifted by one stage between solves. Neither
-can find a solution whose slack is positive: such a QP goes to HPIPM.
+active_set_qp: the rows and input bounds of a guessed active set held as equalities (the
+others dropped), with the multipliers' signs and the slacks' bound multipliers checked,
+so that a solution that passes is the convex QP's solution (KKT conditions hold). The
+guess comes from the last QP's multipliers (HPIPM or this path), shifted by one stage
+between solves. It cannot find a solution whose slack is positive: such a QP goes to
+HPIPM.
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ from planner.problem import NZ, Layout, Problem
 
 logger = logging.getLogger(__name__)
 
-KKT_REG = 1e-9  # primal-dual regularisation of the KKT matrix (empty active set)
 # With active rows the multipliers reach the slack weight (1e4): the regularisation's
 # error reg * lam in the rows must stay below the fast path's tolerances.
 KKT_REG_ACTIVE = 1e-13
@@ -134,27 +134,6 @@ def _solution(q: _Reduced, sol: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
                               q.lbx - dv, dv - q.ubx))
     res = ca.mmax(ca.fabs(av[q.dyn] - q.lba[q.dyn]))
     return dv, viol, res
-
-
-def equality_qp(problem: Problem, jac: ca.SX, hess: ca.DM
-                ) -> tuple[ca.Function, ca.Function]:
-    """Empty active set: the QP with every inequality dropped and the slacks at zero.
-
-    When its solution satisfies every bound and row of the full QP it is the full QP's
-    solution (zero multipliers on the inactive rows, and the slack bound holds with a
-    positive multiplier because the slack's cost gradient is positive).
-    Returns assemble (a_nz, g, lba, lbx) -> (kkt, rhs), to be fused with the linearisation,
-    and check (solution, a_nz, lba, uba, lbx, ubx) -> (dv, max inequality violation,
-    dynamics residual).
-    """
-    q = _reduce(problem, jac, hess)
-    cons = ca.mtimes(q.a[q.dyn_kept, :], q.dv) - q.lba[q.dyn_kept]
-    kkt, rhs = _kkt(q, cons, None, KKT_REG)
-    assemble = ca.Function("eq_kkt", [q.a_nz, q.g, q.lba, q.lbx], [kkt, rhs])
-    sol = ca.SX.sym("sol", kkt.shape[0])
-    check = ca.Function("eq_check", [sol, q.a_nz, q.lba, q.uba, q.lbx, q.ubx],
-                        list(_solution(q, sol)))
-    return assemble, check
 
 
 ACTIVE_NAMES_IN = ("a", "g", "lba", "uba", "lbx", "ubx", "lo_rows", "hi_rows", "lo_u", "hi_u")

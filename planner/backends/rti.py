@@ -12,11 +12,13 @@ rti_violation_tol_m. Plan.iterations counts HPIPM iterations (1 for the fast pat
 
 The QP is built for several slot counts (1, 2, 4, ... max_obstacles): active obstacles
 are packed into the smallest variant that holds them, so inactive slots cost nothing.
-Fast paths (backends/active_set.py): each iteration first solves the QP as one sparse
-LDL solve of a KKT system, with the inequalities dropped or, after a QP whose active set
-is known (HPIPM's multipliers, or the last fast solve, shifted one stage between solves),
-with that active set held as equalities; a solution that meets the KKT conditions is the
-QP's and HPIPM is skipped. After a few misses the fast path rests for a while.
+Fast paths: each iteration first solves the QP with the inequalities dropped (a Riccati
+recursion over the stages, backends/riccati.py: one compiled Function for every variant,
+its input gathered by the linearisation) or, after a QP whose active set is known
+(HPIPM's multipliers, or the last fast solve, shifted one stage between solves), with
+that active set held as equalities (one sparse LDL solve of a KKT system,
+backends/active_set.py); a solution that meets the KKT conditions is the QP's and HPIPM
+is skipped. After a few misses the fast path rests for a while.
 Variants past the first EAGER_VARIANTS that the disk cache holds are loaded by complete()
 (the planner calls it from a thread after its warm-up; a solve that needs one first waits
 for it).
@@ -35,9 +37,10 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 
-from planner.backends import codegen
-from planner.backends.active_set import active_set_qp, equality_qp, ineq_rows, input_vars
+from planner.backends import codegen, riccati
+from planner.backends.active_set import active_set_qp, ineq_rows, input_vars
 from planner.backends.base import Backend, BackendResult, Buffered
+from planner.backends.riccati import RiccatiGather, SharedRiccati
 from planner.cache import BUILD_LOCK, Bundle, default_cache
 from planner.config import PlannerConfig
 from planner.model import NU, NX, euler_ca
@@ -53,7 +56,7 @@ FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
 FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
 EAGER_VARIANTS = 2  # slot variants loaded in the constructor (the others: see complete());
 # two: one obstacle near the floor (the floor takes a slot) plans from the first cycle
-VARIANT_FUNCTIONS = {"lin", "eq", "act", "feedback", "h"}
+VARIANT_FUNCTIONS = {"lin", "act", "feedback", "h"}
 # The parts compiled to C (rti_codegen_slots), with gcc's optimisation level for each.
 # Median ms per call after 50 warm-up calls, interpreted -> compiled, 1-slot variant, with
 # the compile time: lin 0.10-0.14 -> 0.07-0.10 at -O0 (4 s), 0.034 at -O2 (25 s); eval
@@ -61,7 +64,7 @@ VARIANT_FUNCTIONS = {"lin", "eq", "act", "feedback", "h"}
 # -O0; the active-set solve 0.21-0.24 -> 0.15 at -O2 (39 s), 0.43 at -O1. The constructor
 # waits for the compilers on a cold cache, so the slow compiles (lin and the active set at
 # -O2) are left out: the cold start would double again (docs/speed.md).
-COMPILED_OPT = {"lin": "-O0", "eval": "-O2", "eq": "-O2"}
+COMPILED_OPT = {"lin": "-O0", "eval": "-O2"}
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 ACTIVE_LAM_TOL = 1e-6  # a multiplier above this (in size) marks its constraint active
 ACTIVE_GAP = 1e-6  # ... when its bound is met to this
@@ -84,17 +87,7 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
 
 def _compiled_name(part: str, slots: int) -> str:
     """Name of the Function behind a compiled part (the library's symbols carry it)."""
-    return {"lin": f"rti_lin_{slots}", "eq": "eq_qp", "eval": "evaluate"}[part]
-
-
-def _fast_solve(check: ca.Function, kkt_sp: ca.Sparsity) -> ca.Function:
-    """(kkt, rhs, a_nz, lba, uba, lbx, ubx) -> (dv, viol, res): LDL solve, then check."""
-    names = ["kkt", "rhs", "a", "lba", "uba", "lbx", "ubx"]
-    ins = [ca.MX.sym("kkt", kkt_sp), ca.MX.sym("rhs", kkt_sp.size1())]
-    ins += [ca.MX.sym(nm, check.sparsity_in(i + 1)) for i, nm in enumerate(names[2:])]
-    x = ca.solve(ins[0], ins[1], "ldl")
-    return ca.Function(_compiled_name("eq", 0), ins, list(check(x, *ins[2:])), names,
-                       ["dv", "viol", "res"])
+    return {"lin": f"rti_lin_{slots}", "eval": "evaluate"}[part]
 
 
 def hover_lqr_gain(cfg: PlannerConfig) -> np.ndarray:
@@ -169,11 +162,10 @@ def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Fun
     lbx = ca.fmax(problem.lbx - v, -inf)
     ubx = ca.fmin(problem.ubx - v, inf)
     outs = [ca.substitute(e, v_bar, v) for e in (grad, jac, lba, uba, lbx, ubx)]
-    assemble, check = equality_qp(problem, jac, hess_dm)
-    # one Function linearises and assembles the fast path's KKT system
-    outs += assemble(ca.vertcat(*outs[1].nonzeros()), outs[0], outs[2], outs[4])
+    # the Riccati fast path's input and check data, gathered in the same call
+    ga = riccati.gather(lay, jac.sparsity(), np.array(ineq_rows(lay)))
+    outs += riccati.gather_outputs(ga, ca.vertcat(*outs[1].nonzeros()), outs[0], *outs[2:])
     return {"lin": ca.Function(_compiled_name("lin", m), [v, p], outs),
-            "eq": _fast_solve(check, assemble.sparsity_out(0)),
             "act": active_set_qp(problem, jac, hess_dm),
             "feedback": _feedback_rollout(cfg, problem, hover_lqr_gain(cfg)),
             "h": ca.Function("h", [], [ca.SX(hess_dm)])}
@@ -218,8 +210,7 @@ class _Variant:
                 self._compiling[part] = codegen.start(self._interpreted(bundle, part),
                                                       COMPILED_OPT[part])
                 self._store = bundle  # stored again with the library
-        lin, ev, eq = (compiled.get(k) or self._interpreted(bundle, k)
-                       for k in ("lin", "eval", "eq"))
+        lin, ev = (compiled.get(k) or self._interpreted(bundle, k) for k in ("lin", "eval"))
         fs = bundle.functions
         hess_dm = fs["h"]()["o0"]
         opts = {
@@ -233,7 +224,8 @@ class _Variant:
         self._robust_args = (f"rti_qp_robust_{m}", qp_sp, dict(opts, hpipm={
             "mode": "robust", "iter_max": 2 * cfg.hpipm_iter_max, "warm_start": 0}))
         self.lin = Buffered(lin)
-        g_a, a_a, lba_a, uba_a, lbx_a, ubx_a, kkt_a, rhs_a = self.lin.outs
+        g_a, a_a, lba_a, uba_a, lbx_a, ubx_a = self.lin.outs[:6]
+        self.hess = hess_dm
         names = qp.name_in()
         h_arr = np.array(hess_dm.nonzeros(), dtype=float)
         ins = {names.index("h"): h_arr, names.index("g"): g_a, names.index("a"): a_a,
@@ -245,8 +237,7 @@ class _Variant:
         self.i_x = qp.name_out().index("x")
         self.eval = Buffered(ev)
         self.feedback = Buffered(fs["feedback"])
-        self.eq = Buffered(eq,
-                           {0: kkt_a, 1: rhs_a, 2: a_a, 3: lba_a, 4: uba_a, 5: lbx_a, 6: ubx_a})
+        self.ric: RiccatiGather | None = None  # attach_riccati(), before finish_build()
         self.act = Buffered(fs["act"], {0: a_a, 1: g_a, 2: lba_a, 3: uba_a, 4: lbx_a, 5: ubx_a})
         self.rows = np.array(ineq_rows(lay))
         self.inputs = np.array(input_vars(lay))
@@ -257,6 +248,16 @@ class _Variant:
         self._a_rows, self._a_cols = (np.asarray(i) for i in a_sp.get_triplet())
         self._n_con = a_sp.size1()
         self._slacks = np.array([lay.w_idx(k) + NU for k in range(n)])
+
+    def attach_riccati(self, f: ca.Function) -> None:
+        """The shared Riccati Function of the empty-active-set fast path."""
+        lay, a_sp = self.problem.layout, self.lin.f.sparsity_out(1)
+        self.ric = RiccatiGather(f, riccati.gather(lay, a_sp, self.rows), self.lin.outs,
+                                 riccati.next_diagonal(lay, a_sp))
+        v, p = self.lin.ins
+        v[:], p[:] = 0.0, 0.0
+        self.lin()  # a linearisation to check the dynamics' structure on (no solve yet)
+        self.ric.check_identity()
 
     def set_guess(self, lam_rows: np.ndarray, lam_u: np.ndarray) -> None:
         """Active set of the next fast path from a QP's multipliers (casadi's signs)."""
@@ -364,8 +365,18 @@ class SqpRtiHpipm(Backend):
                if i < EAGER_VARIANTS or not v.is_cached()]
         for var in now:
             var.load()
+        first = now[0]
+        self._riccati = SharedRiccati(default_cache().key("rti_riccati", cfg.build_material()),
+                                      first.problem.layout, first.lin.f.sparsity_out(1),
+                                      first.hess)
+        for var in now:
+            var.attach_riccati(self._riccati.function)
         for var in now:
             var.finish_build()
+        if self._riccati.finish():
+            for var in now:
+                assert var.ric is not None
+                var.ric.rebind(self._riccati.function)
         self._complete_lock = threading.Lock()
         self._gather: dict[tuple[int, ...], tuple[_Variant, np.ndarray | None]] = {}
         self._o_active = problem.offsets.active
@@ -399,6 +410,7 @@ class SqpRtiHpipm(Backend):
             for var in self.variants.values():
                 if not var.ready:
                     var.load()
+                    var.attach_riccati(self._riccati.function)
                     var.finish_build()
             _ = self._eval  # the shifted plan's evaluation, ready before a solve fails
 
@@ -447,7 +459,7 @@ class SqpRtiHpipm(Backend):
             if var.has_guess:  # the last QP's active set, held as equalities
                 dv, viol, res = var.solve_active_set()
             else:  # no inequality active
-                dv, viol, res = var.eq()
+                dv, viol, res = var.ric.solve()
             if viol[0] <= FAST_TOL and res[0] <= FAST_RES_TOL and all_finite(dv):
                 self._fast_credit = FAST_RETRY
                 self.fast_solves += 1

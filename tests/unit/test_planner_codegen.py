@@ -64,6 +64,12 @@ def test_planner_with_and_without_codegen_agree():
         np.testing.assert_allclose(pa.u_traj, pb.u_traj, atol=1e-9)
 
 
+def _compiled_parts(var) -> list[ca.Function]:
+    """The Functions a variant runs compiled: its linearisation and plan evaluation, and
+    the shared Riccati recursion of the empty-active-set fast path."""
+    return [var.lin.f, var.eval.f, var.ric.fn.f]
+
+
 def test_a_warm_start_loads_the_compiled_twins_without_the_interpreted_ones(monkeypatch):
     from planner import Planner, PlannerConfig
     cfg = PlannerConfig(max_obstacles=1, fallback_backends=())
@@ -78,15 +84,15 @@ def test_a_warm_start_loads_the_compiled_twins_without_the_interpreted_ones(monk
 
     monkeypatch.setattr(ca.Function, "deserialize", staticmethod(recording))
     warm = Planner(cfg).backends[0].variants[1]
-    assert all(getattr(warm, k).f.is_a("External") for k in ("lin", "eval", "eq"))
-    assert not {"rti_lin_1", "eq_qp"} & set(seen)  # (evaluate is, once: the shifted plan's)
+    assert all(f.is_a("External") for f in _compiled_parts(warm))
+    assert not {"rti_lin_1", "rti_riccati"} & set(seen)  # (evaluate is, once: the shifted plan's)
     # a library that does not load: the interpreted twins are deserialised and compiled
     # again (the constructor waits for the compiler)
     monkeypatch.setattr(codegen, "load", lambda name, library: None)
     seen.clear()
     cold = Planner(cfg).backends[0].variants[1]
-    assert {"rti_lin_1", "eq_qp"} <= set(seen)
-    assert all(getattr(cold, k).f.is_a("External") for k in ("lin", "eval", "eq"))
+    assert {"rti_lin_1", "rti_riccati"} <= set(seen)
+    assert all(f.is_a("External") for f in _compiled_parts(cold))
     v = np.zeros(cold.lin.ins[0].size)
     p = np.linspace(0.0, 1.0, cold.lin.ins[1].size)
     for var in (warm, cold):
@@ -114,4 +120,4 @@ def test_a_failing_compiler_leaves_the_variant_interpreted_and_ready(tmp_path, m
     monkeypatch.setenv("PLANNER_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(rti, "_variant_functions", None)
     again = Planner(cfg).backends[0].variants[1]
-    assert all(getattr(again, k).f.is_a("External") for k in ("lin", "eval", "eq"))
+    assert all(f.is_a("External") for f in _compiled_parts(again))
