@@ -4,7 +4,9 @@ Run: the UAV holds (0, 0, 1) m (NWU, z up) with that point as reference; obstacl
 a projectile thrown from (3, 0.1, 1.2) m at (-4, 0, 3.41) m/s (passes ~0.1 m from the UAV
 at t = 0.75 s), obstacle 2 moves from (0, -3, 1) at (0, 1.5, 0) m/s, further obstacles
 cross on other lines; r_obs = 0.4 m, clearance r_obs + r_s with r_s 0 -> 0.2 m over the
-horizon. Plant: the model of eq. 1 integrated with RK4 at 5 ms; 60 steps of 50 ms. The run
+horizon; with 0 obstacles the UAV only holds (a cycle whose obstacles are all beyond
+the plan's reach: the companion predicts none). Plant: the model of eq. 1 integrated with
+RK4 at 5 ms; 60 steps of 50 ms. The run
 is repeated (--repeats) so p99 is meaningful; the first solve of every run is included.
 Each back-end runs alone (no fallback chain) so its own numbers are measured; the other
 back-ends (fatrop, alpaqa_panoc when installed) are anchors measured in the same run.
@@ -53,7 +55,8 @@ R_OBS_M = 0.4
 STEPS = 60
 PLANT_DT_S = 0.005
 HOLD_M = (0.0, 0.0, 1.0)
-OBSTACLE_COUNTS = (1, 2, 4, 8)
+# 0: free flight, as with obstacles beyond the plan's reach (the companion predicts none)
+OBSTACLE_COUNTS = (0, 1, 2, 4, 8)
 PACED_REPEATS = 2  # paced runs per obstacle count (3 s of wall time each)
 
 # (initial position m, initial velocity m/s, ballistic?) in NWU, z up.
@@ -68,7 +71,7 @@ OBSTACLES = (
     ((-3.0, -1.5, 0.5), (3.0, 0.0, 5.0), True),
 )
 
-TARGETS = {"1": {"median_ms": 0.5, "p99_ms": 1.5, "max_ms": 2.0},
+TARGETS = {"0": {"median_ms": 0.15}, "1": {"median_ms": 0.5, "p99_ms": 1.5, "max_ms": 2.0},
            "2": {"p99_ms": 3.0, "max_ms": 4.0}, "4": {"p99_ms": 3.0, "max_ms": 4.0},
            "8": {"p99_ms": 3.0, "max_ms": 4.0}}
 CLEARANCE_TARGET_M = 1e-4
@@ -148,7 +151,9 @@ def closed_loop(planner: Planner, count: int, period_s: float = 0.0) -> dict:
             x = rk4_np(x, u, PLANT_DT_S, cfg=cfg)
             t_s = t_k + (s + 1) * PLANT_DT_S
             p_obs = obstacle_positions(np.array([t_s]), count, cfg.gravity_m_s2)[:, 0]
-            min_dist = min(min_dist, float(np.min(np.linalg.norm(p_obs - x[:3], axis=1))))
+            if count:
+                min_dist = min(min_dist,
+                               float(np.min(np.linalg.norm(p_obs - x[:3], axis=1))))
         u_prev = u
     return {"solve_ms": solve_ms, "iterations": iters, "viol": viol, "rate": rate,
             "statuses": statuses, "min_distance_m": min_dist, "first_sqp": first_sqp}
@@ -159,6 +164,11 @@ def _distribution(ms: np.ndarray) -> dict:
             "p90_ms": round(float(np.percentile(ms, 90)), 4),
             "p99_ms": round(float(np.percentile(ms, 99)), 4),
             "max_ms": round(float(np.max(ms)), 4)}
+
+
+def _finite_or_none(v: float) -> float | None:
+    """v rounded, None when there was nothing to measure (no obstacle: JSON has no inf)."""
+    return round(float(v), 4) if np.isfinite(v) else None
 
 
 def summarise(runs: list[dict], deadline_ms: float) -> dict:
@@ -175,7 +185,7 @@ def summarise(runs: list[dict], deadline_ms: float) -> dict:
         "iterations": round(float(np.mean(np.concatenate([r["iterations"] for r in runs]))), 3),
         "max_clearance_violation_m": float(max(max(r["viol"]) for r in runs)),
         "max_rate_violation_rad": float(max(0.0, max(max(r["rate"]) for r in runs))),
-        "min_distance_m": round(float(min(r["min_distance_m"] for r in runs)), 4),
+        "min_distance_m": _finite_or_none(min(r["min_distance_m"] for r in runs)),
         "deadline_misses": int(np.sum(ms > deadline_ms)),
         "solves": int(ms.size),
         "not_ok": int(sum(s != "ok" for s in statuses)),
@@ -239,7 +249,8 @@ def _targets(res: dict) -> dict:
         met[f"{count}:clearance<={CLEARANCE_TARGET_M}"] = (
             res[count]["max_clearance_violation_m"] <= CLEARANCE_TARGET_M)
         met[f"{count}:no_deadline_miss"] = res[count]["deadline_misses"] == 0
-        met[f"{count}:min_distance>=r_obs"] = res[count]["min_distance_m"] >= R_OBS_M
+        if count != "0":
+            met[f"{count}:min_distance>=r_obs"] = res[count]["min_distance_m"] >= R_OBS_M
     return met
 
 

@@ -40,10 +40,11 @@ import numpy as np
 from planner.backends import codegen, riccati
 from planner.backends.active_set import active_set_qp, ineq_rows, input_vars
 from planner.backends.base import Backend, BackendResult, Buffered
+from planner.backends.feedback import feedback_rollout, hover_lqr_gain
 from planner.backends.riccati import RiccatiGather, SharedRiccati
 from planner.cache import BUILD_LOCK, Bundle, default_cache
 from planner.config import PlannerConfig
-from planner.model import NU, NX, euler_ca
+from planner.model import NU, NX
 from planner.problem import NW, NZ, Problem, all_finite
 
 logger = logging.getLogger(__name__)
@@ -90,59 +91,6 @@ def _compiled_name(part: str, slots: int) -> str:
     return {"lin": f"rti_lin_{slots}", "eval": "evaluate"}[part]
 
 
-def hover_lqr_gain(cfg: PlannerConfig) -> np.ndarray:
-    """Infinite-horizon LQR gain K[3, 11] of the stage cost about hover, u = K (z - z_ref).
-
-    Used to roll the plan out with feedback on the QP trajectory: after a large step the
-    open-loop rollout drifts from the linearised prediction, the closed-loop one stays near
-    it (and so near the half-spaces it satisfies).
-    """
-    x = ca.SX.sym("x", NX)
-    u = ca.SX.sym("u", NU)
-    f = euler_ca(x, u, cfg=cfg)
-    jac = ca.Function("hover_jacobians", [x, u], [ca.jacobian(f, x), ca.jacobian(f, u)])
-    hover = np.zeros(NX)
-    ax, bx = (np.array(m) for m in jac(hover, np.array(cfg.u_ref)))
-    a = np.zeros((NZ, NZ))
-    a[:NX, :NX] = ax
-    b = np.zeros((NZ, NU))
-    b[:NX] = bx
-    b[NX:] = np.eye(NU)
-    q = np.diag(np.concatenate([cfg.q_x, cfg.q_du]))
-    r = np.diag(cfg.q_u) + np.diag(cfg.q_du)
-    s = np.zeros((NU, NZ))
-    s[:, NX:] = -np.diag(cfg.q_du)
-    p = q.copy()
-    k = np.zeros((NU, NZ))
-    for _ in range(2000):
-        g = r + b.T @ p @ b
-        h = s + b.T @ p @ a
-        k_new = -np.linalg.solve(g, h)
-        p = q + a.T @ p @ a + h.T @ k_new
-        if np.max(np.abs(k_new - k)) < 1e-12:
-            break
-        k = k_new
-    return k_new
-
-
-def _feedback_rollout(cfg: PlannerConfig, problem: Problem, gain: np.ndarray) -> ca.Function:
-    """(v, p) -> v_fb: inputs u_k + K (z_k - z_k^qp), clipped to the box and the rate window
-    of u_{k-1}, states rolled out with the model from z_0; slacks kept. K is the LQR gain of
-    the config's model (feedback only has to keep the rollout near the QP's trajectory)."""
-    lay = problem.layout
-    v = problem.v
-    k_dm = ca.DM(gain)
-    z = problem.zs[0]
-    parts = []
-    for k in range(lay.n):
-        z_qp, w_qp = problem.zs[k], problem.ws[k]
-        u = problem.limits.project_sym(w_qp[:NU] + ca.mtimes(k_dm, z - z_qp), z[NX:])
-        parts += [z, u, w_qp[NU]]
-        z = ca.vertcat(euler_ca(z[:NX], u, cfg=cfg, theta_model=problem.theta), u)
-    parts.append(z)
-    return ca.Function("rti_feedback", [v, problem.p], [ca.vertcat(*parts)])
-
-
 def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Function]:
     """The Functions of one slot count: lin (v, p) -> (g, a, lba, uba, lbx, ubx, kkt, rhs),
     the fast path eq, the feedback rollout and h () -> the constant Hessian."""
@@ -167,7 +115,7 @@ def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Fun
     outs += riccati.gather_outputs(ga, ca.vertcat(*outs[1].nonzeros()), outs[0], *outs[2:])
     return {"lin": ca.Function(_compiled_name("lin", m), [v, p], outs),
             "act": active_set_qp(problem, jac, hess_dm),
-            "feedback": _feedback_rollout(cfg, problem, hover_lqr_gain(cfg)),
+            "feedback": feedback_rollout(cfg, problem, hover_lqr_gain(cfg)),
             "h": ca.Function("h", [], [ca.SX(hess_dm)])}
 
 

@@ -113,7 +113,7 @@ def test_active_slots_are_packed_into_the_smallest_variant(setup):
 def test_hover_lqr_gain_stabilises_the_linearised_model():
     import casadi as ca
 
-    from planner.backends.rti import hover_lqr_gain
+    from planner.backends.feedback import hover_lqr_gain
     from planner.model import euler_ca
     cfg = PlannerConfig()
     k = hover_lqr_gain(cfg)
