@@ -189,6 +189,12 @@ class Controller:
             icfg, self._prior_model, gravity_m_s2=g,
             wait_for_refit=cfg.link.cycle_clock == "vehicle") if icfg.enabled else None
 
+    def prewarm(self) -> None:
+        """Before a cycle on the wall clock: the planner's pre-warm, if it has one."""
+        prewarm = getattr(self.planner, "prewarm", None)
+        if prewarm is not None:
+            prewarm()
+
     def close(self) -> None:
         """Stop the identification worker."""
         if self.identifier is not None:

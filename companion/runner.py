@@ -28,6 +28,9 @@ _POSITION_PATTERN_STEPS = 10  # ... and the steps over which "position with ever
 # default is 5 ms): the cycle waits at most this long for a reader or ingest thread busy
 # with a flood of samples.
 GIL_SWITCH_INTERVAL_S = 0.0005
+# The planner's pre-warm runs this long before a wall-clock cycle is due: one cold
+# linearisation, Riccati solve and evaluation (0.3-0.6 ms here) fit in it
+PREWARM_LEAD_S = 0.002
 _INGEST_WAIT_S = 0.1  # the ingest worker's longest wait for samples (its stop latency)
 OFFBOARD_ATTEMPTS = 3  # OFFBOARD/arm refusals (or lost ACKs) before the run is refused
 
@@ -295,8 +298,12 @@ class Runner:
 
     def _next_wall_cycle(self, due_mono_s: float, stop: threading.Event
                          ) -> tuple[VehicleState | None, float]:
-        """Wall clock: sleep to the due time, then the newest state and the autopilot-clock
-        time the cycle stands for (newest stamp plus the time since it arrived)."""
+        """Wall clock: sleep to PREWARM_LEAD_S before the due time, pre-warm the planner,
+        sleep to the due time, then the newest state and the autopilot-clock time the
+        cycle stands for (newest stamp plus the time since it arrived)."""
+        wait = due_mono_s - PREWARM_LEAD_S - time.monotonic()
+        if wait > 0 and not stop.wait(wait):
+            self.ctl.prewarm()
         wait = due_mono_s - time.monotonic()
         if wait > 0:
             stop.wait(wait)

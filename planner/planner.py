@@ -215,6 +215,14 @@ class Planner:
         solve_ms = (time.perf_counter() - t0) * 1e3
         return self._plan(res, u0_safe, ok, status, solve_ms, used)
 
+    def prewarm(self) -> None:
+        """Bring the next solve's code and data into the caches (the primary back-end's
+        Backend.prewarm); changes no plan. A failure is logged, never raised."""
+        try:
+            self.backends[0].prewarm()
+        except Exception:  # a pre-warm must never stop the loop
+            logger.exception("pre-warm of %s failed", self.backend_name)
+
     def reset(self) -> None:
         """Forget the warm start (e.g. after the companion re-engages)."""
         self._v_prev = None

@@ -141,6 +141,10 @@ class Backend(ABC):
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget dual warm starts (after a fallback or a jump in the problem)."""
 
+    def prewarm(self) -> None:  # noqa: B027 - optional hook
+        """Run the next solve's compiled parts on their current inputs, changing nothing,
+        so that their code and data are in the caches when the solve comes."""
+
     def evaluate(self, v: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float,
                                                               float, float]:
         """(u_traj, x_traj, clearance violation, rate violation, cost) of a primal vector."""

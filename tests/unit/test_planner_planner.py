@@ -451,3 +451,33 @@ def test_a_planner_plans_before_everything_has_loaded(planner):
     np.testing.assert_allclose(plans[0].u_traj, plans[1].u_traj, atol=1e-9)
     assert fresh.wait_ready(120.0) and fresh.ready
     assert [b.name for b in fresh.backends] == [b.name for b in planner.backends]
+
+
+def test_prewarm_changes_no_plan(planner):
+    """A pre-warm before every solve (as the wall-clock loop runs it) leaves each plan
+    exactly what it is without: it recomputes the last solve's parts on their inputs."""
+    def run(prewarm: bool) -> list[np.ndarray]:
+        planner.reset()
+        planner.prewarm()  # nothing solved yet: nothing to warm, no error
+        x, u_prev = HOVER_X.copy(), np.array(CFG.u_ref, dtype=float)
+        j = np.arange(N + 1)
+        clr = np.zeros((M, N + 1))
+        clr[0] = R_OBS_M + CFG.safety_radius_max_m * j / N
+        act = np.zeros(M, dtype=bool)
+        act[0] = True
+        obs = np.zeros((M, N + 1, 3))
+        plans = []
+        for k in range(20):
+            obs[:1] = obstacle_positions((k + j) * CFG.ts_s, 1, CFG.gravity_m_s2)
+            if prewarm:
+                planner.prewarm()
+            plan = planner.solve(x, u_prev, HOVER_X, obs, clr, act)
+            plans.append(plan.u_traj.copy())
+            for _ in range(10):
+                x = rk4_np(x, plan.u0, CFG.ts_s / 10, cfg=CFG)
+            u_prev = np.array(plan.u0)
+        return plans
+
+    without, with_prewarm = run(False), run(True)
+    for a, b in zip(without, with_prewarm, strict=True):
+        np.testing.assert_array_equal(a, b)
