@@ -17,6 +17,7 @@ from companion.flightlog import FlightLog
 from companion.safety import FlightState, SafetyStateMachine, command_problem
 from mavlink_io import AutopilotClient, CommandDenied, CommandTimeout, frames
 from mavlink_io.records import VehicleState
+from planner.planner import PREWARM_LEAD_S
 
 logger = logging.getLogger(__name__)
 
@@ -28,9 +29,6 @@ _POSITION_PATTERN_STEPS = 10  # ... and the steps over which "position with ever
 # default is 5 ms): the cycle waits at most this long for a reader or ingest thread busy
 # with a flood of samples.
 GIL_SWITCH_INTERVAL_S = 0.0005
-# The planner's pre-warm runs this long before a wall-clock cycle is due: one cold
-# linearisation, Riccati solve and evaluation (0.3-0.6 ms here) fit in it
-PREWARM_LEAD_S = 0.002
 _INGEST_WAIT_S = 0.1  # the ingest worker's longest wait for samples (its stop latency)
 OFFBOARD_ATTEMPTS = 3  # OFFBOARD/arm refusals (or lost ACKs) before the run is refused
 

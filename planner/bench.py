@@ -24,7 +24,8 @@ CPU time is what a loaded machine changes least): "build_s" until the planner ca
 last, the rest of it asleep, as the loop flies on the wall clock. After the sleep the
 solve's code and data are out of the caches: on the development machine the paced
 median is 2.5-3.5x the back-to-back one, which is why the loop's solve times on the wall
-clock are higher than this bench's.
+clock are higher than this bench's. "paced_prewarmed": the same with Planner.prewarm
+PREWARM_LEAD_S before each solve, as the wall-clock loop runs it.
 "load" is os.getloadavg() before and after the run.
 "targets" checks the default back-end against the issue's targets.
 """
@@ -46,7 +47,7 @@ import numpy as np
 from planner.backends import BACKEND_CLASSES, DEFAULT_BACKEND, available_backends
 from planner.config import PlannerConfig
 from planner.model import rk4_np
-from planner.planner import Planner
+from planner.planner import PREWARM_LEAD_S, Planner
 from planner.problem import Problem
 
 logger = logging.getLogger(__name__)
@@ -107,10 +108,12 @@ def obstacle_positions(t_s: np.ndarray, count: int, gravity_m_s2: float) -> np.n
     return out
 
 
-def closed_loop(planner: Planner, count: int, period_s: float = 0.0) -> dict:
+def closed_loop(planner: Planner, count: int, period_s: float = 0.0,
+                prewarm: bool = False) -> dict:
     """One 60-step run; per-solve timings and the closed-loop safety numbers. With
     ``period_s`` each solve starts a period after the last one (the loop sleeps the rest,
-    as on the wall clock); 0: back to back."""
+    as on the wall clock); 0: back to back. ``prewarm``: Planner.prewarm PREWARM_LEAD_S
+    before each paced solve, as the wall-clock loop runs it."""
     cfg = planner.cfg
     n, m = cfg.horizon_steps, cfg.max_obstacles
     x = np.array([*HOLD_M, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -134,6 +137,9 @@ def closed_loop(planner: Planner, count: int, period_s: float = 0.0) -> dict:
         t_k = k * cfg.ts_s
         obs[:count] = obstacle_positions(t_k + j * cfg.ts_s, count, cfg.gravity_m_s2)
         if period_s > 0.0:
+            if prewarm:
+                time.sleep(max(0.0, due - PREWARM_LEAD_S - time.perf_counter()))
+                planner.prewarm()
             time.sleep(max(0.0, due - time.perf_counter()))
             due = time.perf_counter() + period_s
         plan = planner.solve(x, u_prev, x_ref, obs, clearance, active)
@@ -225,9 +231,10 @@ def run(backends: list[str], counts: tuple[int, ...], repeats: int, build: bool 
             runs = [closed_loop(planner, count) for _ in range(repeats)]
             res[str(count)] = summarise(runs, base.deadline_ms)
             if paced and name == DEFAULT_BACKEND:
-                ms = np.concatenate([closed_loop(planner, count, base.ts_s)["solve_ms"]
-                                     for _ in range(PACED_REPEATS)])
-                res[str(count)]["paced"] = _distribution(ms)
+                for key, warm in (("paced", False), ("paced_prewarmed", True)):
+                    ms = np.concatenate([closed_loop(planner, count, base.ts_s, warm)["solve_ms"]
+                                         for _ in range(PACED_REPEATS)])
+                    res[str(count)][key] = _distribution(ms)
         out["backends"][name] = res
     out["load"]["after"] = [round(v, 2) for v in os.getloadavg()]
     default = out["backends"].get(DEFAULT_BACKEND)

@@ -72,6 +72,11 @@ def _as_array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
     return a
 
 
+# How long before a solve its pre-warm (Planner.prewarm) should run on the wall clock:
+# one cold linearisation, Riccati solve and evaluation (0.3-0.6 ms here) fit in it
+PREWARM_LEAD_S = 0.002
+
+
 class Planner:
     """NMPC of Lindqvist et al. (2020); built (or loaded from the disk cache) and
     exercised in __init__.

@@ -354,15 +354,18 @@ class SqpRtiHpipm(Backend):
                 var.clear_guess()
 
     def prewarm(self) -> None:
-        """The last variant's linearisation, Riccati solve and plan evaluation on the
-        inputs of the last solve: the same outputs again (every one is recomputed before
-        the next solve reads it). After 45 ms asleep a solve costs about three times one
-        back to back (docs/speed.md); this leaves the cold misses to the pre-warm."""
+        """The last variant's linearisation, fast-path solves (the Riccati one, and the
+        active-set one when a guess is held) and plan evaluation on the inputs of the last
+        solve: the same outputs again (every one is recomputed before the next solve reads
+        it). After 45 ms asleep a solve costs about three times one back to back
+        (docs/speed.md); this leaves the cold misses to the pre-warm."""
         var = self._last_variant
         if var is None or not var.ready or var.ric is None:
             return
         var.lin()
         var.ric.fn()
+        if var.has_guess:
+            var.act()
         var.eval()
 
     def complete(self) -> None:
