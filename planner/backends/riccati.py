@@ -263,26 +263,31 @@ class SharedRiccati:
     Jacobian sparsity and Hessian and compiled in a child process; ``function`` is the
     one to use until ``finish()`` (True: it changed, rebind)."""
 
-    def __init__(self, key: str, lay: Layout, a_sp: ca.Sparsity, hess: ca.DM) -> None:
+    def __init__(self, key: str, lay: Layout, a_sp: ca.Sparsity, hess: ca.DM, *,
+                 compile_c: bool = True) -> None:
+        """``compile_c`` False: interpreted (``PlannerConfig.rti_codegen_slots`` 0), about
+        0.47 ms a solve instead of 0.03."""
         from planner.backends import codegen
         from planner.cache import BUILD_LOCK, Bundle, default_cache
 
         self._cache, self._key = default_cache(), key
         self._comp: codegen.Compilation | None = None
         self._store: Bundle | None = None
+        compile_c = compile_c and codegen.compiler() is not None
         bundle = self._cache.load(key, defer={RICCATI_NAME})
-        lib = None if bundle is None else bundle.blobs.get("lib")
-        f = None if lib is None or codegen.compiler() is None else codegen.load(RICCATI_NAME,
-                                                                                lib)
+        lib = None if bundle is None or not compile_c else bundle.blobs.get("lib")
+        f = None if lib is None else codegen.load(RICCATI_NAME, lib)
         if f is None and bundle is not None and RICCATI_NAME in bundle.names():
             f = bundle.function(RICCATI_NAME)
-            self._store = bundle  # stored again with the library, if it compiles
-            self._comp = codegen.start(f, RICCATI_OPT)
+            if compile_c:
+                self._store = bundle  # stored again with the library, if it compiles
+                self._comp = codegen.start(f, RICCATI_OPT)
         elif f is None:
             with BUILD_LOCK:
                 f = riccati_function(lay, stage_pattern(lay, a_sp), np.array(ca.DM(hess)))
             self._store = Bundle({RICCATI_NAME: f})
-            self._comp = codegen.start(f, RICCATI_OPT)
+            if compile_c:
+                self._comp = codegen.start(f, RICCATI_OPT)
         self.function = f
 
     def finish(self) -> bool:

@@ -316,7 +316,7 @@ class SqpRtiHpipm(Backend):
         first = now[0]
         self._riccati = SharedRiccati(default_cache().key("rti_riccati", cfg.build_material()),
                                       first.problem.layout, first.lin.f.sparsity_out(1),
-                                      first.hess)
+                                      first.hess, compile_c=cfg.rti_codegen_slots > 0)
         for var in now:
             var.attach_riccati(self._riccati.function)
         for var in now:

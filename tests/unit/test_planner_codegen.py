@@ -49,9 +49,9 @@ def test_planner_with_and_without_codegen_agree():
     cfg = PlannerConfig(max_obstacles=1, fallback_backends=())
     a = Planner(cfg)
     b = Planner(replace(cfg, rti_codegen_slots=0))
-    for name in ("lin", "eval"):
-        assert getattr(a.backends[0].variants[1], name).f.is_a("External")
-        assert not getattr(b.backends[0].variants[1], name).f.is_a("External")
+    for fa, fb in zip(_compiled_parts(a.backends[0].variants[1]),
+                      _compiled_parts(b.backends[0].variants[1]), strict=True):
+        assert fa.is_a("External") and not fb.is_a("External")
     n = cfg.horizon_steps
     x = np.array([0.2, -0.1, 0.9, 0.0, 0.1, 0.0, 0.0, 0.0])
     ref = np.array([0.0, 0.0, 1.0, 0, 0, 0, 0, 0])
