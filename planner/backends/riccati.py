@@ -5,14 +5,14 @@ The QP's Hessian is constant and block-diagonal per stage (eq. 2 couples z_k = [
 u_{k-1}] and u_k only), and its dynamics rows read z_{k+1} = A_k z_k + B_k u_k + c_k. The
 recursion (backward: cost-to-go and feedback gains; forward: the rollout) is exact: no
 regularisation, and the dynamics hold by construction. One casadi Function of the stage
-matrices serves every slot variant (obstacle rows do not enter it); each variant gathers
-its own A_k, B_k, c_k and gradients from its linearisation (``RiccatiGather``) and checks
-the dropped inequalities on the solution.
+matrices serves every slot variant (obstacle rows do not enter it); each variant's
+linearisation emits that Function's input and the data that checks the dropped
+inequalities (``gather_outputs``), and ``RiccatiGather`` runs the two.
 
-Limits: the structure is read from the Jacobian's sparsity and the Hessian's values when
-the Function is built; the gather checks the dynamics residual on every solve, so a
-Jacobian whose next-state block is not the identity is refused there (the QP then goes
-to HPIPM), not solved wrongly.
+Limits: the structure is read from the Jacobian's sparsity (``gather``) and the Hessian's
+values (``riccati_function``) and refused with a ValueError when it is not the one the
+recursion assumes; that the next-state blocks are the identity is checked on one
+linearisation's values (``RiccatiGather.check_identity``), not on every solve.
 """
 
 from __future__ import annotations
@@ -137,7 +137,8 @@ class Gather:
     outputs; a is the Jacobian's nonzeros); ``rows``/``cols`` are the checked rows'
     entries (row within the checked rows, variable), ``zu``/``u``/``slacks`` variable
     indices of the solution's parts. ``n_chk_a``: the checked rows' Jacobian entries,
-    ``n_rows``: the checked rows, ``n_u``: the inputs."""
+    ``n_rows``: the checked rows, ``n_u``: the inputs; ``next_diag``: positions in the
+    Jacobian's nonzeros of the next-state blocks' diagonals."""
 
     ric: np.ndarray
     chk: np.ndarray
@@ -149,6 +150,7 @@ class Gather:
     n_chk_a: int
     n_rows: int
     n_u: int
+    next_diag: np.ndarray
 
 
 def gather(lay: Layout, a_sp: ca.Sparsity, ineq: np.ndarray) -> Gather:
@@ -170,8 +172,11 @@ def gather(lay: Layout, a_sp: ca.Sparsity, ineq: np.ndarray) -> Gather:
     in_dyn = np.isin(rows, dyn)
     if np.isin(cols[in_dyn], s).any():
         raise ValueError("riccati: a slack enters the dynamics")
-    if not all((k * per + i, z[k + 1][i]) in pos for k in range(n) for i in range(NZ)):
-        raise ValueError("riccati: a next-state block is not diagonal")
+    try:
+        next_diag = np.array([pos[(k * per + i, z[k + 1][i])] for k in range(n)
+                              for i in range(NZ)], dtype=np.intp)
+    except KeyError:
+        raise ValueError("riccati: a next-state block is not diagonal") from None
     if int(in_dyn.sum()) != n * (len(pattern.a_rc) + len(pattern.b_rc) + NZ):
         raise ValueError("riccati: a dynamics row reaches beyond its stage")
     iq = [c for zk in z for c in zk]
@@ -191,7 +196,7 @@ def gather(lay: Layout, a_sp: ca.Sparsity, ineq: np.ndarray) -> Gather:
     return Gather(ric=ric, chk=chk, rows=np.searchsorted(ineq, rows[sel]), cols=cols[sel],
                   zu=np.array(iq + ir, dtype=np.intp), u=np.array(ir, dtype=np.intp),
                   slacks=np.array(s, dtype=np.intp), n_chk_a=sel.size, n_rows=ineq.size,
-                  n_u=len(ir))
+                  n_u=len(ir), next_diag=next_diag)
 
 
 def gather_outputs(ga: Gather, a_nz: ca.SX, grad: ca.SX, lba: ca.SX, uba: ca.SX, lbx: ca.SX,
@@ -210,11 +215,9 @@ class RiccatiGather:
     given the structure ``gather`` checks and ``check_identity``.
     """
 
-    def __init__(self, f: ca.Function, ga: Gather, lin_outs: list[np.ndarray],
-                 next_diag: np.ndarray) -> None:
+    def __init__(self, f: ca.Function, ga: Gather, lin_outs: list[np.ndarray]) -> None:
         self.ga = ga
         self._lin = lin_outs
-        self._next = next_diag
         self.fn = Buffered(f, {0: lin_outs[6]})
         chk = lin_outs[7]
         k = [0, ga.n_chk_a, ga.n_rows, ga.n_rows, ga.n_u, ga.n_u]
@@ -225,7 +228,8 @@ class RiccatiGather:
 
     def check_identity(self) -> None:
         """ValueError unless the linearisation's next-state blocks are the identity."""
-        if not np.array_equal(self._lin[1][self._next], np.ones(self._next.size)):
+        diag = self._lin[1][self.ga.next_diag]
+        if not np.array_equal(diag, np.ones(diag.size)):
             raise ValueError("riccati: a next-state block is not the identity")
 
     def rebind(self, f: ca.Function) -> None:
@@ -242,16 +246,6 @@ class RiccatiGather:
         viol = max(float((self._lo - ai).max()), float((ai - self._hi).max()),
                    float((self._ulo - du).max()), float((du - self._uhi).max()))
         return dv, np.array([viol]), np.zeros(1)
-
-
-def next_diagonal(lay: Layout, a_sp: ca.Sparsity) -> np.ndarray:
-    """Positions in the Jacobian's nonzeros of the next-state blocks' diagonals."""
-    rows, cols = (np.asarray(i) for i in a_sp.get_triplet())
-    pos = {(int(r), int(c)): i for i, (r, c) in enumerate(zip(rows, cols, strict=True))}
-    z, _, _ = _stage_cols(lay)
-    per = lay.ng_stage + NZ
-    return np.array([pos[(k * per + i, z[k + 1][i])] for k in range(lay.n)
-                     for i in range(NZ)], dtype=np.intp)
 
 
 RICCATI_OPT = "-O1"  # 10 s to compile, 27 us a solve (-O0: 4 s, 79 us; -O2: 46 s; N = 40)

@@ -53,7 +53,7 @@ logger = logging.getLogger(__name__)
 # are n'(p - c) + s >= bound with |n| = 1, and everything here lives within metres).
 INACTIVE_BOUND = 50.0
 FAST_TOL = 1e-8  # inequality violation accepted from the fast path
-FAST_RES_TOL = 1e-6  # dynamics residual of the regularised KKT solve
+FAST_RES_TOL = 1e-6  # dynamics residual of the active-set path's regularised KKT solve
 FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
 EAGER_VARIANTS = 2  # slot variants loaded in the constructor (the others: see complete());
 # two: one obstacle near the floor (the floor takes a slot) plans from the first cycle
@@ -200,8 +200,7 @@ class _Variant:
     def attach_riccati(self, f: ca.Function) -> None:
         """The shared Riccati Function of the empty-active-set fast path."""
         lay, a_sp = self.problem.layout, self.lin.f.sparsity_out(1)
-        self.ric = RiccatiGather(f, riccati.gather(lay, a_sp, self.rows), self.lin.outs,
-                                 riccati.next_diagonal(lay, a_sp))
+        self.ric = RiccatiGather(f, riccati.gather(lay, a_sp, self.rows), self.lin.outs)
         v, p = self.lin.ins
         v[:], p[:] = 0.0, 0.0
         self.lin()  # a linearisation to check the dynamics' structure on (no solve yet)

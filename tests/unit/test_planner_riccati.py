@@ -85,7 +85,7 @@ def test_a_next_state_block_that_is_not_the_identity_is_refused(variant):
     _linearise(variant, 0)
     variant.ric.check_identity()
     a = variant.lin.outs[1]
-    i = variant.ric._next[5]
+    i = variant.ric.ga.next_diag[5]
     a[i] = 0.5
     with pytest.raises(ValueError, match="identity"):
         variant.ric.check_identity()
