@@ -85,6 +85,19 @@ class CycleRecord:
     observer_gain: tuple[float, float] = (math.nan, math.nan)  # position, velocity (mean)
 
 
+@dataclass(frozen=True)
+class _AfterCommand:
+    """What a step leaves for ``Controller.after_command``."""
+
+    time_s: float
+    command: AttitudeCommand
+    u_world: np.ndarray  # the command in the planner's world frame (clipped)
+    identify: bool  # in control and flying: a sample for identification
+    phi_w_rad: float
+    theta_w_rad: float
+    vel_nwu_m_s: np.ndarray
+
+
 def _tracker_config(cfg: CompanionConfig, pcfg: PlannerConfig) -> TrackerConfig:
     ob = cfg.obstacles
     return TrackerConfig(
@@ -188,6 +201,22 @@ class Controller:
         self.identifier = OnlineIdentifier(
             icfg, self._prior_model, gravity_m_s2=g,
             wait_for_refit=cfg.link.cycle_clock == "vehicle") if icfg.enabled else None
+        self._after: _AfterCommand | None = None
+
+    def after_command(self) -> None:
+        """The last step's work that does not shape its command: the echo's record of the
+        command sent, and the identification sample (with a refit's hand-over or start when
+        one is due). The runner calls it once the command is out; otherwise the next
+        ``step`` runs it first, so the order of everything the estimates see is the same."""
+        job, self._after = self._after, None
+        if job is None:
+            return
+        cmd = job.command
+        if self.echo is not None:
+            self.echo.sent(job.time_s, cmd.q_wxyz, cmd.thrust_norm)
+        if self.identifier is not None and job.identify:
+            self.identifier.observe(job.time_s, job.u_world, job.phi_w_rad, job.theta_w_rad,
+                                    job.vel_nwu_m_s, cmd.thrust_norm)
 
     def prewarm(self) -> None:
         """Before a cycle on the wall clock: the planner's pre-warm, if it has one."""
@@ -364,6 +393,7 @@ class Controller:
         time this cycle stands for (default: the state's stamp); the plan starts from the
         state predicted to that time plus the command-to-effect delay.
         """
+        self.after_command()  # the last cycle's, if its caller did not run it
         state_time_s = state.time_boot_ms / 1000.0
         time_s = state_time_s if cycle_time_s is None else max(cycle_time_s, state_time_s)
         t0 = time.perf_counter()
@@ -440,10 +470,8 @@ class Controller:
         cmd = self._command(state, u, hover=hover)
         self.u_prev = np.clip(u, self._u_min, self._u_max)
         self._history.record(time_s, self.u_prev)
-        if self.echo is not None:
-            self.echo.sent(time_s, cmd.q_wxyz, cmd.thrust_norm)
-        if self.identifier is not None and in_control and not state.landed:
-            self.identifier.observe(time_s, self.u_prev, phi_w, theta_w, vel, cmd.thrust_norm)
+        self._after = _AfterCommand(time_s, cmd, self.u_prev,
+                                    in_control and not state.landed, phi_w, theta_w, vel)
         return CycleRecord(time_s=time_s, state=state, x_planner=x, x_ref=x_ref,
                            u_world=self.u_prev.copy(), command=cmd, plan=plan,
                            predictions=tuple(preds), distances_m=dist,

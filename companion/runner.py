@@ -469,6 +469,7 @@ class Runner:
             self._solve_ms.append(rec.plan.solve_ms)
             self._overhead_ms.append(max(0.0, elapsed_ms - rec.plan.solve_ms))
         self._cycles += 1
+        self.ctl.after_command()
         self._write_log(rec)
         if self.safety.state == FlightState.STREAMING:
             self._engage(state)
