@@ -16,37 +16,45 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def thrust_direction_nwu(roll_rad: float, pitch_rad: float, yaw_rad: float = 0.0) -> np.ndarray:
-    """Unit thrust axis in NWU of R = Rz(yaw) Ry(pitch) Rx(roll) applied to e_z."""
+def _direction(roll_rad: float, pitch_rad: float, yaw_rad: float
+               ) -> tuple[float, float, float]:
     cr, sr = math.cos(roll_rad), math.sin(roll_rad)
     cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
     cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-    d = np.array([cr * sp, -sr, cr * cp])
-    return np.array([cy * d[0] - sy * d[1], sy * d[0] + cy * d[1], d[2]])
+    dx, dy = cr * sp, -sr
+    return cy * dx - sy * dy, sy * dx + cy * dy, cr * cp
+
+
+def _tilt(x: float, y: float, z: float) -> tuple[float, float]:
+    n = math.sqrt(x * x + y * y + z * z)
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"thrust direction must be a finite non-zero vector, got {(x, y, z)!r}")
+    return -math.asin(max(-1.0, min(1.0, y / n))), math.atan2(x / n, z / n)
+
+
+def thrust_direction_nwu(roll_rad: float, pitch_rad: float, yaw_rad: float = 0.0) -> np.ndarray:
+    """Unit thrust axis in NWU of R = Rz(yaw) Ry(pitch) Rx(roll) applied to e_z."""
+    return np.array(_direction(roll_rad, pitch_rad, yaw_rad))
 
 
 def tilt_from_direction(d_nwu: np.ndarray) -> tuple[float, float]:
     """(roll, pitch) with Ry(pitch) Rx(roll) e_z = d (d need not be unit)."""
-    n = float(np.linalg.norm(d_nwu))
-    if not math.isfinite(n) or n < 1e-9:
-        raise ValueError(f"thrust direction must be a finite non-zero vector, got {d_nwu!r}")
-    x, y, z = (float(c) / n for c in d_nwu)
-    return -math.asin(max(-1.0, min(1.0, y))), math.atan2(x, z)
+    x, y, z = (float(c) for c in d_nwu)
+    return _tilt(x, y, z)
 
 
 def world_tilt_from_attitude(roll_rad: float, pitch_rad: float,
                              yaw_rad: float) -> tuple[float, float]:
     """World-frame (yaw-compensated) roll and pitch of a measured attitude."""
-    return tilt_from_direction(thrust_direction_nwu(roll_rad, pitch_rad, yaw_rad))
+    return _tilt(*_direction(roll_rad, pitch_rad, yaw_rad))
 
 
 def heading_tilt_from_world(phi_w_rad: float, theta_w_rad: float,
                             yaw_rad: float) -> tuple[float, float]:
     """Roll and pitch that, flown at heading yaw_rad, give the world-frame tilt."""
-    d = thrust_direction_nwu(phi_w_rad, theta_w_rad)
+    dx, dy, dz = _direction(phi_w_rad, theta_w_rad, 0.0)
     cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-    d_h = np.array([cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1], d[2]])
-    return tilt_from_direction(d_h)
+    return _tilt(cy * dx + sy * dy, -sy * dx + cy * dy, dz)
 
 
 @dataclass(frozen=True)

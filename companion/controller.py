@@ -169,6 +169,7 @@ class Controller:
         self._thrust_exponent = THRUST_CURVES[th.curve]
         self._u_min = np.asarray(self.pcfg.u_min, dtype=float)
         self._u_max = np.asarray(self.pcfg.u_max, dtype=float)
+        self._u_min_f, self._u_max_f = self._u_min.tolist(), self._u_max.tolist()
         self._u_hover = np.array([g, 0.0, 0.0])
         self.u_prev = self._u_hover.copy()
         self._integ_nwu_m = np.zeros(3)
@@ -239,9 +240,9 @@ class Controller:
         if dc.latency_ms is not None:
             return dc.latency_ms / 1000.0
         if self.identifier is not None:
-            est = self.identifier.estimate()
-            if est.delay_identified:
-                return est.delay_s
+            identified = self.identifier.identified_delay_s
+            if identified is not None:
+                return identified
         if dc.initial_latency_ms is not None:
             return dc.initial_latency_ms / 1000.0
         echo = self.echo_delay_s()
@@ -264,7 +265,7 @@ class Controller:
         return self._with_disturbance(self._identified_model())
 
     def _identified_model(self) -> ModelParams:
-        return self.identifier.estimate().model if self.identifier is not None \
+        return self.identifier.model if self.identifier is not None \
             else self._prior_model
 
     def _with_disturbance(self, m: ModelParams) -> ModelParams:
@@ -338,8 +339,10 @@ class Controller:
         return tuple(out)
 
     def _obstacle_arrays(self, preds: Sequence[ObstaclePrediction], pos_nwu_m: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, float]]:
-        """Slots for the planner: the floor first when near it, then the nearest tracks."""
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, float], float]:
+        """Slots for the planner: the floor first when near it, then the nearest tracks;
+        also each track's distance now and the smallest gap (distance minus clearance)
+        over the horizon of any track (inf: none)."""
         slots, n1 = self.pcfg.max_obstacles, self.pcfg.horizon_steps + 1
         obs = np.zeros((slots, n1, 3))
         clr = np.zeros((slots, n1))
@@ -353,35 +356,39 @@ class Controller:
             slots -= 1
         dist = {p.obstacle_id: float(np.linalg.norm(p.pos_m[0] - pos_nwu_m)) for p in preds}
         # the nearest over the horizon first, if there are more tracks than slots
-        ranked = sorted(preds, key=lambda p: float(np.min(
-            np.linalg.norm(p.pos_m - pos_nwu_m, axis=1) - p.clearance_m)))
+        gaps = [float(np.min(np.linalg.norm(p.pos_m - pos_nwu_m, axis=1) - p.clearance_m))
+                for p in preds]
+        ranked = [preds[i] for i in sorted(range(len(preds)), key=gaps.__getitem__)]
         if len(ranked) > slots:
             self._warn.warning("slots", "%d tracks for %d planner slots: the farthest are "
                                "ignored", len(ranked), slots)
         for k, p in enumerate(ranked[:slots]):
             obs[k], clr[k], active[k] = p.pos_m, p.clearance_m, True
-        return obs, clr, active, dist
+        return obs, clr, active, dist, min(gaps, default=math.inf)
 
     def hover_command(self, state: VehicleState) -> AttitudeCommand:
         return self._command(state, self._u_hover, hover=True)
 
     def _command(self, state: VehicleState, u_world: np.ndarray, *, hover: bool = False
                  ) -> AttitudeCommand:
-        u = np.clip(np.nan_to_num(u_world, nan=0.0), self._u_min, self._u_max)
-        phi_h, theta_h = heading_tilt_from_world(float(u[1]), float(u[2]), state.yaw_rad)
+        # NaN to 0, then into the input box (an infinity to its bound), on floats
+        u = [min(max(0.0 if v != v else v, lo), hi)
+             for v, lo, hi in zip(np.asarray(u_world, dtype=float).tolist(),
+                                  self._u_min_f, self._u_max_f, strict=True)]
+        phi_h, theta_h = heading_tilt_from_world(u[1], u[2], state.yaw_rad)
         roll, pitch, yaw = frames.planner_euler_to_px4(phi_h, theta_h, self.yaw_nwu_rad)
         q = frames.quat_from_euler_zyx(roll, pitch, yaw)
         thrust = ThrustMap(self._hover.hover_throttle, self.pcfg.gravity_m_s2,
-                           self._thrust_exponent).throttle(float(u[0]))
-        return AttitudeCommand(q_wxyz=tuple(float(c) for c in q), thrust_norm=thrust,
+                           self._thrust_exponent).throttle(u[0])
+        return AttitudeCommand(q_wxyz=tuple(q.tolist()), thrust_norm=thrust,
                                roll_ned_rad=roll, pitch_ned_rad=pitch, yaw_ned_rad=yaw,
                                hover=hover)
 
     def _observer_gain(self) -> tuple[float, float]:
         if not self.cfg.estimator.enabled:
             return (1.0, 1.0)
-        g = self._observer.gain
-        return (float(np.mean(g[:3])), float(np.mean(g[3:6])))
+        g = self._observer.gain.tolist()
+        return ((g[0] + g[1] + g[2]) / 3.0, (g[3] + g[4] + g[5]) / 3.0)
 
     def step(self, state: VehicleState, measurements: Iterable[ObstacleMeasurement] = (), *,
              in_control: bool = True, cycle_time_s: float | None = None) -> CycleRecord:
@@ -441,12 +448,10 @@ class Controller:
             self.tracker.expire(time_s)
             preds = self._predict_tracks(t_plan, pos, x[3:6])
         perception_ms = (time.perf_counter() - t0) * 1000.0
-        obs, clr, active, dist = self._obstacle_arrays(preds, pos)
+        obs, clr, active, dist, gap = self._obstacle_arrays(preds, pos)
         margin = self._tracking.margin_profile_m(clr.shape[1])
         clr[active] += margin
-        near = any(float(np.min(np.linalg.norm(p.pos_m - pos, axis=1) - p.clearance_m))
-                   < NEAR_OBSTACLE_M
-                   for p in preds)
+        near = gap < NEAR_OBSTACLE_M
         self._near = near
         self._integrate(pos, dt, near)
         x_ref = self._reference(pos)

@@ -297,12 +297,12 @@ class CommandHistory:
     def pending(self, t0_s: float, delay_s: float) -> list[tuple[float, np.ndarray]]:
         """(offset from t0, u) of the input acting at t0 and every later one, in order."""
         out: list[tuple[float, np.ndarray]] = []
-        for t, u in self._items:
+        for t, u in reversed(self._items):  # newest first: stop at the one acting at t0
             off = t + delay_s - t0_s
+            out.append((off, u))
             if off <= 0.0:
-                out = [(off, u)]  # the newest one already acting replaces older ones
-            else:
-                out.append((off, u))
+                break
+        out.reverse()
         return out
 
 

@@ -355,6 +355,16 @@ class OnlineIdentifier:
             self._updates += 1
         self._last_update_t = self._last_t
 
+    @property
+    def model(self) -> ModelParams:
+        """``estimate().model``, without building the record (read every cycle)."""
+        return self._model
+
+    @property
+    def identified_delay_s(self) -> float | None:
+        """``estimate().delay_s`` once the delay is identified, else None."""
+        return self._delay_s if self._delay_ok else None
+
     def estimate(self) -> IdentificationEstimate:
         age = (math.inf if self._last_update_t is None or self._last_t is None
                else self._last_t - self._last_update_t)

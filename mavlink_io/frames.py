@@ -9,6 +9,7 @@ T = diag(1, -1, -1) on both sides, so roll is the same and pitch and yaw change 
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 
@@ -49,9 +50,9 @@ def planner_euler_to_px4(
 
 def quat_from_euler_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
     """Quaternion w-x-y-z of R = Rz(yaw) Ry(pitch) Rx(roll) (body -> world)."""
-    cr, sr = np.cos(0.5 * roll_rad), np.sin(0.5 * roll_rad)
-    cp, sp = np.cos(0.5 * pitch_rad), np.sin(0.5 * pitch_rad)
-    cy, sy = np.cos(0.5 * yaw_rad), np.sin(0.5 * yaw_rad)
+    cr, sr = math.cos(0.5 * roll_rad), math.sin(0.5 * roll_rad)  # floats: once a cycle
+    cp, sp = math.cos(0.5 * pitch_rad), math.sin(0.5 * pitch_rad)
+    cy, sy = math.cos(0.5 * yaw_rad), math.sin(0.5 * yaw_rad)
     return np.array(
         [
             cr * cp * cy + sr * sp * sy,
