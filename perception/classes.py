@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -310,6 +311,45 @@ def projectile_at(x0: tuple[float, ...], taus: list[float],
             return None
         out.append(xt)
     return out
+
+
+def window_errors(hist: Sequence[tuple], x_cv: Sequence[float], x_proj: Sequence[float],
+                  model: ProjectileModel) -> tuple[dict[str, float], float]:
+    """e_traj (eq. 12) of each class over a classification window, and its span.
+
+    ``hist`` holds (t_s, z, v_cv, v_projectile, velocity weight) per sample, oldest first;
+    ``x_cv`` and ``x_proj`` are the filters' current states (at the newest sample). Each
+    hypothesis is back-propagated from its state to the real times of the past samples (no
+    resampling); the position term compares with the measured positions (common to all
+    classes), the velocity term with that filter's past velocities. The span is the sum
+    over past samples of |tau_j| + w_j. ({} and 0 with fewer than 2 samples.) Plain floats:
+    the window is a handful of samples.
+    """
+    n = len(hist)
+    if n < 2:
+        return {}, 0.0
+    pcx, pcy, pcz, vcx, vcy, vcz = x_cv
+    t_now = hist[-1][0]
+    past = [hist[i] for i in range(n - 2, -1, -1)]  # newest first
+    taus = [r[0] - t_now for r in past]
+    proj = projectile_at(tuple(x_proj), taus, model)
+    if proj is None:
+        proj = projectile_states(np.array(x_proj), np.array(taus), model)[0].tolist()
+    hyp = math.hypot
+    e_s = e_l = e_p = 0.0
+    span = 0.0
+    for (_, (zx, zy, zz), (ax, ay, az), (bx, by, bz), w), tau, xp in zip(
+            past, taus, proj, strict=True):
+        dx, dy, dz = zx - pcx, zy - pcy, zz - pcz
+        e_s += hyp(dx, dy, dz)
+        e_l += hyp(dx - vcx * tau, dy - vcy * tau, dz - vcz * tau)
+        e_p += hyp(zx - xp[0], zy - xp[1], zz - xp[2])
+        span += w - tau
+        if w > 0.0:
+            e_s += w * hyp(ax, ay, az)
+            e_l += w * hyp(ax - vcx, ay - vcy, az - vcz)
+            e_p += w * hyp(bx - xp[3], by - xp[4], bz - xp[5])
+    return {"static": e_s, "linear": e_l, "projectile": e_p}, span
 
 
 # ---------------------------------------------------------------- Kalman filter matrices

@@ -36,10 +36,10 @@ from perception.axiskf import AxisFilters
 from perception.classes import (
     ProjectileModel,
     linear_states,
-    projectile_at,
     projectile_one,
     projectile_positions,
     projectile_states,
+    window_errors,
 )
 from perception.fresh import FreshFit, fit_fresh
 from perception.kfmath import ModelCache, horizon_pos_cov
@@ -340,41 +340,11 @@ class Track:
         self._classify()
 
     def window_errors(self) -> dict[str, float]:
-        """e_traj (eq. 12) of each class over the current window (empty if < 2 samples).
-
-        Each hypothesis is back-propagated from the current state of its filter to the real
-        times of the past samples (no resampling); the position term compares with the
-        measured positions (common to all classes), the velocity term with that filter's
-        past velocities. Plain floats: the window is a handful of samples.
-        """
-        h = self._hist
-        n = len(h)
-        if n < 2:
-            return {}
-        pcx, pcy, pcz, vcx, vcy, vcz = self.kf.state(CV)
-        t_now = h[-1][0]
-        past = [h[i] for i in range(n - 2, -1, -1)]  # newest first
-        taus = [r[0] - t_now for r in past]
-        x_proj = self.kf.state(PROJ)
-        proj = projectile_at(tuple(x_proj), taus, self.model)
-        if proj is None:
-            proj = projectile_states(np.array(x_proj), np.array(taus), self.model)[0].tolist()
-        hyp = math.hypot
-        e_s = e_l = e_p = 0.0
-        span = 0.0
-        for (_, (zx, zy, zz), (ax, ay, az), (bx, by, bz), w), tau, xp in zip(
-                past, taus, proj, strict=True):
-            dx, dy, dz = zx - pcx, zy - pcy, zz - pcz
-            e_s += hyp(dx, dy, dz)
-            e_l += hyp(dx - vcx * tau, dy - vcy * tau, dz - vcz * tau)
-            e_p += hyp(zx - xp[0], zy - xp[1], zz - xp[2])
-            span += w - tau
-            if w > 0.0:
-                e_s += w * hyp(ax, ay, az)
-                e_l += w * hyp(ax - vcx, ay - vcy, az - vcz)
-                e_p += w * hyp(bx - xp[3], by - xp[4], bz - xp[5])
-        self._span = span
-        return {"static": e_s, "linear": e_l, "projectile": e_p}
+        """e_traj (eq. 12) of each class over the current window (empty if < 2 samples);
+        ``perception.classes.window_errors``."""
+        errs, self._span = window_errors(self._hist, self.kf.state(CV), self.kf.state(PROJ),
+                                         self.model)
+        return errs
 
     def _classify(self) -> None:
         cfg = self.cache.cfg
