@@ -207,24 +207,48 @@ def gather_outputs(ga: Gather, a_nz: ca.SX, grad: ca.SX, lba: ca.SX, uba: ca.SX,
     return ric, chk
 
 
+def check_function(ga: Gather, n_var: int, name: str) -> ca.Function:
+    """(zu, chk, lbx) -> (dv, viol) of one variant: the recursion's solution placed in the
+    QP's variables (each slack's step its lower bound, which holds the slack at zero) and
+    the largest violation of the dropped inequalities (rate and obstacle rows, input
+    bounds). The maximum is casadi's fmax, which skips a NaN: the caller checks that dv
+    is finite."""
+    zu = ca.SX.sym("zu", ga.zu.size)
+    chk = ca.SX.sym("chk", ga.chk.size)
+    lbx = ca.SX.sym("lbx", n_var)
+    dv = [ca.SX(0.0)] * n_var
+    for i, j in enumerate(ga.zu.tolist()):
+        dv[j] = zu[i]
+    for j in ga.slacks.tolist():
+        dv[j] = lbx[j]
+    ai = [ca.SX(0.0)] * ga.n_rows
+    for e, (r, c) in enumerate(zip(ga.rows.tolist(), ga.cols.tolist(), strict=True)):
+        ai[r] = ai[r] + chk[e] * dv[c]
+    ends = np.cumsum([ga.n_chk_a, ga.n_rows, ga.n_rows, ga.n_u, ga.n_u]).tolist()
+    lo, hi, ulo, uhi = (chk[a:b] for a, b in itertools.pairwise(ends))
+    a_v, du = ca.vertcat(*ai), ca.vertcat(*(dv[j] for j in ga.u.tolist()))
+    viol = ca.mmax(ca.vertcat(lo - a_v, a_v - hi, ulo - du, du - uhi))
+    return ca.Function(name, [zu, chk, lbx], [ca.densify(ca.vertcat(*dv)), viol],
+                       ["zu", "chk", "lbx"], ["dv", "viol"])
+
+
 class RiccatiGather:
     """One variant's use of the shared Riccati Function on its linearisation's outputs
-    (g, a, lba, uba, lbx, ubx, ric, chk: see ``gather_outputs``); ``solve`` returns
-    (dv, viol, res) like the active-set fast path. viol checks the dropped inequalities
-    (rate and obstacle rows, input bounds); the dynamics hold by construction (res 0)
-    given the structure ``gather`` checks and ``check_identity``.
+    (g, a, lba, uba, lbx, ubx, ric, chk: see ``gather_outputs``) and of its own
+    ``check_function``; ``solve`` returns (dv, viol, res) like the active-set fast path
+    (dv and viol are the check's output buffers, overwritten by the next solve). viol
+    checks the dropped inequalities (rate and obstacle rows, input bounds); the dynamics
+    hold by construction (res 0) given the structure ``gather`` checks and
+    ``check_identity``.
     """
 
-    def __init__(self, f: ca.Function, ga: Gather, lin_outs: list[np.ndarray]) -> None:
+    def __init__(self, f: ca.Function, ga: Gather, lin_outs: list[np.ndarray],
+                 check: ca.Function) -> None:
         self.ga = ga
         self._lin = lin_outs
         self.fn = Buffered(f, {0: lin_outs[6]})
-        chk = lin_outs[7]
-        k = [0, ga.n_chk_a, ga.n_rows, ga.n_rows, ga.n_u, ga.n_u]
-        ends = np.cumsum(k)
-        self._a, self._lo, self._hi, self._ulo, self._uhi = (
-            chk[int(a): int(b)] for a, b in itertools.pairwise(ends))
-        self._dv = np.zeros(lin_outs[4].size)
+        self.check = Buffered(check, {0: self.fn.outs[0], 1: lin_outs[7], 2: lin_outs[4]})
+        self._res = np.zeros(1)
 
     def check_identity(self) -> None:
         """ValueError unless the linearisation's next-state blocks are the identity."""
@@ -236,19 +260,12 @@ class RiccatiGather:
         self.fn.rebind(f)
 
     def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        ga = self.ga
-        zu = self.fn()[0]
-        dv = self._dv.copy()
-        dv[ga.zu] = zu
-        dv[ga.slacks] = self._lin[4][ga.slacks]
-        ai = np.bincount(ga.rows, weights=self._a * dv[ga.cols], minlength=ga.n_rows)
-        du = dv[ga.u]
-        viol = max(float((self._lo - ai).max()), float((ai - self._hi).max()),
-                   float((self._ulo - du).max()), float((du - self._uhi).max()))
-        return dv, np.array([viol]), np.zeros(1)
+        self.fn()
+        dv, viol = self.check()
+        return dv, viol, self._res
 
 
-RICCATI_OPT = "-O1"  # 10 s to compile, 27 us a solve (-O0: 4 s, 79 us; -O2: 46 s; N = 40)
+RICCATI_OPT = "-Og"  # 7 s to compile, 32 us a solve (-O0: 4 s, 99 us; -O1: 8 s, 32 us; N = 40)
 
 
 class SharedRiccati:

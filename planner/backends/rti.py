@@ -57,15 +57,15 @@ FAST_RES_TOL = 1e-6  # dynamics residual of the active-set path's regularised KK
 FAST_RETRY = 3  # after this many misses the fast path rests for as many iterations
 EAGER_VARIANTS = 2  # slot variants loaded in the constructor (the others: see complete());
 # two: one obstacle near the floor (the floor takes a slot) plans from the first cycle
-VARIANT_FUNCTIONS = {"lin", "act", "feedback", "h"}
+VARIANT_FUNCTIONS = {"lin", "fin", "act", "feedback", "h"}
 # The parts compiled to C (rti_codegen_slots), with gcc's optimisation level for each.
-# Median ms per call after 50 warm-up calls, interpreted -> compiled, 1-slot variant, with
-# the compile time: lin 0.10-0.14 -> 0.07-0.10 at -O0 (4 s), 0.034 at -O2 (25 s); eval
-# 0.023 -> 0.003 at -O2 (2 s); eq 0.16-0.19 -> 0.13 at -O2 (6-9 s), 0.43 at -O1, 0.68 at
-# -O0; the active-set solve 0.21-0.24 -> 0.15 at -O2 (39 s), 0.43 at -O1. The constructor
-# waits for the compilers on a cold cache, so the slow compiles (lin and the active set at
-# -O2) are left out: the cold start would double again (docs/speed.md).
-COMPILED_OPT = {"lin": "-O0", "eval": "-O2"}
+# Median us per call of the 1-slot variant's generated code, with gcc 12's compile time
+# (docs/speed.md): lin 75 interpreted, 76 at -O0 (3 s), 26 at -Og (6 s), 24 at -O1
+# (14 s), 19-21 at -O2 (20 s), outputs bit for bit equal; eval 23 -> 3 at -O2 (2 s). The
+# active-set solve stays interpreted (190 us; 330 compiled at -Og or -O1). The
+# constructor waits for the compilers on a cold cache, so the levels are the fastest that
+# compile in seconds.
+COMPILED_OPT = {"lin": "-Og", "fin": "-O2", "eval": "-O2"}
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 ACTIVE_LAM_TOL = 1e-6  # a multiplier above this (in size) marks its constraint active
 ACTIVE_GAP = 1e-6  # ... when its bound is met to this
@@ -88,12 +88,13 @@ def slot_variants(max_obstacles: int) -> tuple[int, ...]:
 
 def _compiled_name(part: str, slots: int) -> str:
     """Name of the Function behind a compiled part (the library's symbols carry it)."""
-    return {"lin": f"rti_lin_{slots}", "eval": "evaluate"}[part]
+    return {"lin": f"rti_lin_{slots}", "fin": f"rti_fin_{slots}", "eval": "evaluate"}[part]
 
 
 def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Function]:
-    """The Functions of one slot count: lin (v, p) -> (g, a, lba, uba, lbx, ubx, kkt, rhs),
-    the fast path eq, the feedback rollout and h () -> the constant Hessian."""
+    """The Functions of one slot count: lin (v, p) -> (g, a, lba, uba, lbx, ubx, ric, chk),
+    fin (the Riccati fast path's step and check), act (the active-set fast path), the
+    feedback rollout and h () -> the constant Hessian."""
     lay = problem.layout
     n, m = lay.n, lay.m
     v, p = problem.v, problem.p
@@ -114,6 +115,7 @@ def _variant_functions(cfg: PlannerConfig, problem: Problem) -> dict[str, ca.Fun
     ga = riccati.gather(lay, jac.sparsity(), np.array(ineq_rows(lay)))
     outs += riccati.gather_outputs(ga, ca.vertcat(*outs[1].nonzeros()), outs[0], *outs[2:])
     return {"lin": ca.Function(_compiled_name("lin", m), [v, p], outs),
+            "fin": riccati.check_function(ga, lay.n_var, _compiled_name("fin", m)),
             "act": active_set_qp(problem, jac, hess_dm),
             "feedback": feedback_rollout(cfg, problem, hover_lqr_gain(cfg)),
             "h": ca.Function("h", [], [ca.SX(hess_dm)])}
@@ -158,7 +160,8 @@ class _Variant:
                 self._compiling[part] = codegen.start(self._interpreted(bundle, part),
                                                       COMPILED_OPT[part])
                 self._store = bundle  # stored again with the library
-        lin, ev = (compiled.get(k) or self._interpreted(bundle, k) for k in ("lin", "eval"))
+        lin, ev, self._fin = (compiled.get(k) or self._interpreted(bundle, k)
+                              for k in ("lin", "eval", "fin"))
         fs = bundle.functions
         hess_dm = fs["h"]()["o0"]
         opts = {
@@ -200,7 +203,9 @@ class _Variant:
     def attach_riccati(self, f: ca.Function) -> None:
         """The shared Riccati Function of the empty-active-set fast path."""
         lay, a_sp = self.problem.layout, self.lin.f.sparsity_out(1)
-        self.ric = RiccatiGather(f, riccati.gather(lay, a_sp, self.rows), self.lin.outs)
+        self.ric = RiccatiGather(f, riccati.gather(lay, a_sp, self.rows), self.lin.outs,
+                                 self._fin)
+        self.fin = self.ric.check  # rebound by finish_build() once compiled
         v, p = self.lin.ins
         v[:], p[:] = 0.0, 0.0
         self.lin()  # a linearisation to check the dynamics' structure on (no solve yet)
@@ -362,7 +367,7 @@ class SqpRtiHpipm(Backend):
         if var is None or not var.ready or var.ric is None:
             return
         var.lin()
-        var.ric.fn()
+        var.ric.solve()
         if var.has_guess:
             var.act()
         var.eval()

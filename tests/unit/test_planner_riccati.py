@@ -81,6 +81,20 @@ def test_the_recursion_solves_the_equality_qp(variant, seed):
     assert viol[0] == pytest.approx(direct, abs=1e-9)
 
 
+def test_a_nan_in_the_step_reaches_dv_for_the_fast_path_to_refuse(variant):
+    """The check's maximum (casadi's fmax) skips a NaN, so the step itself must carry it:
+    the caller refuses a fast-path step that is not finite."""
+    from planner.problem import all_finite
+    _linearise(variant, 1)
+    ric_in = variant.lin.outs[6]
+    ric_in[ric_in.size // 2] = np.nan
+    dv, viol, _res = variant.ric.solve()
+    assert not all_finite(dv)
+    _linearise(variant, 1)  # a clean linearisation gives a finite step again
+    dv, viol, _res = variant.ric.solve()
+    assert all_finite(dv) and np.isfinite(viol[0])
+
+
 def test_a_next_state_block_that_is_not_the_identity_is_refused(variant):
     _linearise(variant, 0)
     variant.ric.check_identity()
