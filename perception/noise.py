@@ -19,6 +19,7 @@ assume a larger, unverified noise (``unverified_m``).
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 from collections import deque
@@ -56,11 +57,15 @@ class TrackingNoise:
         # until the first verdict (RAISE[0] residuals) the track assumes the larger noise
         self.noise_m = max(floor_m, unverified_m)
         self._verified = self.noise_m == floor_m
-        # samples between two medians: often while the window fills, seldom once it is full
-        # (the median of 300 costs ~20 us; a settled noise changes slowly)
+        # samples between two verdicts: often while the window fills, seldom once it is full
+        # (a settled noise changes slowly; each verdict may retune the track's gates)
         self._every = every
         self._every_full = every_full
-        self._res = np.zeros(3 * (window // 3))  # squared residuals over their variance factor
+        # squared residuals over their variance factor: in arrival order (a ring, the
+        # window holding whole samples) and sorted, so a median costs no sort (np.median
+        # of 300 took 25 us a call, up to 90 us at p99, on a fifth of a track's samples)
+        self._res = [0.0] * (3 * (window // 3))
+        self._sorted: list[float] = []
         self._n = 0
         self._since = 0
         self._recent: deque[tuple[float, float, float, float]] = deque(maxlen=4)
@@ -75,8 +80,9 @@ class TrackingNoise:
         """The noise the residuals give (may be under the floor); None before enough."""
         if self._n < RAISE[0][0]:
             return None
-        k = min(self._n, len(self._res))
-        return math.sqrt(float(np.median(self._res[:k])) / GAUSS_MEDIAN_SQ)
+        s, k = self._sorted, len(self._sorted)
+        med = s[k // 2] if k % 2 else (s[k // 2 - 1] + s[k // 2]) / 2.0  # as np.median
+        return math.sqrt(med / GAUSS_MEDIAN_SQ)
 
     def observe(self, t_s: float, pos_m: np.ndarray) -> bool:
         """One accepted sample; True when ``noise_m`` changed."""
@@ -89,9 +95,18 @@ class TrackingNoise:
             return False
         (t0, *a), (t1, *b), (t2, *c), (t3, *d) = q
         w0, w1, w3, factor = quadratic_weights(t0, t1, t2, t3)
-        k = self._n % len(self._res)  # the window holds whole samples (a multiple of 3)
         r = [c[i] - w0 * a[i] - w1 * b[i] - w3 * d[i] for i in range(3)]
-        self._res[k:k + 3] = [r[0] * r[0] / factor, r[1] * r[1] / factor, r[2] * r[2] / factor]
+        new_res = [r[0] * r[0] / factor, r[1] * r[1] / factor, r[2] * r[2] / factor]
+        if not all(map(math.isfinite, new_res)):
+            return False  # samples too close in time for the quadratic: nothing measured
+        k = self._n % len(self._res)  # the window holds whole samples (a multiple of 3)
+        srt = self._sorted
+        if self._n >= len(self._res):
+            for old in self._res[k:k + 3]:
+                del srt[bisect.bisect_left(srt, old)]
+        for v in new_res:
+            bisect.insort(srt, v)
+        self._res[k:k + 3] = new_res
         self._n += 3
         self._since += 1
         if self._since < (self._every if self._n < len(self._res) else self._every_full):

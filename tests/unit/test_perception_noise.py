@@ -221,3 +221,35 @@ def test_a_fresh_throws_margin_follows_the_noise_its_samples_show(noise_m, scale
         assert 1.8 <= np.median(ratios) <= 3.0  # 2.5 cm over the 1 cm floor
     else:
         assert max(ratios) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("window", [30, 300])
+def test_the_kept_median_is_the_median_of_the_window(window):
+    """The sorted residuals follow the window as it fills and wraps: every verdict reads
+    the median np.median gives over the window's residuals, bit for bit."""
+    from perception.noise import GAUSS_MEDIAN_SQ, quadratic_weights
+    rng = np.random.default_rng(7)
+    t = _irregular_times(rng, 3 * window, 80.0)
+    pos = np.stack([0.5 * t, -t, 1.0 + 2.0 * t - 0.5 * syn.G * t * t], axis=1)
+    pos += rng.normal(0.0, 0.02, pos.shape)
+    noise = TrackingNoise(floor_m=0.01, window=window)
+    residuals: list[float] = []
+    for k in range(t.size):
+        noise.observe(float(t[k]), pos[k])
+        if k >= 3:
+            w0, w1, w3, f = quadratic_weights(*t[k - 3: k + 1])
+            r = pos[k - 1] - w0 * pos[k - 3] - w1 * pos[k - 2] - w3 * pos[k]
+            residuals += [float(v) for v in r * r / f]
+        kept = residuals[-(3 * (window // 3)):]
+        if noise.measured_m is not None:
+            want = np.sqrt(np.median(kept) / GAUSS_MEDIAN_SQ)
+            assert noise.measured_m == want, k
+
+
+def test_samples_too_close_for_the_quadratic_measure_nothing():
+    noise = TrackingNoise(floor_m=0.01)
+    p = np.array([1.0, 2.0, 1.0])
+    for k, t in enumerate([0.0, 0.01, 0.01 + 1e-300, 0.02, 0.03, 0.04]):
+        noise.observe(t, p + 0.001 * k)
+        m = noise.measured_m
+        assert m is None or np.isfinite(m)
