@@ -97,6 +97,8 @@ class Runner:
         self.log = log
         self.cfg = controller.cfg
         self._wall = self.cfg.link.cycle_clock == "wall"
+        if hasattr(controller.planner, "deterministic"):  # lockstep: no plan depends on
+            controller.planner.deterministic = not self._wall  # how far the loading got
         self.safety = SafetyStateMachine()
         self._solve_ms: list[float] = []
         self._overhead_ms: list[float] = []
@@ -152,12 +154,11 @@ class Runner:
     def _planner_ready(self) -> bool:
         """Every part of the planner loaded (it loads in the background after its first
         variants), so that no solve in OFFBOARD waits for one: on the wall clock the loop
-        streams on until it is; in lockstep the cycle waits, so a run stays deterministic."""
+        streams on until it is. In lockstep the flight goes on while it loads: a solve
+        that needs a part waits for it (``Planner.deterministic``), so a run stays
+        deterministic."""
         planner = self.ctl.planner
-        if getattr(planner, "ready", True):
-            return True
-        if not self._wall:
-            planner.wait_ready()
+        if not self._wall or getattr(planner, "ready", True):
             return True
         if not self._planner_wait_logged:
             logger.info("planner still loading: OFFBOARD waits for it")

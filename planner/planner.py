@@ -12,7 +12,10 @@ as its own time cap, so a failing step returns within about one deadline. __init
 once the primary can plan (its first slot variants loaded and exercised); the rest of the
 primary and the fallbacks that the disk cache (planner.cache) holds load in a thread
 (deserialising leaves the interpreter free), and a solve that needs a part not loaded yet
-waits for it. wait_ready() waits for everything (the companion calls it before OFFBOARD).
+waits for it: a slot variant always; a fallback (needed once the primary failed) only
+when ``deterministic`` is set, as lockstep runs set it, so that no plan depends on how
+far the loading got. wait_ready() waits for everything (the companion calls it before
+OFFBOARD on the wall clock).
 """
 
 from __future__ import annotations
@@ -115,6 +118,9 @@ class Planner:
         self.backends = backends
         self.backend_name = backends[0].name
         self.stats: Counter[str] = Counter()
+        # a solve whose primary failed waits for the fallbacks still loading (lockstep:
+        # the same plans on any machine); False: it goes on with those loaded (wall clock)
+        self.deterministic = False
         self.limits = self.problem.limits
         self._v_prev: np.ndarray | None = None
         # the last plan could not keep its clearance: this one shares its time with the starts
@@ -196,6 +202,8 @@ class Planner:
                 iterate = r_i.v  # the back-end keeps its own duals of that iterate
             else:
                 be.reset()
+            if i == 0 and self.deterministic:
+                self._loaders[0].join()  # every fallback in the list before the next one
         if res is None:
             res = self._shifted(guess, p)
             used = "shifted"

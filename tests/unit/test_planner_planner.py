@@ -481,3 +481,32 @@ def test_prewarm_changes_no_plan(planner):
     without, with_prewarm = run(False), run(True)
     for a, b in zip(without, with_prewarm, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_deterministic_planner_waits_for_the_fallback_its_primary_needs(monkeypatch):
+    """While the fallbacks load in the background a failing primary falls back to what
+    has loaded (the wall clock), or, with ``deterministic`` (lockstep), waits for them:
+    the same plan however far the loading got."""
+    cfg = PlannerConfig(deadline_ms=2000.0)  # ipopt needs more than 40 ms from a cold start
+    Planner(cfg).wait_ready()  # the disk cache holds the fallback from here on
+    real = Planner._load_fallbacks
+
+    def slow(self, names):
+        time.sleep(1.5)
+        real(self, names)
+
+    monkeypatch.setattr(Planner, "_load_fallbacks", slow)
+    statuses = {}
+    for deterministic in (False, True):
+        pl = Planner(cfg)
+        assert [b.name for b in pl.backends] == ["sqp_rti_hpipm"]  # ipopt still loading
+        pl.deterministic = deterministic
+        monkeypatch.setattr(pl.backends[0], "solve", Raising.solve.__get__(pl.backends[0]))
+        obs, clr, act = no_obstacles()
+        # (lockstep passes a long deadline: the wait is not the fallback's time)
+        plan = pl.solve(HOVER_X, np.array(cfg.u_ref), HOVER_X, obs, clr, act,
+                        deadline_ms=1e4)
+        assert_valid(plan, np.array(cfg.u_ref))
+        statuses[deterministic] = plan.status
+    assert statuses[False].startswith("fallback:shifted:")
+    assert statuses[True].startswith("fallback:ipopt:")
