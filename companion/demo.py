@@ -134,6 +134,7 @@ def fly(scenario: Scenario, cfg: CompanionConfig, *, out_dir: Path, realtime: bo
             proc.terminate()
             proc.wait()
         finished.set()
+        client.interrupt()  # the runner's wait for a next step ends now, not when stale
 
     threading.Thread(target=_watch, name="sim-watch", daemon=True).start()
     runner = Runner(controller, client, log)

@@ -29,6 +29,7 @@ _POSITION_PATTERN_STEPS = 10  # ... and the steps over which "position with ever
 # default is 5 ms): the cycle waits at most this long for a reader or ingest thread busy
 # with a flood of samples.
 GIL_SWITCH_INTERVAL_S = 0.0005
+POWER_OFF_REASON = "autopilot powering off"  # its heartbeat said MAV_STATE_POWEROFF
 _INGEST_WAIT_S = 0.1  # the ingest worker's longest wait for samples (its stop latency)
 OFFBOARD_ATTEMPTS = 3  # OFFBOARD/arm refusals (or lost ACKs) before the run is refused
 
@@ -343,8 +344,17 @@ class Runner:
             sys.setswitchinterval(switch_s)
         return self._finish(end, loop.last_ms)
 
+    def _last_step_before_power_off(self, loop: _Loop) -> bool:
+        """The autopilot is powering off (and nothing else ends the run) but a state it
+        sent before saying so is not flown yet: fly it, so that the log ends with the
+        autopilot's last step however the reader and the cycle interleave."""
+        if not self.client.powering_off or self._stop.is_set() or self._ended():
+            return False
+        st = self.client.latest_state()
+        return st is not None and st.newest_ms > loop.last_ms
+
     def _quit(self) -> bool:
-        return self._stop.is_set() or self._ended()
+        return self._stop.is_set() or self._ended() or self.client.powering_off
 
     def _wait_for_autopilot(self) -> _Loop:
         """The first heartbeat, the state rates asked for, the first state: streaming."""
@@ -423,14 +433,16 @@ class Runner:
     def _cycle(self, loop: _Loop, hold_on_stop: bool) -> _End | None:
         """One cycle: the next state, its checks, the controller, the command, the log.
         Returns how the run ends, or None to go on."""
-        if self._quit():
+        if self._quit() and not self._last_step_before_power_off(loop):
+            if self.client.powering_off:  # nothing to hold: it is shutting down
+                return _End(POWER_OFF_REASON, "stopped")
             if hold_on_stop and self.safety.state == FlightState.OFFBOARD and not self._ended():
                 self._request_failsafe_mode("stop requested")
             return _End("stop requested", "stopped")
         if self._ingest_error is not None:
             raise RuntimeError(f"obstacle ingest failed: {self._ingest_error}")
         new, cycle_t = self._next_state(loop)
-        if self._quit():
+        if self._quit() and (new is None or self._stop.is_set() or self._ended()):
             return None  # the next call says how it ends
         if new is None:
             self._hold_after_s = time.monotonic() - loop.state.recv_monotonic_s

@@ -34,6 +34,7 @@ import numpy as np
 
 from companion.config import CompanionConfig
 from companion.demo import percentiles
+from companion.runner import POWER_OFF_REASON
 from companion.wire_flight import (
     STATS_PERIOD_S,
     Flight,
@@ -117,7 +118,8 @@ def _left_offboard_s(out: dict[str, Any]) -> float | None:
     if res is None:
         return None
     return next((t.monotonic_s for t in res.transitions if t.source.name == "OFFBOARD"
-                 and "stop requested" not in t.reason), None)
+                 and "stop requested" not in t.reason and t.reason != POWER_OFF_REASON),
+                None)
 
 
 def retried(fly: Any, attempts: int = FLIGHT_ATTEMPTS) -> dict[str, Any]:

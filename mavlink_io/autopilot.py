@@ -100,6 +100,8 @@ class AutopilotClient(AutopilotCommands):
         if system_id is not None and system_id in obstacle_ids:
             raise ValueError(f"system_id: {system_id} is also in obstacle_sysids")
         self._cond = threading.Condition()
+        self._interrupts = 0  # interrupt() calls: each ends the waits running then
+        self._powering_off = False  # the autopilot's heartbeat said MAV_STATE_POWEROFF
         self._system_id = system_id
         self._mode = "UNKNOWN"
         self._armed = False
@@ -182,10 +184,17 @@ class AutopilotClient(AutopilotCommands):
         with self._cond:
             return self._heartbeat_monotonic_s
 
+    @property
+    def powering_off(self) -> bool:
+        """The autopilot's last heartbeat said MAV_STATE_POWEROFF (it is shutting down;
+        a simulator whose run ended says so too)."""
+        with self._cond:
+            return self._powering_off
+
     def wait_heartbeat(self, timeout_s: float) -> int | None:
         """Block until the autopilot's heartbeat was seen; its system id, or None on timeout."""
         with self._cond:
-            self._cond.wait_for(lambda: self._heartbeat_monotonic_s is not None, timeout_s)
+            self._wait(lambda: self._heartbeat_monotonic_s is not None, timeout_s)
             return self._system_id if self._heartbeat_monotonic_s is not None else None
 
     def latest_state(self) -> VehicleState | None:
@@ -211,7 +220,7 @@ class AutopilotClient(AutopilotCommands):
             return (st.newest_ms if newest else st.time_boot_ms) > time_boot_ms
 
         with self._cond:
-            self._cond.wait_for(newer, timeout_s)
+            self._wait(newer, timeout_s)
             return self._state if newer() else None
 
     @property
@@ -228,8 +237,20 @@ class AutopilotClient(AutopilotCommands):
             return self._target_ms is not None and self._target_ms >= time_boot_ms
 
         with self._cond:
-            self._cond.wait_for(arrived, timeout_s)
+            self._wait(arrived, timeout_s)
             return arrived()
+
+    def interrupt(self) -> None:
+        """End every wait running now (each returns what it has, as on its timeout): the
+        caller knows that nothing more will come, e.g. a simulator that exited."""
+        with self._cond:
+            self._interrupts += 1
+            self._cond.notify_all()
+
+    def _wait(self, predicate: Callable[[], bool], timeout_s: float) -> None:
+        """``wait_for`` on the condition (held by the caller), ended early by interrupt()."""
+        start = self._interrupts
+        self._cond.wait_for(lambda: predicate() or self._interrupts != start, timeout_s)
 
     def add_state_listener(self, callback: Callable[[VehicleState], None]) -> None:
         """Call ``callback(state)`` from the reader thread for every new VehicleState."""
@@ -252,7 +273,7 @@ class AutopilotClient(AutopilotCommands):
     def wait_obstacles(self, timeout_s: float) -> list[ObstacleMeasurement]:
         """Like drain_obstacles, but first waits up to ``timeout_s`` for one to arrive."""
         with self._cond:
-            self._cond.wait_for(self._intake.pending, timeout_s)
+            self._wait(self._intake.pending, timeout_s)
             return self._intake.drain()
 
     def stats(self) -> ClientStats:
@@ -402,6 +423,11 @@ class AutopilotClient(AutopilotCommands):
                             "armed" if armed else "disarmed")
             self._mode, self._armed = mode, armed
             self._heartbeat_monotonic_s = time.monotonic()
+            off = msg.system_status == mavlink2.MAV_STATE_POWEROFF
+            if off and not self._powering_off:
+                logger.info("autopilot %d: powering off", sysid)
+                self._interrupts += 1  # nothing more will come: the waits end now
+            self._powering_off = off
             self._cond.notify_all()
         if learned:
             self._link.set_source(sysid, COMPANION_COMPONENT)

@@ -353,7 +353,17 @@ class SimServer:
                 self._run_realtime()
         finally:
             self.wall_s = time.monotonic() - self.wall_start
+        self._announce_power_off()
         return self.summary()
+
+    def _announce_power_off(self) -> None:
+        """A HEARTBEAT with MAV_STATE_POWEROFF: the run is over, so a companion waiting for
+        the next step stops now rather than when its state goes stale."""
+        try:
+            self._send(self.sock, self.enc.heartbeat(self.core.autopilot, powering_off=True),
+                       tuple(self.peers))
+        except OSError as exc:  # a peer gone already: nothing to tell
+            logger.debug("power-off heartbeat not sent: %s", exc)
 
     def _run_realtime(self) -> None:
         core = self.core

@@ -47,7 +47,9 @@ class AutopilotEncoder:
         self.mav.seq = (self.mav.seq + 1) % 256
         return bytes(data)
 
-    def heartbeat(self, ap: Autopilot) -> bytes:
+    def heartbeat(self, ap: Autopilot, *, powering_off: bool = False) -> bytes:
+        """The autopilot's HEARTBEAT; ``powering_off``: MAV_STATE_POWEROFF (the run ended:
+        no more telemetry will come)."""
         base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
         if ap.mode is not Mode.OFFBOARD:
             base |= mavlink2.MAV_MODE_FLAG_AUTO_ENABLED | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -56,6 +58,8 @@ class AutopilotEncoder:
         if ap.armed:
             base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
         status = mavlink2.MAV_STATE_ACTIVE if ap.armed else mavlink2.MAV_STATE_STANDBY
+        if powering_off:
+            status = mavlink2.MAV_STATE_POWEROFF
         return self._pack(self.mav.heartbeat_encode(
             mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, base,
             ap.mode.custom_mode, status, 3))

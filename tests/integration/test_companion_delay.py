@@ -166,7 +166,8 @@ def test_the_companion_flies_px4s_rates_in_lockstep_with_the_echo_streamed(tmp_p
             planner=shared_planner, sim_args=("--vehicle", "px4_sih"))
     sim = s["sim"]
     assert sim["lockstep_timeouts"] == 0 and sim["free_run_steps"] == 0, sim
-    assert s["end"] == "stop requested" and s["cycle_period_ms"]["max"] == 50.0, s
+    # the run ends when the simulator says it powers off (its scenario is over)
+    assert s["end"] == "autopilot powering off" and s["cycle_period_ms"]["max"] == 50.0, s
     assert s["state_rates_hz"]["ATTITUDE_TARGET"] > 40.0  # the stream, not one per step
     log = _offboard(s)
     later = log["time_s"] - log["time_s"][0] > 0.5

@@ -45,6 +45,7 @@ class RebootingAutopilot:
         return time.monotonic() if self.heartbeats else self.t0
 
     heartbeats = True
+    powering_off = False  # (AutopilotClient.powering_off: it never powers off)
     attitude_target_ms = None  # sends no ATTITUDE_TARGET
 
     def wait_state_after(self, time_boot_ms, timeout_s, *, newest=False):
@@ -285,3 +286,31 @@ def test_on_the_wall_clock_samples_reach_the_tracker_as_they_arrive(shared_plann
     assert result.cycles > 5
     assert ap.handed == 20 and ap.drained == 0
     assert 101 in log.predicted
+
+
+def test_an_autopilot_powering_off_gets_its_last_step_flown_then_the_run_ends(shared_planner):
+    """The power-off heartbeat comes right after the last step's state; however the
+    reader and the cycle interleave, that state is flown (the log ends with it) and the
+    run then ends with its own reason, without asking for HOLD."""
+
+    class PoweringOff(RebootingAutopilot):
+        """Answers the command of its second-to-last step with its last step and, right
+        behind it, the power-off: both are in before the next cycle starts."""
+
+        def send_attitude_target(self, time_boot_ms, q, thrust):
+            sent = super().send_attitude_target(time_boot_ms, q, thrust)
+            if self.i + 2 >= self.total:
+                self.powering_off = True
+            return sent
+
+        def latest_state(self):
+            """The newest state received: the last step's, once it powers off."""
+            j = self.i + 1 if self.powering_off and self.i + 1 < self.total else self.i
+            return self._state(j) if j >= 0 else None
+
+    cfg = cfgmod.replace(CompanionConfig(), link={"cycle_clock": "vehicle"})
+    ap = PoweringOff(reboot_after=10_000, total=50)
+    result = Runner(Controller(cfg, planner=shared_planner), ap).run()
+    assert result.reason == "autopilot powering off" and result.exit_code == 0
+    assert ap.sent[-1] == 1000 + 50 * 49  # the last state's command went out
+    assert "HOLD" not in ap.modes and "LAND" not in ap.modes

@@ -57,9 +57,10 @@ class Endpoint:
         self.sock.sendto(data, self.target)
 
     def heartbeat(self, custom_mode=PX4_AUTO_LOITER, base_mode=ARMED,
-                  autopilot=mavlink2.MAV_AUTOPILOT_PX4, mav_type=mavlink2.MAV_TYPE_QUADROTOR):
+                  autopilot=mavlink2.MAV_AUTOPILOT_PX4, mav_type=mavlink2.MAV_TYPE_QUADROTOR,
+                  status=mavlink2.MAV_STATE_ACTIVE):
         self.send(mavlink2.MAVLink_heartbeat_message(mav_type, autopilot, base_mode,
-                                                     custom_mode, mavlink2.MAV_STATE_ACTIVE, 3))
+                                                     custom_mode, status, 3))
 
     def local_position(self, t_ms, pos_ned, vel_ned=(0.0, 0.0, 0.0)):
         self.send(mavlink2.MAVLink_local_position_ned_message(t_ms, *pos_ned, *vel_ned))
@@ -417,6 +418,54 @@ def test_udpout_sends_to_the_target():
     finally:
         client.close()
         ap.close()
+
+
+def test_interrupt_ends_the_waits_running_and_no_later_one():
+    """A caller that knows nothing more will come (its simulator exited) ends the waits
+    at once; each returns what it has, as on its timeout, and a later wait waits."""
+    client = AutopilotClient.connect("udpin:127.0.0.1:0")
+    try:
+        got: dict[str, object] = {}
+
+        def wait(name, fn):
+            t0 = time.monotonic()
+            got[name] = (fn(), time.monotonic() - t0)
+
+        waits = [threading.Thread(target=wait, args=(n, f)) for n, f in (
+            ("state", lambda: client.wait_state_after(0, 10.0)),
+            ("heartbeat", lambda: client.wait_heartbeat(10.0)),
+            ("target", lambda: client.wait_attitude_target(0, 10.0)),
+            ("obstacles", lambda: client.wait_obstacles(10.0)))]
+        for t in waits:
+            t.start()
+        time.sleep(0.2)
+        client.interrupt()
+        for t in waits:
+            t.join(5.0)
+        assert {n: v[0] for n, v in got.items()} == {
+            "state": None, "heartbeat": None, "target": False, "obstacles": []}
+        assert all(v[1] < 2.0 for v in got.values()), got
+        t0 = time.monotonic()
+        assert client.wait_state_after(0, 0.3) is None
+        assert time.monotonic() - t0 >= 0.29  # an interrupt before a wait does not end it
+    finally:
+        client.close()
+
+
+def test_an_autopilot_powering_off_ends_the_waits(rig):
+    client, ap, _ = rig
+    assert not client.powering_off
+    got: list = []
+    waiting = threading.Thread(target=lambda: got.append(client.wait_state_after(0, 10.0)))
+    t0 = time.monotonic()
+    waiting.start()
+    time.sleep(0.1)
+    ap.heartbeat(status=mavlink2.MAV_STATE_POWEROFF)
+    waiting.join(5.0)
+    assert got == [None] and time.monotonic() - t0 < 2.0
+    assert client.powering_off
+    ap.heartbeat()  # back (a reboot): it is no longer powering off
+    assert wait_until(lambda: not client.powering_off, 2.0)
 
 
 def test_close_joins_threads():
