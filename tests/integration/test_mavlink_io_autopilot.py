@@ -453,7 +453,13 @@ def test_interrupt_ends_the_waits_running_and_no_later_one():
 
 
 def test_an_autopilot_powering_off_ends_the_waits(rig):
-    client, ap, _ = rig
+    client, ap, target = rig
+    other = Endpoint(target, system=9)  # another system (and address) saying it powers off
+    other.heartbeat(status=mavlink2.MAV_STATE_POWEROFF)
+    ap.heartbeat()
+    assert client.wait_heartbeat(1.0) == 1
+    time.sleep(0.1)
+    other.close()
     assert not client.powering_off
     got: list = []
     waiting = threading.Thread(target=lambda: got.append(client.wait_state_after(0, 10.0)))
