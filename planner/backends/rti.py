@@ -69,7 +69,8 @@ COMPILED_OPT = {"lin": "-Og", "fin": "-O2", "eval": "-O2"}
 HPIPM_STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
 ACTIVE_LAM_TOL = 1e-6  # a multiplier above this (in size) marks its constraint active
 ACTIVE_GAP = 1e-6  # ... when its bound is met to this
-ACTIVE_UPDATES = 2  # corrections of a guessed active set before HPIPM takes over
+ACTIVE_UPDATES = 4  # corrections of a guessed active set before HPIPM takes over (with 2
+# a violated row was often left after an appearance; more than 4 changes nothing: speed.md)
 
 
 def _variant_key(cfg: PlannerConfig, slots: int) -> str:
