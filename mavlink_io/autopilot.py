@@ -244,8 +244,12 @@ class AutopilotClient(AutopilotCommands):
         """End every wait running now (each returns what it has, as on its timeout): the
         caller knows that nothing more will come, e.g. a simulator that exited."""
         with self._cond:
-            self._interrupts += 1
-            self._cond.notify_all()
+            self._interrupt_waits()
+
+    def _interrupt_waits(self) -> None:
+        """interrupt() with the condition held."""
+        self._interrupts += 1
+        self._cond.notify_all()
 
     def _wait(self, predicate: Callable[[], bool], timeout_s: float) -> None:
         """``wait_for`` on the condition (held by the caller), ended early by interrupt()."""
@@ -426,7 +430,7 @@ class AutopilotClient(AutopilotCommands):
             off = msg.system_status == mavlink2.MAV_STATE_POWEROFF
             if off and not self._powering_off:
                 logger.info("autopilot %d: powering off", sysid)
-                self._interrupts += 1  # nothing more will come: the waits end now
+                self._interrupt_waits()  # nothing more will come: the waits end now
             self._powering_off = off
             self._cond.notify_all()
         if learned:

@@ -161,8 +161,8 @@ class _Variant:
                 self._compiling[part] = codegen.start(self._interpreted(bundle, part),
                                                       COMPILED_OPT[part])
                 self._store = bundle  # stored again with the library
-        lin, ev, self._fin = (compiled.get(k) or self._interpreted(bundle, k)
-                              for k in ("lin", "eval", "fin"))
+        lin, ev, self._fin_f = (compiled.get(k) or self._interpreted(bundle, k)
+                                for k in ("lin", "eval", "fin"))
         fs = bundle.functions
         hess_dm = fs["h"]()["o0"]
         opts = {
@@ -205,7 +205,7 @@ class _Variant:
         """The shared Riccati Function of the empty-active-set fast path."""
         lay, a_sp = self.problem.layout, self.lin.f.sparsity_out(1)
         self.ric = RiccatiGather(f, riccati.gather(lay, a_sp, self.rows), self.lin.outs,
-                                 self._fin)
+                                 self._fin_f)
         self.fin = self.ric.check  # rebound by finish_build() once compiled
         v, p = self.lin.ins
         v[:], p[:] = 0.0, 0.0
